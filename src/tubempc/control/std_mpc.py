@@ -1,0 +1,140 @@
+"""The Std MPC baseline (first column of Tables III-IV): the nominal condensed QP, no tube."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from tubempc.control.condensed import CondensedQP, MPCSolution, MPCWeights, build_condensed_qp
+from tubempc.control.interface import Command, Diagnostics, Fallback, Observation
+from tubempc.control.qp import SOLVERS, QPStatus
+from tubempc.errors import require
+from tubempc.vehicle.nominal import NominalSettings, TrackingState
+from tubempc.vehicle.params import GRAVITY, VehicleParams, check_positive
+
+CONSTRAINED_STATES = (TrackingState.E_Y, TrackingState.R)
+YAW_RATE_SCALE = 0.1  # [rad/s] slack normalisation of the yaw-rate bound
+
+
+@dataclass(frozen=True)
+class ConstraintSet:
+    """The (untightened) state constraints; violations of the plant are counted against them."""
+
+    corridor: float = 0.5  # [m] |e_y,p| bound at the preview point (docs/method.md)
+    yaw_rate_factor: float = 1.0  # [-] |r| <= factor mu g / v_x (steady-state friction limit)
+
+    def __post_init__(self) -> None:
+        check_positive(self.corridor, "corridor")
+        check_positive(self.yaw_rate_factor, "yaw_rate_factor")
+
+    def yaw_rate_bound(self, mu: float, v_x: float) -> float:
+        """|r| bound [rad/s] at friction `mu` and speed `v_x` [m/s]."""
+        return self.yaw_rate_factor * mu * GRAVITY / v_x
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Everything a condensed-QP controller is built from; defaults are Table I and ours."""
+
+    weights: MPCWeights = field(default_factory=MPCWeights)
+    constraints: ConstraintSet = field(default_factory=ConstraintSet)
+    nominal: NominalSettings = field(default_factory=NominalSettings)
+    params: VehicleParams = field(default_factory=VehicleParams)
+    speed_grid: float = 0.05  # [m/s] QPs are built and cached at speeds rounded to this grid
+    slack_linear: float = 1e4  # exact-penalty weight per unit of normalised violation
+    slack_quadratic: float = 1e2
+    solver: str = "daqp"
+
+    def __post_init__(self) -> None:
+        check_positive(self.speed_grid, "speed_grid")
+        require(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}, got {self.solver!r}")
+
+    @classmethod
+    def from_options(cls, **options: object) -> MPCConfig:
+        """A config from keyword options; unknown names are refused by name."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        require(not unknown, unknown[0] if unknown else "", f"unknown option; known: "
+                f"{', '.join(sorted(known))}")
+        return cls(**options)  # type: ignore[arg-type]
+
+
+class CondensedMPC:
+    """Shared machinery of the condensed-QP controllers: QP cache per speed, bounds, fallbacks."""
+
+    name = "condensed"
+
+    def __init__(self, config: MPCConfig) -> None:
+        self.config = config
+        self.nominal = config.nominal
+        self.params = config.params
+        self._qps: dict[int, CondensedQP] = {}
+        self._plan: MPCSolution | None = None
+        self._plan_age = 0
+
+    def reset(self) -> None:
+        """Forget the previous plan."""
+        self._plan, self._plan_age = None, 0
+
+    def qp_at(self, v_x: float) -> CondensedQP:
+        """The condensed QP of the nominal model at `v_x` rounded to the speed grid."""
+        key = round(v_x / self.config.speed_grid)
+        qp = self._qps.get(key)
+        if qp is None:
+            model = self.nominal.model(key * self.config.speed_grid, self.params)
+            bound = self.config.constraints.corridor
+            qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, self.config.weights,
+                                    CONSTRAINED_STATES, self.config.slack_linear,
+                                    self.config.slack_quadratic, (bound, YAW_RATE_SCALE))
+            self._qps[key] = qp
+        return qp
+
+    def nominal_bounds(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                        np.ndarray, float]:
+        """Untightened u_lo, u_hi (N_c,), y_lo, y_hi (N_p, 2) and the increment bound [rad]."""
+        w, p, c = self.config.weights, self.params, self.config.constraints
+        u_hi = np.full(w.N_c, p.delta_max)
+        y_hi = np.empty((w.N_p, len(CONSTRAINED_STATES)))
+        y_hi[:, 0] = c.corridor
+        y_hi[:, 1] = c.yaw_rate_bound(obs.mu, obs.v_x)
+        return -u_hi, u_hi, -y_hi, y_hi, p.delta_rate_max * self.nominal.Ts
+
+    def solve_or_fall_back(self, sol: MPCSolution, fallback_feedback: float,
+                           no_plan: Fallback) -> Command:
+        """The first planned input if the QP was solved; else the shifted previous plan while
+        one lasts, else `fallback_feedback` (counted in the diagnostics)."""
+        slack = float(np.max(sol.slack)) if sol.slack.size else 0.0
+        if sol.status == QPStatus.SOLVED:
+            self._plan, self._plan_age = sol, 0
+            steering, fallback, x_pred = float(sol.u[0]), Fallback.NONE, sol.x_pred
+        elif self._plan is not None and self._plan_age + 1 < self._plan.u.size:
+            self._plan_age += 1
+            steering, fallback = float(self._plan.u[self._plan_age]), Fallback.SHIFTED_PLAN
+            x_pred, slack = self._plan.x_pred, math.nan
+        else:
+            self._plan = None
+            steering, fallback, x_pred, slack = fallback_feedback, no_plan, sol.x_pred, math.nan
+        diag = Diagnostics(sol.solve_time_s, sol.status, sol.iterations, int(sol.active.sum()),
+                           slack, fallback, x_pred)
+        return Command(steering, diag)
+
+
+class StdMPC(CondensedMPC):
+    """Nominal MPC: Eq. (14)-(19) with W = 0, no tightening, no feedback term."""
+
+    name = "std"
+
+    def step(self, obs: Observation) -> Command:
+        """Solve the condensed QP at the measured state; hold the last command on failure."""
+        qp = self.qp_at(obs.v_x)
+        u_lo, u_hi, y_lo, y_hi, du_max = self.nominal_bounds(obs)
+        sol = qp.solve(obs.x, obs.u_prev, None, obs.rho, du_max, u_lo, u_hi, y_lo, y_hi,
+                       self.config.solver)
+        return self.solve_or_fall_back(sol, obs.u_prev, Fallback.HOLD)
+
+
+def make_std_mpc(**options: object) -> StdMPC:
+    """Factory for the registry: options are `MPCConfig` fields."""
+    return StdMPC(MPCConfig.from_options(**options))

@@ -1,0 +1,152 @@
+"""Scenario registry: the two evaluation double lane changes and the tuning scenarios.
+
+Every path's peak lateral acceleration v_x^2 kappa_max is a fixed fraction of the plant's
+measured largest steady lateral acceleration at the scenario's mu, so overriding the speed or
+mu rescales the geometry and keeps the task's share of the friction limit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+
+from tubempc.errors import InvalidInputError, require
+from tubempc.reference.paths import (
+    Path, circle, double_lane_change, lane_change_length_for, s_curve,
+)
+from tubempc.vehicle.params import GRAVITY, check_mu, check_positive
+
+# Largest steady lateral acceleration of the default plant [m/s^2] per mu, from a 80 km/h
+# constant-speed ramp steer; produced by `python -m tubempc.vehicle.handling`.
+# A test re-measures two entries, so a plant change that moves them fails loudly.
+MAX_LATERAL_ACCELERATION = {
+    0.2: 1.9654,  # 1.002 mu g
+    0.3: 2.9421,  # 1.000 mu g
+    0.4: 3.9099,  # 0.996 mu g
+    0.5: 4.8566,  # 0.990 mu g
+    0.6: 5.7525,  # 0.977 mu g
+    0.7: 6.5888,  # 0.959 mu g
+    0.85: 7.5869,  # 0.910 mu g
+    1.0: 8.3462,  # 0.851 mu g
+    1.2: 9.0968,  # 0.773 mu g
+    1.5: 9.8699,  # 0.671 mu g
+}
+LANE_OFFSET = 3.5  # [m] lateral offset of a lane change (centre to centre)
+MAX_LIMIT_FRACTION = 0.8  # tasks stay below this share of the measured limit
+
+PathKind = Literal["dlc", "circle", "s-curve"]
+
+
+def max_lateral_acceleration(mu: float) -> float:
+    """Measured steady limit [m/s^2] at `mu`, linear in the fraction of mu g between entries."""
+    check_mu(mu)
+    mus = np.array(sorted(MAX_LATERAL_ACCELERATION))
+    ratio = np.array([MAX_LATERAL_ACCELERATION[m] / (m * GRAVITY) for m in mus])
+    return float(np.interp(mu, mus, ratio)) * mu * GRAVITY
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A path shape driven at a constant reference speed on a road of friction mu."""
+
+    id: str
+    kind: PathKind
+    speed_kmh: float  # [km/h] reference speed held by the PID
+    mu: float  # [-] road friction
+    limit_fraction: float  # [-] peak v^2 kappa as a share of the measured limit at mu
+    tuning: bool  # True: design choices may be made on it; False: evaluation only
+    summary: str
+
+    def __post_init__(self) -> None:
+        check_positive(self.speed_kmh, "speed_kmh")
+        check_mu(self.mu)
+        require(0 < self.limit_fraction <= MAX_LIMIT_FRACTION, "limit_fraction",
+                f"must lie in (0, {MAX_LIMIT_FRACTION}], got {self.limit_fraction}")
+
+    @property
+    def v_x(self) -> float:
+        """Reference speed [m/s]."""
+        return self.speed_kmh / 3.6
+
+    @property
+    def a_lat_peak(self) -> float:
+        """Peak path lateral acceleration v^2 kappa_max [m/s^2]."""
+        return self.limit_fraction * max_lateral_acceleration(self.mu)
+
+    def path(self) -> Path:
+        """The reference path, scaled to speed, mu and limit fraction."""
+        v, a = self.v_x, self.a_lat_peak
+        if self.kind == "dlc":
+            return double_lane_change(lane_change_length_for(v, a, LANE_OFFSET), hold_length=v,
+                                      lead_in=v, lead_out=3.0 * v, offset=LANE_OFFSET,
+                                      name=self.id)
+        if self.kind == "circle":
+            radius = v**2 / a
+            return circle(radius, arc_length=6.0 * v, lead_in=v, name=self.id)
+        return s_curve(a / v**2, wavelength=5.0 * v, lead_in=v, lead_out=3.0 * v, name=self.id)
+
+    def describe(self) -> str:
+        """One line: id, use, speed, mu, fraction, geometry."""
+        use = "tuning" if self.tuning else "evaluation"
+        path = self.path()
+        geometry = f"path {path.length:.0f} m, peak a_y {self.a_lat_peak:.2f} m/s^2"
+        if self.kind == "dlc":
+            length = lane_change_length_for(self.v_x, self.a_lat_peak, LANE_OFFSET)
+            geometry += f", lane change {LANE_OFFSET} m over {length:.1f} m, hold {self.v_x:.1f} m"
+        return (f"{self.id:<22} {use:<10} {self.speed_kmh:5.0f} km/h  mu {self.mu:<4}  "
+                f"{self.limit_fraction:.0%} of limit  {geometry}  - {self.summary}")
+
+    def with_overrides(self, speed_kmh: float | None = None, mu: float | None = None
+                       ) -> Scenario:
+        """The same task at another speed and/or friction, geometry rescaled."""
+        return replace(self, speed_kmh=self.speed_kmh if speed_kmh is None else speed_kmh,
+                       mu=self.mu if mu is None else mu)
+
+
+_REGISTRY: dict[str, Scenario] = {}
+
+
+def register(scenario: Scenario) -> Scenario:
+    """Add a scenario to the registry (ids are unique)."""
+    require(scenario.id not in _REGISTRY, "scenario", f"id {scenario.id!r} already registered")
+    _REGISTRY[scenario.id] = scenario
+    return scenario
+
+
+def get_scenario(scenario_id: str) -> Scenario:
+    """The registered scenario `scenario_id`; unknown ids raise naming the known ones."""
+    if scenario_id not in _REGISTRY:
+        raise InvalidInputError(f"scenario: unknown {scenario_id!r}; known: "
+                                f"{', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[scenario_id]
+
+
+def scenarios(tuning: bool | None = None) -> list[Scenario]:
+    """All registered scenarios (optionally only tuning or only evaluation ones)."""
+    return [s for s in _REGISTRY.values() if tuning is None or s.tuning == tuning]
+
+
+EVALUATION_SCENARIOS = ("dlc-80-0.85", "dlc-100-0.3")
+
+register(Scenario("dlc-80-0.85", "dlc", 80.0, 0.85, 0.7, False,
+                  "paper's conventional condition (Table III)"))
+register(Scenario("dlc-100-0.3", "dlc", 100.0, 0.3, 0.8, False,
+                  "paper's extreme condition (Table IV)"))
+for _id, _kind, _v, _mu, _frac, _summary in [
+    ("tune-dlc-60-0.5", "dlc", 60.0, 0.5, 0.7, "slow lane change, medium friction"),
+    ("tune-dlc-90-0.6", "dlc", 90.0, 0.6, 0.75, "lane change between the evaluation speeds"),
+    ("tune-dlc-120-0.9", "dlc", 120.0, 0.9, 0.7, "fast lane change, high friction"),
+    ("tune-dlc-70-0.25", "dlc", 70.0, 0.25, 0.8, "lane change on snow"),
+    ("tune-circle-80-0.6", "circle", 80.0, 0.6, 0.7, "steady cornering"),
+    ("tune-scurve-100-0.4", "s-curve", 100.0, 0.4, 0.75, "S-bend on a wet road"),
+    ("tune-scurve-70-1.0", "s-curve", 70.0, 1.0, 0.7, "S-bend on dry asphalt"),
+]:
+    register(Scenario(_id, _kind, _v, _mu, _frac, True, _summary))
+
+
+def scenario_duration(scenario: Scenario, path: Path) -> float:
+    """Simulated time [s]: the path length at the reference speed, minus a second of margin."""
+    return math.floor((path.length / scenario.v_x - 1.0) * 20.0) / 20.0
