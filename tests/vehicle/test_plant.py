@@ -7,7 +7,13 @@ import pytest
 
 from tubempc.errors import NumericalError
 from tubempc.vehicle import (
-    GRAVITY, Plant, PlantState, SpeedPID, SpeedPIDState, VehicleParams, initial_plant_state,
+    GRAVITY,
+    Plant,
+    PlantState,
+    SpeedPID,
+    SpeedPIDState,
+    VehicleParams,
+    initial_plant_state,
     speed_pid_step,
 )
 from tubempc.vehicle.handling import max_steady_lateral_acceleration

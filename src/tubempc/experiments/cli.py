@@ -6,10 +6,22 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import tubempc
 from tubempc.errors import InvalidInputError
 from tubempc.sim.scenarios import scenarios
+
+CONTROLLER_CHOICES = ("std", "tube", "tube-dnn")
+METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [cm]", 100),
+               ("rmse_e_y_cg_m", "RMSE e_y CG [cm]", 100),
+               ("max_e_y_cg_m", "max |e_y| CG [cm]", 100),
+               ("rmse_e_phi_rad", "RMSE e_phi [1e-2 rad]", 100),
+               ("step_time_mean_ms", "step time mean [ms]", 1),
+               ("step_time_p50_ms", "step time p50 [ms]", 1),
+               ("step_time_p99_ms", "step time p99 [ms]", 1))
+COUNT_ROWS = ("violation_steps", "clipped_steps", "slack_steps", "fallback_steps",
+              "infeasible_steps", "steps")
 
 log = logging.getLogger("tubempc")
 
@@ -27,6 +39,59 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _metrics_table(m: dict[str, object]) -> str:
+    lines = [f"| {m['controller']} on {m['scenario']} ({m['speed_kmh']:.0f} km/h, mu {m['mu']}) "
+             "| value |", "|---|---:|"]
+    lines += [f"| {label} | {float(m[key]) * scale:.2f} |" for key, label, scale in METRIC_ROWS]
+    lines += [f"| {key} | {m[key]} |" for key in COUNT_ROWS]
+    return "\n".join(lines)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from tubempc.control import make_controller
+    from tubempc.experiments.artifacts import writable_dir, write_atomic, write_json
+    from tubempc.experiments.plots import tracking_figure
+    from tubempc.sim.closed_loop import simulate
+    from tubempc.sim.scenarios import get_scenario
+
+    task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu)
+    options: dict[str, object] = {}
+    if args.model is not None:
+        if args.controller != "tube-dnn":
+            raise InvalidInputError("--model: only the tube-dnn controller uses a model file")
+        options["model_file"] = args.model
+    if args.w_phys is not None:
+        if args.controller != "tube":
+            raise InvalidInputError("--w-phys: only the tube controller uses a W_phys file")
+        options["w_phys_file"] = args.w_phys
+    controller = make_controller(args.controller, **options)
+    out = writable_dir(args.out) if args.out is not None else None
+    if args.json is not None:
+        writable_dir(Path(args.json).resolve().parent, "--json")
+    result = simulate(controller, task)
+    metrics = dict(result.metrics, seed=args.seed)
+    print(_metrics_table(metrics))
+    if out is not None:
+        stem = f"{args.controller}-{task.id}"
+        write_atomic(out / f"{stem}-log.csv", lambda tmp: result.log.to_csv(tmp, index=False))
+        write_json(out / f"{stem}-metrics.json", metrics)
+        fig = tracking_figure([result])
+        write_atomic(out / f"{stem}.png", lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+        log.info("wrote %s-{log.csv,metrics.json,.png} in %s", stem, out)
+    if args.json is not None:
+        write_json(args.json, metrics)
+    return 0
+
+
+def _float_arg(name: str):  # noqa: ANN202 - argparse type converter
+    def convert(text: str) -> float:
+        try:
+            return float(text)
+        except ValueError:
+            raise InvalidInputError(f"{name}: not a number: {text!r}") from None
+    return convert
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The `tubempc` argument parser with its sub-commands."""
     parser = _Parser(prog="tubempc", description=tubempc.__doc__)
@@ -34,6 +99,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     sub.add_parser("scenarios", help="list the registered scenarios").set_defaults(
         func=_cmd_scenarios)
+    sim = sub.add_parser("simulate", help="run one controller on one scenario")
+    sim.add_argument("--controller", required=True, choices=CONTROLLER_CHOICES)
+    sim.add_argument("--scenario", required=True, help="scenario id (see 'tubempc scenarios')")
+    sim.add_argument("--speed-kmh", type=_float_arg("--speed-kmh"), default=None)
+    sim.add_argument("--mu", type=_float_arg("--mu"), default=None)
+    sim.add_argument("--model", default=None, help="model file (tube-dnn)")
+    sim.add_argument("--w-phys", default=None, help="W_phys file (tube)")
+    sim.add_argument("--seed", type=int, default=0, help="recorded; the loop is deterministic")
+    sim.add_argument("--out", default=None, help="folder for the log CSV, metrics JSON, figure")
+    sim.add_argument("--json", default=None, help="write the metrics JSON here")
+    sim.set_defaults(func=_cmd_simulate)
     return parser
 
 

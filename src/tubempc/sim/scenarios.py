@@ -15,7 +15,11 @@ import numpy as np
 
 from tubempc.errors import InvalidInputError, require
 from tubempc.reference.paths import (
-    Path, circle, double_lane_change, lane_change_length_for, s_curve,
+    Path,
+    circle,
+    double_lane_change,
+    lane_change_length_for,
+    s_curve,
 )
 from tubempc.vehicle.params import GRAVITY, check_mu, check_positive
 

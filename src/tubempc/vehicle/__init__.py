@@ -6,7 +6,8 @@ from tubempc.vehicle.plant import Plant, PlantState, PlantStep, initial_plant_st
 from tubempc.vehicle.speed_pid import SpeedPID, SpeedPIDState, speed_pid_step
 
 __all__ = [
-    "GRAVITY", "NominalModel", "NominalSettings", "Plant", "PlantState", "PlantStep", "SpeedPID", "SpeedPIDState",
+    "GRAVITY", "NominalModel", "NominalSettings", "Plant", "PlantState", "PlantStep", "SpeedPID",
+    "SpeedPIDState",
     "TrackingState", "VehicleParams", "check_mu", "initial_plant_state", "nominal_model",
     "speed_pid_step",
 ]

@@ -82,7 +82,7 @@ def zoh(A: np.ndarray, B: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray
 
 
 def nominal_model(v_x: float, params: VehicleParams = VehicleParams(), Ts: float = 0.05, *,
-                  t_pre: float = 0.3, preview_kinematics: PreviewKinematics = "paper"
+                  t_pre: float = 0.2, preview_kinematics: PreviewKinematics = "paper"
                   ) -> NominalModel:
     """The nominal model at speed `v_x` [m/s], cached per speed rounded to 1e-6 m/s."""
     check_positive(v_x, "v_x")
@@ -110,7 +110,7 @@ class NominalSettings:
     """The settings a nominal model (and a model file trained for it) depends on."""
 
     Ts: float = 0.05  # [s] control interval, Table I
-    t_pre: float = 0.3  # [s] preview time: L_pre = t_pre v_x (docs/method.md)
+    t_pre: float = 0.2  # [s] preview time L_pre = t_pre v_x, chosen on tuning scenarios
     preview_kinematics: PreviewKinematics = "paper"
 
     def __post_init__(self) -> None:

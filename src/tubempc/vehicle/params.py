@@ -42,10 +42,10 @@ class VehicleParams:
     # --- Magic Formula tire, per wheel (Pacejka, Tire and Vehicle Dynamics, 3rd ed., ch. 4) ---
     # Lateral: F_y0 = -D sin(C atan(B a - E (B a - atan(B a)))), D = mu_y(Fz) Fz, and
     # B = K_y(Fz) / (C D), so that B C D = K_y(Fz) whatever mu is (friction scales the peak only).
-    mf_C_y: float = 1.45  # [-] lateral shape factor (PAC2002 passenger car: 1.35); slide/peak 0.76
+    mf_C_y: float = 1.45  # [-] lateral shape factor (PAC2002 car: 1.35); slide/peak 0.76
     mf_E_y: float = -1.0  # [-] lateral curvature factor (< 0: peak at ~2x the linear intercept)
-    mf_p_Ky2: float = 2.0  # [-] load (x nominal) of peak cornering stiffness: K_y ~ sin(2 atan(Fz/(p Fz0)))
-    mf_p_Dy2: float = -0.10  # [-] friction load sensitivity: mu_y = mu (1 + p dfz), dfz = Fz/Fz0 - 1
+    mf_p_Ky2: float = 2.0  # [-] load (x Fz0) of peak stiffness: K_y ~ sin(2 atan(Fz/(p Fz0)))
+    mf_p_Dy2: float = -0.10  # [-] friction load sensitivity: mu_y = mu (1 + p (Fz/Fz0 - 1))
     mf_C_x: float = 1.65  # [-] longitudinal shape factor (PAC2002: 1.64)
     mf_E_x: float = 0.0  # [-] longitudinal curvature factor
     mf_Kx_per_Fz: float = 20.0  # [1] longitudinal slip stiffness per unit load (PAC2002: ~22)
@@ -59,7 +59,7 @@ class VehicleParams:
     # --- resistances ---
     rho_air: float = 1.225  # [kg/m^3] air density at sea level, 15 C
     cd_area: float = 0.66  # [m^2] drag coefficient x frontal area (0.30 x 2.2 m^2)
-    rolling_resistance: float = 0.012  # [-] rolling resistance coefficient, passenger tire on asphalt
+    rolling_resistance: float = 0.012  # [-] rolling resistance, passenger tire on asphalt
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -75,7 +75,8 @@ class VehicleParams:
             require(getattr(self, name) > 0, name, f"must be positive, got {getattr(self, name)}")
         for name in ("C_f", "C_r"):
             require(getattr(self, name) < 0, name,
-                    f"cornering stiffness must be negative (paper's sign), got {getattr(self, name)}")
+                    f"cornering stiffness must be negative (paper's sign), "
+                    f"got {getattr(self, name)}")
         for name in ("roll_stiffness_front", "drive_split_front", "brake_split_front"):
             require(0.0 <= getattr(self, name) <= 1.0, name, "must lie in [0, 1]")
         for name in ("mf_E_y", "mf_E_x"):

@@ -44,8 +44,9 @@ N_PLANT = len(PlantState)
 # Order of the compiled parameter vector (see `plant_parameter_vector`).
 _PARAM_NAMES = ("m", "l_f", "l_r", "I_z", "C_f", "C_r", "track_f", "track_r", "h_cg",
                 "roll_stiffness_front", "load_transfer_tau", "wheel_radius", "wheel_inertia",
-                "drive_split_front", "brake_split_front", "mf_C_y", "mf_E_y", "mf_p_Ky2", "mf_p_Dy2", "mf_C_x",
-                "mf_E_x", "mf_Kx_per_Fz", "mf_p_Dx2", "mf_B_x_alpha", "mf_B_y_kappa",
+                "drive_split_front", "brake_split_front", "mf_C_y", "mf_E_y", "mf_p_Ky2",
+                "mf_p_Dy2", "mf_C_x", "mf_E_x", "mf_Kx_per_Fz", "mf_p_Dx2", "mf_B_x_alpha",
+                "mf_B_y_kappa",
                 "delta_max", "delta_rate_max", "steer_tau", "rho_air", "cd_area",
                 "rolling_resistance")
 (P_M, P_LF, P_LR, P_IZ, P_CF, P_CR, P_TF, P_TR, P_H, P_ROLLF, P_TAU_LT, P_RW, P_JW, P_SPLIT,

@@ -23,7 +23,7 @@ def magic_formula(slip: float, B: float, C: float, D: float, E: float) -> float:
 
 @njit(cache=True)
 def cornering_stiffness(Fz: float, Fz0: float, K_nom: float, p_Ky2: float) -> float:
-    """Degressive cornering stiffness K_y(Fz) [N/rad] > 0 with K_y(Fz0) = K_nom (Pacejka p_Ky1/2)."""
+    """Degressive cornering stiffness K_y(Fz) > 0 [N/rad], K_y(Fz0) = K_nom (Pacejka p_Ky1/2)."""
     return K_nom * math.sin(2.0 * math.atan(Fz / (p_Ky2 * Fz0))) / math.sin(
         2.0 * math.atan(1.0 / p_Ky2))
 

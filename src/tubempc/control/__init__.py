@@ -1,0 +1,31 @@
+"""Control: the condensed MPC QP, its solver adapter, and the controllers behind one interface."""
+
+from tubempc.control.condensed import (
+    CondensedQP,
+    Lifted,
+    MPCSolution,
+    MPCWeights,
+    build_condensed_qp,
+    lifted_matrices,
+)
+from tubempc.control.interface import (
+    Command,
+    Controller,
+    Diagnostics,
+    Fallback,
+    Observation,
+    controller_names,
+    make_controller,
+    register_controller,
+)
+from tubempc.control.qp import QPResult, QPStatus, solve_qp
+from tubempc.control.std_mpc import ConstraintSet, MPCConfig, StdMPC, make_std_mpc
+
+register_controller("std", make_std_mpc)
+
+__all__ = [
+    "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback", "Lifted",
+    "MPCConfig", "MPCSolution", "MPCWeights", "Observation", "QPResult", "QPStatus", "StdMPC",
+    "build_condensed_qp", "controller_names", "lifted_matrices", "make_controller",
+    "register_controller", "solve_qp",
+]

@@ -1,0 +1,64 @@
+"""CLI: exit codes, one-line messages, files written."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tubempc.experiments.cli import main
+
+
+def test_version_and_scenarios(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    assert "dlc-80-0.85" in out and "dlc-100-0.3" in out and "tune-" in out
+
+
+def test_simulate_writes_log_metrics_and_figure(tmp_path, capsys):
+    out, js = tmp_path / "run", tmp_path / "m.json"
+    assert main(["simulate", "--controller", "std", "--scenario", "dlc-100-0.3",
+                 "--out", str(out), "--json", str(js)]) == 0
+    assert "RMSE e_y" in capsys.readouterr().out
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["std-dlc-100-0.3-log.csv", "std-dlc-100-0.3-metrics.json",
+                     "std-dlc-100-0.3.png"]
+    metrics = json.loads(js.read_text())
+    assert metrics["scenario"] == "dlc-100-0.3" and metrics["controller"] == "std"
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["simulate", "--controller", "mpc", "--scenario", "dlc-80-0.85"], "controller"),
+    (["simulate", "--controller", "std", "--scenario", "nope"], "scenario"),
+    (["simulate", "--controller", "std", "--scenario", "dlc-80-0.85", "--mu", "2"], "mu"),
+    (["simulate", "--controller", "std", "--scenario", "dlc-80-0.85", "--speed-kmh", "x"],
+     "--speed-kmh"),
+    (["simulate", "--controller", "std", "--scenario", "dlc-80-0.85", "--model", "m.npz"],
+     "--model"),
+    (["bogus"], "bogus"),
+    ([], "command"),
+])
+def test_bad_input_exits_2_with_one_line(argv, fragment, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0] and "Traceback" not in err[0]
+
+
+def test_unwritable_output_folder_exits_2_and_writes_nothing(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["simulate", "--controller", "std", "--scenario", "dlc-80-0.85",
+                 "--out", str(blocker / "sub")]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_module_entry_point_exit_code():
+    proc = subprocess.run([sys.executable, "-m", "tubempc.experiments.cli", "simulate",
+                           "--controller", "std", "--scenario", "nope"],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr

@@ -1,0 +1,20 @@
+"""The examples run, and the code base is ruff-clean."""
+
+import pathlib
+import runpy
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_examples_run(capsys):
+    for script in sorted((ROOT / "examples").glob("*.py")):
+        runpy.run_path(str(script), run_name="__main__")
+    assert "RMSE e_y" in capsys.readouterr().out
+
+
+def test_ruff_check_is_clean():
+    proc = subprocess.run([sys.executable, "-m", "ruff", "check", "src", "tests", "examples"],
+                          cwd=ROOT, capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
