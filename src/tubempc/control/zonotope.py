@@ -1,0 +1,95 @@
+"""Zonotopes <c, G> = {c + G xi : |xi|_inf <= 1} for the tube (Eq. 13)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tubempc.errors import require
+
+
+@dataclass(frozen=True, eq=False)
+class Zonotope:
+    """Centre `c` (n,) and generators `G` (n, m); arrays are read-only."""
+
+    c: np.ndarray
+    G: np.ndarray
+
+    def __post_init__(self) -> None:
+        c = np.array(self.c, dtype=np.float64).reshape(-1)
+        G = np.array(self.G, dtype=np.float64).reshape(c.size, -1)
+        require(bool(np.isfinite(c).all() and np.isfinite(G).all()), "zonotope",
+                "centre and generators must be finite")
+        c.setflags(write=False)
+        G.setflags(write=False)
+        object.__setattr__(self, "c", c)
+        object.__setattr__(self, "G", G)
+
+    @classmethod
+    def box(cls, half_widths: Sequence[float], centre: Sequence[float] | None = None) -> Zonotope:
+        """The axis-aligned box {|x - centre| <= half_widths} = <centre, diag(half_widths)>."""
+        h = np.asarray(half_widths, dtype=np.float64)
+        require(bool((h >= 0).all()), "half_widths", "must be non-negative")
+        return cls(np.zeros(h.size) if centre is None else centre, np.diag(h))
+
+    @property
+    def dim(self) -> int:
+        """State dimension n."""
+        return self.c.size
+
+    def linear_map(self, M: np.ndarray) -> Zonotope:
+        """M Z = <M c, M G>."""
+        M = np.atleast_2d(np.asarray(M, dtype=np.float64))
+        return Zonotope(M @ self.c, M @ self.G)
+
+    def minkowski_sum(self, other: Zonotope) -> Zonotope:
+        """Z1 (+) Z2 = <c1 + c2, [G1 G2]>."""
+        require(other.dim == self.dim, "other", f"dimension {other.dim} != {self.dim}")
+        return Zonotope(self.c + other.c, np.hstack((self.G, other.G)))
+
+    def support(self, a: np.ndarray) -> float:
+        """h(a) = max_{x in Z} a^T x = a^T c + ||G^T a||_1."""
+        a = np.asarray(a, dtype=np.float64)
+        return float(a @ self.c + np.abs(self.G.T @ a).sum())
+
+    def interval_hull(self) -> tuple[np.ndarray, np.ndarray]:
+        """Smallest enclosing box: c -+ sum_j |G_j|, as (lower, upper)."""
+        r = np.abs(self.G).sum(axis=1)
+        return self.c - r, self.c + r
+
+    def contains(self, points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        """Membership of points (k, n) by an LP feasibility test per point; (k,) bool."""
+        from scipy.optimize import linprog
+
+        pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        m = self.G.shape[1]
+        out = np.empty(len(pts), dtype=bool)
+        for i, p in enumerate(pts):
+            res = linprog(np.zeros(m), A_eq=self.G, b_eq=p - self.c,
+                          bounds=[(-1 - tol, 1 + tol)] * m, method="highs")
+            out[i] = res.status == 0
+        return out
+
+    def reduce(self, order: float) -> Zonotope:
+        """An enclosing zonotope with at most `order * n` generators (Girard 2005): keep the
+        largest generators (by ||g||_1 - ||g||_inf) and box the rest. For plotting and storage;
+        the tightening never uses it (it is more conservative)."""
+        n, m = self.G.shape
+        keep = int(np.floor(order * n)) - n
+        require(keep >= 0, "order", f"must be >= 1, got {order}")
+        if m <= keep + n:
+            return self
+        score = np.abs(self.G).sum(axis=0) - np.abs(self.G).max(axis=0)
+        idx = np.argsort(-score, kind="stable")
+        kept, boxed = self.G[:, idx[:keep]], self.G[:, idx[keep:]]
+        return Zonotope(self.c, np.hstack((kept, np.diag(np.abs(boxed).sum(axis=1)))))
+
+
+def box_tube_support(A_K_powers: Sequence[np.ndarray], w_bar: np.ndarray, a: np.ndarray
+                     ) -> float:
+    """Exact support of (+)_j A_K^j W for the box W = <0, diag(w_bar)>, Eq. (13):
+    h(a) = sum_j ||diag(w_bar) (A_K^j)^T a||_1."""
+    w = np.asarray(w_bar, dtype=np.float64)
+    return float(sum(np.abs(w * (P.T @ a)).sum() for P in A_K_powers))

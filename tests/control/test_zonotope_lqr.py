@@ -1,0 +1,115 @@
+"""Zonotopes against vertex enumeration, sampling and LPs; LQR against Riccati iteration."""
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from tubempc.control.lqr import dlqr
+from tubempc.control.zonotope import Zonotope, box_tube_support
+from tubempc.vehicle import nominal_model
+
+finite = st.floats(-3.0, 3.0, allow_nan=False)
+
+
+def _vertices(z):
+    """All c + G xi with xi in {-1, 1}^m (the zonotope's vertices are among them)."""
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=z.G.shape[1])))
+    return z.c + signs @ z.G.T
+
+
+def zonotopes(n):
+    return st.builds(lambda c, G: Zonotope(c, G), arrays(float, n, elements=finite),
+                     st.integers(1, 5).flatmap(lambda m: arrays(float, (n, m), elements=finite)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(zonotopes(2), arrays(float, 2, elements=finite))
+def test_support_equals_vertex_enumeration_2d(z, a):
+    assert z.support(a) == pytest.approx(np.max(_vertices(z) @ a), abs=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(zonotopes(4), arrays(float, 4, elements=finite), arrays(float, (4, 4), elements=finite))
+def test_linear_map_and_sum_supports_4d(z, a, M):
+    mapped = z.linear_map(M)
+    assert mapped.support(a) == pytest.approx(np.max(_vertices(z) @ (M.T @ a)), abs=1e-8)
+    both = z.minkowski_sum(mapped)
+    assert both.support(a) == pytest.approx(z.support(a) + mapped.support(a), abs=1e-8)
+
+
+@settings(max_examples=30, deadline=None)
+@given(zonotopes(3))
+def test_interval_hull_is_support_along_axes(z):
+    lo, hi = z.interval_hull()
+    for i in range(3):
+        e = np.eye(3)[i]
+        assert hi[i] == pytest.approx(np.max(_vertices(z) @ e), abs=1e-9)
+        assert lo[i] == pytest.approx(np.min(_vertices(z) @ e), abs=1e-9)
+
+
+def test_sampled_points_are_inside_by_lp_and_support():
+    rng = np.random.default_rng(1)
+    z = Zonotope(rng.normal(size=3), rng.normal(size=(3, 6)))
+    pts = z.c + rng.uniform(-1, 1, size=(200, 6)) @ z.G.T
+    assert z.contains(pts[:20]).all()
+    dirs = rng.normal(size=(50, 3))
+    assert (pts @ dirs.T <= np.array([z.support(d) for d in dirs]) + 1e-12).all()
+    outside = z.c + 1.01 * np.diag(z.interval_hull()[1] - z.c)  # beyond the hull corners
+    assert not z.contains(outside).any()
+
+
+@settings(max_examples=30, deadline=None)
+@given(zonotopes(2), st.sampled_from([1.0, 1.5, 2.0]))
+def test_reduction_encloses_the_original(z, order):
+    r = z.reduce(order)
+    assert r.G.shape[1] == min(z.G.shape[1], int(np.floor(order * 2)))
+    for a in np.random.default_rng(0).normal(size=(30, 2)):
+        assert r.support(a) >= z.support(a) - 1e-9
+
+
+def test_box_tube_support_equals_enumeration_and_contains_trajectories():
+    M = nominal_model(22.2)
+    K, _ = dlqr(M.A_d, M.B_d, np.diag([10.0, 10.0, 1.0, 1.0]), np.array([[100.0]]))
+    A_K = M.A_d + M.B_d @ K
+    w_bar = np.array([0.01, 0.003, 0.02, 0.03])
+    powers = [np.linalg.matrix_power(A_K, j) for j in range(4)]
+    tube = Zonotope.box(w_bar)
+    for P in powers[1:]:
+        tube = tube.minkowski_sum(Zonotope.box(w_bar).linear_map(P))
+    rng = np.random.default_rng(2)
+    for a in rng.normal(size=(10, 4)):
+        assert box_tube_support(powers, w_bar, a) == pytest.approx(
+            np.max(_vertices(tube) @ a), rel=1e-12, abs=1e-14)
+    # x~+ = A_K x~ + w, w drawn from W (vertices included): the 4-step error stays in the tube.
+    a_dirs = rng.normal(size=(20, 4))
+    h = np.array([box_tube_support(powers, w_bar, a) for a in a_dirs])
+    for _ in range(10_000 // 4):
+        x = np.zeros(4)
+        for _ in range(4):
+            w = w_bar * (rng.choice([-1.0, 1.0], 4) if rng.random() < 0.5
+                         else rng.uniform(-1, 1, 4))
+            x = A_K @ x + w
+        assert (a_dirs @ x <= h + 1e-12).all()
+
+
+@pytest.mark.parametrize("v_x", [16.7, 22.2, 33.3])
+def test_dlqr_matches_riccati_iteration(v_x):
+    M = nominal_model(v_x)
+    Q, R = np.diag([10.0, 10.0, 1.0, 1.0]), np.array([[100.0]])
+    K, P = dlqr(M.A_d, M.B_d, Q, R)
+    X = Q.copy()  # independent: iterate the Riccati difference equation to its fixed point
+    for _ in range(20000):
+        G = M.B_d.T @ X @ M.A_d
+        X_new = Q + M.A_d.T @ X @ M.A_d - G.T @ np.linalg.solve(R + M.B_d.T @ X @ M.B_d, G)
+        if np.max(np.abs(X_new - X)) < 1e-12 * np.max(np.abs(X)):
+            X = X_new
+            break
+        X = X_new
+    np.testing.assert_allclose(P, X, rtol=1e-8)
+    K_iter = -np.linalg.solve(R + M.B_d.T @ X @ M.B_d, M.B_d.T @ X @ M.A_d)
+    np.testing.assert_allclose(K, K_iter, rtol=1e-7)
+    assert max(abs(np.linalg.eigvals(M.A_d + M.B_d @ K))) < 1.0
