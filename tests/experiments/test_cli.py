@@ -56,6 +56,28 @@ def test_unwritable_output_folder_exits_2_and_writes_nothing(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
+def test_json_target_that_is_a_folder_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["simulate", "--controller", "std", "--scenario", "dlc-80-0.85",
+                 "--out", str(out), "--json", str(tmp_path)]) == 2
+    assert "--json" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_failing_write_leaves_no_file(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    def broken(self, *args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Figure, "savefig", broken)
+    out = tmp_path / "run"
+    assert main(["simulate", "--controller", "std", "--scenario", "dlc-100-0.3",
+                 "--out", str(out), "--json", str(tmp_path / "m.json")]) == 1
+    leftovers = [p.name for p in tmp_path.rglob("*") if p.is_file()]
+    assert leftovers == []
+
+
 def test_module_entry_point_exit_code():
     proc = subprocess.run([sys.executable, "-m", "tubempc.experiments.cli", "simulate",
                            "--controller", "std", "--scenario", "nope"],

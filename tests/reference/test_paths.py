@@ -208,7 +208,7 @@ def test_lane_change_length_gives_peak_lateral_acceleration(v_x, a_lat):
 # --- projection ---------------------------------------------------------------------------------
 
 ROUND_TRIP_PATHS = {
-    "circle": circle(30.0, 150.0, lead_in=10.0),
+    "circle": circle(30.0, 90.0, lead_in=10.0),  # 172 deg: the projection stays unique
     "s_curve": s_curve(0.05, 60.0, 10.0, 10.0),
     "double_lane_change": double_lane_change(lane_change_length_for(80 / 3.6, 5.0), 20.0, 20.0,
                                              20.0),

@@ -44,7 +44,7 @@ def _synthetic_log():
     t = np.arange(4) * 0.05
     return pd.DataFrame({
         "t": t, "e_y": [0.0, 0.3, -0.6, 0.1], "e_y_cg": [0.0, 0.1, 0.2, -0.2],
-        "e_phi": [0.0, 0.01, -0.02, 0.0], "r": [0.0, 0.1, 0.2, 0.5], "v_x": [20.0] * 4,
+        "e_phi": [0.0, 0.01, -0.02, 0.0], "r": [0.0, -0.3, 0.2, 0.5], "v_x": [20.0] * 4,
         "delta_cmd": [0.0, 0.01, 0.0, -0.01], "a_y": [0.0, 1.0, -2.0, 0.5],
         "step_time_ms": [1.0, 2.0, 3.0, 4.0], "actuator_limited": [False, True, False, False],
         "slack": [0.0, 0.0, 0.2, math.nan],
@@ -62,7 +62,7 @@ def test_metrics_against_hand_computation():
     assert m["rmse_e_y_cg_m"] == pytest.approx(math.sqrt(0.09 / 4), rel=1e-12)
     assert m["max_e_y_cg_m"] == pytest.approx(0.2)
     assert m["rmse_e_phi_rad"] == pytest.approx(math.sqrt(5e-4 / 4), rel=1e-12)
-    assert m["violation_steps"] == 2  # step 2 (|e_y| 0.6 > 0.5), step 3 (r 0.5 > 0.245)
+    assert m["violation_steps"] == 3  # steps 1 (|r| 0.3), 2 (|e_y| 0.6 > 0.5), 3 (r 0.5 > 0.245)
     assert m["clipped_steps"] == 1
     assert m["slack_steps"] == 1
     assert m["fallback_steps"] == 1

@@ -11,36 +11,49 @@ from pathlib import Path
 from tubempc.errors import InvalidInputError
 
 
-def writable_dir(path: str | os.PathLike[str], name: str = "--out") -> Path:
-    """Create `path` if needed and check it is a writable directory."""
-    p = Path(path)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InvalidInputError(f"{name}: cannot create folder {str(p)!r}: {exc.strerror}") from exc
-    if not p.is_dir() or not os.access(p, os.W_OK):
-        raise InvalidInputError(f"{name}: folder {str(p)!r} is not writable")
+def check_output_dir(path: str | os.PathLike[str], name: str = "--out") -> Path:
+    """Check, without creating anything, that `path` is or can become a writable folder."""
+    p = Path(path).resolve()
+    existing = next(q for q in (p, *p.parents) if q.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise InvalidInputError(f"{name}: cannot write folder {str(path)!r}")
     return p
 
 
-def write_atomic(path: str | os.PathLike[str], write: Callable[[str], None]) -> None:
-    """Call `write(tmp_path)` on a temporary file beside `path`, then rename it into place."""
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".part")
-    os.close(fd)
+def check_output_file(path: str | os.PathLike[str], name: str) -> Path:
+    """Check, without creating anything, that `path` can be written as a file."""
+    p = Path(path).resolve()
+    if p.is_dir():
+        raise InvalidInputError(f"{name}: {str(path)!r} is a folder, not a file")
+    check_output_dir(p.parent, name)
+    return p
+
+
+def write_all_atomic(files: dict[Path, Callable[[str], None]]) -> None:
+    """Write every file to a temporary name first, then rename them all into place: on a
+    failure no target is touched."""
+    tmps: dict[Path, str] = {}
     try:
-        write(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        for target, write in files.items():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.",
+                                       suffix=".part")
+            os.close(fd)
+            tmps[target] = tmp
+            write(tmp)
+        for target, tmp in tmps.items():
+            os.replace(tmp, target)
+    finally:
+        for tmp in tmps.values():
+            if os.path.exists(tmp):
+                os.unlink(tmp)
 
 
-def write_json(path: str | os.PathLike[str], obj: object) -> None:
-    """JSON with indentation, atomically."""
+def json_writer(obj: object) -> Callable[[str], None]:
+    """A writer for `write_all_atomic`: indented JSON."""
     def _write(tmp: str) -> None:
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(obj, fh, indent=2, sort_keys=False)
             fh.write("\n")
-    write_atomic(path, _write)
+    return _write
+

@@ -49,7 +49,12 @@ def _metrics_table(m: dict[str, object]) -> str:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tubempc.control import make_controller
-    from tubempc.experiments.artifacts import writable_dir, write_atomic, write_json
+    from tubempc.experiments.artifacts import (
+        check_output_dir,
+        check_output_file,
+        json_writer,
+        write_all_atomic,
+    )
     from tubempc.experiments.plots import tracking_figure
     from tubempc.sim.closed_loop import simulate
     from tubempc.sim.scenarios import get_scenario
@@ -65,21 +70,23 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             raise InvalidInputError("--w-phys: only the tube controller uses a W_phys file")
         options["w_phys_file"] = args.w_phys
     controller = make_controller(args.controller, **options)
-    out = writable_dir(args.out) if args.out is not None else None
-    if args.json is not None:
-        writable_dir(Path(args.json).resolve().parent, "--json")
+    out = check_output_dir(args.out) if args.out is not None else None
+    json_path = check_output_file(args.json, "--json") if args.json is not None else None
     result = simulate(controller, task)
     metrics = dict(result.metrics, seed=args.seed)
     print(_metrics_table(metrics))
+    files: dict[Path, object] = {}
     if out is not None:
         stem = f"{args.controller}-{task.id}"
-        write_atomic(out / f"{stem}-log.csv", lambda tmp: result.log.to_csv(tmp, index=False))
-        write_json(out / f"{stem}-metrics.json", metrics)
         fig = tracking_figure([result])
-        write_atomic(out / f"{stem}.png", lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-        log.info("wrote %s-{log.csv,metrics.json,.png} in %s", stem, out)
-    if args.json is not None:
-        write_json(args.json, metrics)
+        files[out / f"{stem}-log.csv"] = lambda tmp: result.log.to_csv(tmp, index=False)
+        files[out / f"{stem}-metrics.json"] = json_writer(metrics)
+        files[out / f"{stem}.png"] = lambda tmp: fig.savefig(tmp, dpi=110, format="png")
+    if json_path is not None:
+        files[json_path] = json_writer(metrics)
+    write_all_atomic(files)  # type: ignore[arg-type]
+    if out is not None:
+        log.info("wrote %d files in %s", len(files), out)
     return 0
 
 
