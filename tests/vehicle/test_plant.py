@@ -94,6 +94,40 @@ def test_load_transfer_lowers_axle_peak_force(mu):
     assert _peak_axle_force(0.6 * fz0, mu) < _peak_axle_force(0.3 * fz0, mu)
 
 
+def test_wheel_loads_against_hand_formulas():
+    from tubempc.vehicle.plant import plant_parameter_vector, wheel_loads
+
+    p = plant_parameter_vector(P)
+    a_x, a_y = 1.5, 4.0  # accelerating in a left turn
+    fl, fr, rl, rr = wheel_loads(a_x, a_y, p)
+    assert fl + fr + rl + rr == pytest.approx(P.m * GRAVITY, rel=1e-12)  # weight carried
+    assert fr > fl and rr > rl  # a left turn loads the right (outer) wheels
+    front_static, rear_static = P.static_wheel_loads()
+    long = P.m * a_x * P.h_cg / P.wheelbase  # acceleration unloads the front axle
+    assert fl + fr == pytest.approx(2 * front_static - long, rel=1e-12)
+    assert (fr - fl) / 2 == pytest.approx(
+        P.m * a_y * P.h_cg * P.roll_stiffness_front / P.track_f, rel=1e-12)
+    assert (rr - rl) / 2 == pytest.approx(
+        P.m * a_y * P.h_cg * (1 - P.roll_stiffness_front) / P.track_r, rel=1e-12)
+    # roll moment balance: the transfers carry m a_y h about the roll axis
+    assert (fr - fl) / 2 * P.track_f + (rr - rl) / 2 * P.track_r == pytest.approx(
+        P.m * a_y * P.h_cg, rel=1e-12)
+
+
+def test_plant_load_transfer_follows_the_lagged_acceleration():
+    # In a steady left turn the lag state equals the body a_y, and the front axle then
+    # produces less lateral force than without transfer (degressive tires).
+    v = 80 / 3.6
+    states, a_y = _drive(initial_plant_state(0, 0, 0, v, P), v, lambda t: 0.06, 0.85, 6.0)
+    assert states[-1, PlantState.A_Y_LT] == pytest.approx(a_y[-1], rel=1e-3)
+    x = states[-1].copy()
+    d_with = PLANT.rhs(x, 0.06, 0.0, 0.85)
+    x[PlantState.A_Y_LT] = 0.0
+    d_without = PLANT.rhs(x, 0.06, 0.0, 0.85)
+    assert abs(d_with[PlantState.V_Y] + x[PlantState.R] * x[PlantState.V_X]) < abs(
+        d_without[PlantState.V_Y] + x[PlantState.R] * x[PlantState.V_X])
+
+
 def test_coasting_slows_the_car_at_the_resistance_rate():
     v = 27.0
     x = initial_plant_state(0, 0, 0, v, P)

@@ -62,6 +62,19 @@ def plant_parameter_vector(params: VehicleParams) -> np.ndarray:
 
 
 @njit(cache=True)
+def wheel_loads(a_x: float, a_y: float, p: np.ndarray) -> tuple[float, float, float, float]:
+    """Vertical loads (FL, FR, RL, RR) [N]: static, longitudinal transfer m a_x h / L, lateral
+    transfer m a_y h chi / t per axle (roll-stiffness share chi; a_y > 0 loads the right)."""
+    m, L = p[P_M], p[P_LF] + p[P_LR]
+    dfz_long = m * a_x * p[P_H] / L
+    fz_f = 0.5 * (m * GRAVITY * p[P_LR] / L - dfz_long)
+    fz_r = 0.5 * (m * GRAVITY * p[P_LF] / L + dfz_long)
+    dfz_lat_f = m * a_y * p[P_H] * p[P_ROLLF] / p[P_TF]
+    dfz_lat_r = m * a_y * p[P_H] * (1.0 - p[P_ROLLF]) / p[P_TR]
+    return fz_f - dfz_lat_f, fz_f + dfz_lat_f, fz_r - dfz_lat_r, fz_r + dfz_lat_r
+
+
+@njit(cache=True)
 def plant_rhs(x: np.ndarray, delta_cmd: float, torque: float, mu: float, p: np.ndarray
               ) -> tuple[np.ndarray, float, float, bool]:
     """State derivative, body accelerations a_x, a_y [m/s^2] and whether the actuator limits.
@@ -73,13 +86,7 @@ def plant_rhs(x: np.ndarray, delta_cmd: float, torque: float, mu: float, p: np.n
     L = lf + lr
     psi, vx, vy, r, delta = x[2], x[3], x[4], x[5], x[10]
     ax_lt, ay_lt = x[11], x[12]
-    # Vertical loads: static + longitudinal + lateral (roll-stiffness split) transfer.
-    dfz_long = m * ax_lt * p[P_H] / L
-    fz_f = 0.5 * (m * GRAVITY * lr / L - dfz_long)
-    fz_r = 0.5 * (m * GRAVITY * lf / L + dfz_long)
-    dfz_lat_f = m * ay_lt * p[P_H] * p[P_ROLLF] / p[P_TF]
-    dfz_lat_r = m * ay_lt * p[P_H] * (1.0 - p[P_ROLLF]) / p[P_TR]
-    fz = (fz_f - dfz_lat_f, fz_f + dfz_lat_f, fz_r - dfz_lat_r, fz_r + dfz_lat_r)
+    fz = wheel_loads(ax_lt, ay_lt, p)
     fz0_f = 0.5 * m * GRAVITY * lr / L
     fz0_r = 0.5 * m * GRAVITY * lf / L
     # Wheel positions (x_i, y_i) in the body frame, steering angle, nominal load and stiffness.
