@@ -202,16 +202,20 @@ def test_daqp_agrees_with_quadprog_on_random_constrained_steps(model: NominalMod
     assert n_active >= 20  # the comparison is about constrained solutions
 
 
-def test_tiny_problem_matches_active_set_enumeration(model: NominalModel) -> None:
+@pytest.mark.parametrize("du_max", [0.01, np.array([0.01, 0.004])])
+def test_tiny_problem_matches_active_set_enumeration(model: NominalModel,
+                                                     du_max: float | np.ndarray) -> None:
     """Independent check: the QP rebuilt by simulation (cost and constraint rows as affine
-    functions of z found with unit steps) and solved by enumerating active sets; atol 1e-8."""
+    functions of z found with unit steps) and solved by enumerating active sets; atol 1e-8.
+    The increment bound is a scalar or one per step (the tube tightens it per step)."""
     weights = MPCWeights(N_p=3, N_c=2)
     slack_lin, slack_quad = 50.0, 10.0
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, weights, constrained_states=(E_Y,),
                             slack_linear=slack_lin, slack_quadratic=slack_quad)
     x0, u_prev = np.array([0.25, 0.01, 0.0, 0.0]), 0.0
     w, rho = np.full((3, 4), 1e-3), np.full(3, 0.005)
-    du_max, u_lim, e_lim = 0.01, 0.015, 0.2
+    u_lim, e_lim = 0.015, 0.2
+    du_vec = np.broadcast_to(du_max, (2,))
 
     def cost_and_rows(z: np.ndarray) -> tuple[float, np.ndarray]:
         """Cost (14a) plus slack penalty, and the rows g(z) <= 0 of the input and corridor."""
@@ -231,7 +235,7 @@ def test_tiny_problem_matches_active_set_enumeration(model: NominalModel) -> Non
                     - cost_and_rows(E[j])[0] + c0 for j in range(n)] for i in range(n)])
     G = np.vstack((np.column_stack([cost_and_rows(e)[1] - g0 for e in E]),
                    E[:2], -E[:2], -E[2:]))  # then |du_j| <= du_max and s >= 0
-    h = np.concatenate((-g0, np.full(4, du_max), [0.0]))
+    h = np.concatenate((-g0, du_vec, du_vec, [0.0]))
     z_ref, best = None, np.inf
     for k in range(n + 1):
         for rows in itertools.combinations(range(len(h)), k):

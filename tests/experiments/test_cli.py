@@ -30,6 +30,19 @@ def test_simulate_writes_log_metrics_and_figure(tmp_path, capsys):
     assert metrics["scenario"] == "dlc-100-0.3" and metrics["controller"] == "std"
 
 
+def test_bound_then_simulate_tube_with_it(tmp_path, capsys):
+    w = tmp_path / "w_phys.json"
+    assert main(["bound", "--out", str(w), "--episodes", "2", "--seed", "1"]) == 0
+    assert "q90" in capsys.readouterr().out
+    doc = json.loads(w.read_text())
+    assert doc["provenance"]["seed"] == 1 and doc["provenance"]["episodes"] == 2
+    js = tmp_path / "m.json"
+    assert main(["simulate", "--controller", "tube", "--scenario", "tune-dlc-60-0.5",
+                 "--w-phys", str(w), "--json", str(js)]) == 0
+    metrics = json.loads(js.read_text())
+    assert metrics["controller"] == "tube" and 0 <= metrics["tube_containment"] <= 1
+
+
 @pytest.mark.parametrize("argv, fragment", [
     (["simulate", "--controller", "mpc", "--scenario", "dlc-80-0.85"], "controller"),
     (["simulate", "--controller", "std", "--scenario", "nope"], "scenario"),
@@ -38,6 +51,12 @@ def test_simulate_writes_log_metrics_and_figure(tmp_path, capsys):
      "--speed-kmh"),
     (["simulate", "--controller", "std", "--scenario", "dlc-80-0.85", "--model", "m.npz"],
      "--model"),
+    (["simulate", "--controller", "tube", "--scenario", "dlc-80-0.85", "--w-phys", "no.json"],
+     "no such file"),
+    (["simulate", "--controller", "std", "--scenario", "dlc-80-0.85", "--w-phys", "w.json"],
+     "--w-phys"),
+    (["bound", "--out", "w.json", "--workers", "0"], "--workers"),
+    (["bound"], "--out"),
     (["bogus"], "bogus"),
     ([], "command"),
 ])

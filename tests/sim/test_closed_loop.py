@@ -50,6 +50,7 @@ def _synthetic_log():
         "slack": [0.0, 0.0, 0.2, math.nan],
         "fallback": [0, 0, 0, int(Fallback.SHIFTED_PLAN)],
         "qp_status": [0, 0, 0, int(QPStatus.INFEASIBLE)],
+        "tightening_floored": [False, False, True, False],
     })
 
 
@@ -67,6 +68,9 @@ def test_metrics_against_hand_computation():
     assert m["slack_steps"] == 1
     assert m["fallback_steps"] == 1
     assert m["infeasible_steps"] == 1
+    assert m["floored_steps"] == 1
+    assert m["feasibility_rate"] == pytest.approx(0.5)  # steps 0, 1: solved without slack
+    assert m["max_slack"] == pytest.approx(0.2)
     assert m["step_time_mean_ms"] == pytest.approx(2.5)
     assert m["step_time_p50_ms"] == pytest.approx(2.5)
     assert m["step_time_p99_ms"] == pytest.approx(3.97)  # linear interpolation, numpy default

@@ -131,7 +131,7 @@ class _Layout:
     """Index layout of the parameter vector q and of the fused product `fused @ q`.
 
     q = [x0 (4), u_prev, W (N_p*4), Rho (N_p), 1, u_lo (N_c), y_lo (N_p n_c), u_hi (N_c),
-         y_hi (N_p n_c), du_max]
+         y_hi (N_p n_c), du_max (N_c)]
     fused @ q = [f_z (n_z), upper = [ub (n_z), hi (m)], lower = [lb (n_z), lo (m)],
                  x_pred free response (4 (N_p+1)), u free response (N_c)]
     """
@@ -145,7 +145,7 @@ class _Layout:
     one: int  # column of the constant 1; q[:one] = [x0, u_prev, W, Rho]
     u_lo: int  # first column of the lower bounds [u_lo, y_lo]
     u_hi: int  # first column of the upper bounds [u_hi, y_hi, du_max]
-    du_max: int
+    du_max: int  # first of the N_c increment-bound columns
     upper: int  # first row of upper = [ub, hi]
     lower: int  # first row of lower = [lb, lo]
     tail: int  # first row of [x_pred, u]
@@ -184,30 +184,33 @@ class CondensedQP:
     layout: _Layout
 
     def solve(self, x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,
-              du_max: float, u_lo: np.ndarray, u_hi: np.ndarray, y_lo: np.ndarray,
+              du_max: float | np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, y_lo: np.ndarray,
               y_hi: np.ndarray, solver: Solver = "daqp") -> MPCSolution:
         """Solve one step.
 
         x0 (4,) current nominal state, u_prev [rad] last applied input, w (N_p, 4) residual
-        sequence or None (zero), rho (N_p,) [1/m] curvature, du_max [rad] per-step increment
-        bound (may be inf), u_lo/u_hi (N_c,) [rad] input bounds, y_lo/y_hi (N_p, n_c) corridor of
-        the constrained states at x_1..x_{N_p} (+-inf where absent). Raises `InvalidInputError`
-        on a misshapen or non-finite argument; a solver failure is a status.
+        sequence or None (zero), rho (N_p,) [1/m] curvature, du_max [rad] bound on |du_j|,
+        scalar or per step (N_c,) (may be inf), u_lo/u_hi (N_c,) [rad] input bounds,
+        y_lo/y_hi (N_p, n_c) corridor of the constrained states at x_1..x_{N_p} (+-inf where
+        absent). Raises `InvalidInputError` on a misshapen or non-finite argument; a solver
+        failure is a status.
         """
         L = self.layout
         if solver not in SOLVERS:
             raise InvalidInputError(f"solver: must be one of {SOLVERS}, got {solver!r}")
-        u_prev, du_max = float(u_prev), float(du_max)
+        u_prev = float(u_prev)
+        du = np.asarray(du_max, dtype=np.float64)
+        du = _shaped(du, "du_max", (L.N_c,)) if du.ndim else np.full(L.N_c, du)
         y_shape = (L.N_p, L.n_c)
         q = np.concatenate((
             *self._dynamic_parts(x0, u_prev, w, rho), _ONE,
             _shaped(u_lo, "u_lo", (L.N_c,)), _shaped(y_lo, "y_lo", y_shape).ravel(),
-            _shaped(u_hi, "u_hi", (L.N_c,)), _shaped(y_hi, "y_hi", y_shape).ravel(), (du_max,)))
+            _shaped(u_hi, "u_hi", (L.N_c,)), _shaped(y_hi, "y_hi", y_shape).ravel(), du))
         lows, highs = q[L.u_lo:L.u_hi], q[L.u_hi:]
         np.maximum(lows, -DAQP_INF, out=lows)  # absent sides to DAQP's infinity; what stays
         np.minimum(highs, DAQP_INF, out=highs)  # non-finite is a NaN, an inf in x0, u_prev,
-        if not (math.isfinite(q @ q) and du_max > 0):  # w, rho or a wrong-signed inf bound
-            _name_bad_argument(x0, u_prev, w, rho, u_lo, u_hi, y_lo, y_hi, du_max)
+        if not (math.isfinite(q @ q) and du.min() > 0):  # w, rho or a wrong-signed inf bound
+            _name_bad_argument(x0, u_prev, w, rho, u_lo, u_hi, y_lo, y_hi, du)
         out = self.fused @ q  # gradient Eq. (19b), bounds and free response Eq. (15) at once
         res = solve_qp_stacked(self.H_z, out[:L.upper], self.A_z, out[L.upper:L.lower],
                                out[L.lower:L.tail], solver)
@@ -274,12 +277,12 @@ def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
     grad = 2.0 * Lf.Gamma.T @ np.hstack((BQ @ Lf.Ay, M @ ones, BQ @ Lf.Bwy, BQ @ Lf.Ey))  # (19b)
     sel = np.array([i * N_X + c for i in range(N_p) for c in states], dtype=np.intp)
 
-    F = np.zeros((L.tail + L.n_x_pred + N_c, L.du_max + 1))
+    F = np.zeros((L.tail + L.n_x_pred + N_c, L.du_max + N_c))
     eye_c, eye_s = np.eye(N_c), np.eye(L.n_s)
     F[:N_c, :L.one] = grad
     F[N_c:L.n_z, L.one] = slack_linear
     r = L.upper  # ub = [du_max, inf], hi = [u_hi - u_prev, y_hi - x_free, inf]
-    F[r:r + N_c, L.du_max] = 1.0
+    F[r:r + N_c, L.du_max:] = eye_c
     F[r + N_c:r + L.n_z, L.one] = DAQP_INF
     r += L.n_z
     F[r:r + N_c, L.u_hi:L.u_hi + N_c] = eye_c
@@ -288,7 +291,7 @@ def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
     F[r + N_c:r + N_c + L.n_s, :L.one] = -free[sel]
     F[r + N_c + L.n_s:r + L.m, L.one] = DAQP_INF
     r = L.lower  # lb = [-du_max, 0], lo = [u_lo - u_prev, -inf, y_lo - x_free]
-    F[r:r + N_c, L.du_max] = -1.0
+    F[r:r + N_c, L.du_max:] = -eye_c
     r += L.n_z
     F[r:r + N_c, L.u_lo:L.u_lo + N_c] = eye_c
     F[r:r + N_c, N_X] = -1.0
@@ -342,7 +345,7 @@ def _shaped(x: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
 def _name_bad_argument(x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,
                        u_lo: np.ndarray = _NO_BOUND, u_hi: np.ndarray = _NO_BOUND,
                        y_lo: np.ndarray = _NO_BOUND, y_hi: np.ndarray = _NO_BOUND,
-                       du_max: float = 1.0) -> None:
+                       du_max: float | np.ndarray = 1.0) -> None:
     """Raise `InvalidInputError` naming the first non-finite argument, NaN or wrong-signed
     infinite bound (slow path only; returns if all are valid, i.e. finite but |q| > 1e150).
     """
@@ -355,4 +358,5 @@ def _name_bad_argument(x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho:
     for name, a in (("u_hi", u_hi), ("y_hi", y_hi)):
         require(bool((np.asarray(a) > -np.inf).all()), name,
                 "must not be NaN or -inf (use +inf if absent)")
-    require(du_max > 0, "du_max", f"must be positive (inf allowed), got {du_max!r}")
+    require(bool(np.all(np.asarray(du_max) > 0)), "du_max",
+            f"must be positive (inf allowed), got {du_max!r}")

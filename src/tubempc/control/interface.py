@@ -49,7 +49,8 @@ class Diagnostics:
     n_active: int  # active general constraint rows at the solution
     slack: float  # largest state-constraint slack (0 when the state constraints hold)
     fallback: Fallback
-    x_pred: np.ndarray  # (N_p+1, 4) predicted (nominal) states of the plan used
+    x_pred: np.ndarray  # (N_p+1, 4) predicted nominal states of the plan used (NaN past its end)
+    tightening_floored: bool = False  # a tightened input bound was held at its floor
 
 
 @dataclass(frozen=True)

@@ -101,23 +101,32 @@ class CondensedMPC:
         y_hi[:, 1] = c.yaw_rate_bound(obs.mu, obs.v_x)
         return -u_hi, u_hi, -y_hi, y_hi, p.delta_rate_max * self.nominal.Ts
 
-    def solve_or_fall_back(self, sol: MPCSolution, fallback_feedback: float,
-                           no_plan: Fallback) -> Command:
+    def solve_or_fall_back(self, sol: MPCSolution, obs: Observation, fallback_feedback: float,
+                           no_plan: Fallback, K: np.ndarray | None = None,
+                           floored: bool = False) -> Command:
         """The first planned input if the QP was solved; else the shifted previous plan while
-        one lasts, else `fallback_feedback` (counted in the diagnostics)."""
+        one lasts (plus K (x_k - x_bar_{k|k-1}) when an ancillary gain K (1, 4) is given), else
+        `fallback_feedback`; every fallback is recorded in the diagnostics."""
         slack = float(np.max(sol.slack)) if sol.slack.size else 0.0
         if sol.status == QPStatus.SOLVED:
             self._plan, self._plan_age = sol, 0
             steering, fallback, x_pred = float(sol.u[0]), Fallback.NONE, sol.x_pred
         elif self._plan is not None and self._plan_age + 1 < self._plan.u.size:
             self._plan_age += 1
-            steering, fallback = float(self._plan.u[self._plan_age]), Fallback.SHIFTED_PLAN
-            x_pred, slack = self._plan.x_pred, math.nan
+            plan, age = self._plan, self._plan_age
+            steering = float(plan.u[age])
+            if K is not None:  # the candidate of the robust argument (Chisci et al. 2001)
+                steering += float(K[0] @ (obs.x - plan.x_pred[age]))
+            delta_max = self.params.delta_max
+            steering = min(max(steering, -delta_max), delta_max)
+            x_pred = np.full_like(plan.x_pred, np.nan)  # the plan's prediction from now on
+            x_pred[:plan.x_pred.shape[0] - age] = plan.x_pred[age:]
+            fallback, slack = Fallback.SHIFTED_PLAN, math.nan
         else:
             self._plan = None
             steering, fallback, x_pred, slack = fallback_feedback, no_plan, sol.x_pred, math.nan
         diag = Diagnostics(sol.solve_time_s, sol.status, sol.iterations, int(sol.active.sum()),
-                           slack, fallback, x_pred)
+                           slack, fallback, x_pred, floored)
         return Command(steering, diag)
 
 
@@ -132,7 +141,7 @@ class StdMPC(CondensedMPC):
         u_lo, u_hi, y_lo, y_hi, du_max = self.nominal_bounds(obs)
         sol = qp.solve(obs.x, obs.u_prev, None, obs.rho, du_max, u_lo, u_hi, y_lo, y_hi,
                        self.config.solver)
-        return self.solve_or_fall_back(sol, obs.u_prev, Fallback.HOLD)
+        return self.solve_or_fall_back(sol, obs, obs.u_prev, Fallback.HOLD)
 
 
 def make_std_mpc(**options: object) -> StdMPC:

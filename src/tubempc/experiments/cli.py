@@ -55,7 +55,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         json_writer,
         write_all_atomic,
     )
-    from tubempc.experiments.plots import tracking_figure
+    from tubempc.experiments.plots import tracking_figure, tube_figure
     from tubempc.sim.closed_loop import simulate
     from tubempc.sim.scenarios import get_scenario
 
@@ -82,12 +82,46 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         files[out / f"{stem}-log.csv"] = lambda tmp: result.log.to_csv(tmp, index=False)
         files[out / f"{stem}-metrics.json"] = json_writer(metrics)
         files[out / f"{stem}.png"] = lambda tmp: fig.savefig(tmp, dpi=110, format="png")
+        if result.tube_half_width is not None:
+            tube_fig = tube_figure(result, controller.config.constraints.corridor)
+            files[out / f"{stem}-tube.png"] = lambda tmp: tube_fig.savefig(tmp, dpi=110,
+                                                                           format="png")
     if json_path is not None:
         files[json_path] = json_writer(metrics)
     write_all_atomic(files)  # type: ignore[arg-type]
     if out is not None:
         log.info("wrote %d files in %s", len(files), out)
     return 0
+
+
+def _cmd_bound(args: argparse.Namespace) -> int:
+    from tubempc.control.bound import save_bound
+    from tubempc.experiments.artifacts import check_output_file, write_all_atomic
+    from tubempc.learning.collect import Envelope, measure_w_phys
+
+    out = check_output_file(args.out, "--out")
+    bound = measure_w_phys(Envelope(), args.episodes, args.seed, args.workers)
+    write_all_atomic({out: lambda tmp: save_bound(bound, tmp)})
+    lines = [f"W_phys: {bound.samples} steps, {args.episodes} episodes, seed {args.seed}",
+             "| statistic | e_y [m] | e_phi [rad] | v_y [m/s] | r [rad/s] |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {k} | " + " | ".join(f"{x:.4g}" for x in v[0]) + " |"
+              for k, v in bound.w_bar.items()]
+    print("\n".join(lines))
+    log.info("wrote %s", out)
+    return 0
+
+
+def _int_arg(name: str, minimum: int):  # noqa: ANN202 - argparse type converter
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise InvalidInputError(f"{name}: not an integer: {text!r}") from None
+        if value < minimum:
+            raise InvalidInputError(f"{name}: must be >= {minimum}, got {value}")
+        return value
+    return convert
 
 
 def _float_arg(name: str):  # noqa: ANN202 - argparse type converter
@@ -117,6 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default=None, help="folder for the log CSV, metrics JSON, figure")
     sim.add_argument("--json", default=None, help="write the metrics JSON here")
     sim.set_defaults(func=_cmd_simulate)
+    bnd = sub.add_parser("bound", help="measure W_phys, the plant-model mismatch bound")
+    bnd.add_argument("--out", required=True, help="the bound file to write (JSON)")
+    bnd.add_argument("--seed", type=_int_arg("--seed", 0), default=0)
+    bnd.add_argument("--workers", type=_int_arg("--workers", 1), default=1)
+    bnd.add_argument("--episodes", type=_int_arg("--episodes", 1), default=128)
+    bnd.set_defaults(func=_cmd_bound)
     return parser
 
 

@@ -42,3 +42,38 @@ def tracking_figure(results: Sequence[SimResult], title: str = "") -> Figure:
     sc = results[0].scenario
     fig.suptitle(title or f"{sc.id}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu}")
     return fig
+
+
+def tube_figure(result: SimResult, corridor: float, every_s: float = 1.0) -> Figure:
+    """The tube of a tube controller: measured e_y and r, and every `every_s` seconds the
+    nominal prediction over the horizon with its reachable set X~_i (shaded) and the
+    tightened e_y bound +-(corridor - margin_i) [corridor in m] it was planned against."""
+    if result.tube_half_width is None:
+        raise ValueError(f"{result.controller} has no tube")
+    log, plans, half = result.log, result.plans, result.tube_half_width
+    t = log["t"].to_numpy()
+    Ts = float(t[1] - t[0])
+    fig = Figure(figsize=(11, 6), layout="constrained")
+    ax = fig.subplots(2, 1, sharex=True)
+    for a, col, state, scale, unit in ((ax[0], "e_y", 0, 100.0, "e_y [cm]"),
+                                       (ax[1], "r", 3, 1.0, "r [rad/s]")):
+        a.plot(t, scale * log[col], "k", lw=1.2, label="measured")
+        step = max(1, int(round(every_s / Ts)))
+        for n, k in enumerate(range(0, len(t), step)):
+            tk = t[k] + Ts * np.arange(plans.shape[1])
+            pred, width = scale * plans[k, :, state], scale * half[k, :, state]
+            a.plot(tk, pred, "C0", lw=1.0, label="nominal prediction" if n == 0 else None)
+            a.fill_between(tk, pred - width, pred + width, color="C0", alpha=0.25,
+                           label="prediction + X~_i" if n == 0 else None)
+            if state == 0:
+                tight = scale * corridor - width
+                a.plot(tk, tight, "C3--", lw=0.8,
+                       label="tightened corridor" if n == 0 else None)
+                a.plot(tk, -tight, "C3--", lw=0.8)
+        a.set_ylabel(unit)
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=7, loc="upper right")
+    ax[1].set_xlabel("t [s]")
+    sc = result.scenario
+    fig.suptitle(f"tube of {result.controller} on {sc.id}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu}")
+    return fig

@@ -12,7 +12,7 @@ from tubempc.control.interface import Controller, Observation
 from tubempc.errors import NumericalError
 from tubempc.reference.paths import Path
 from tubempc.reference.preview import curvature_preview, tracking_errors
-from tubempc.sim.metrics import compute_metrics
+from tubempc.sim.metrics import compute_metrics, tube_metrics
 from tubempc.sim.scenarios import Scenario, scenario_duration
 from tubempc.vehicle.plant import Plant, PlantState, initial_plant_state
 from tubempc.vehicle.speed_pid import SpeedPID, SpeedPIDState, speed_pid_step
@@ -20,7 +20,8 @@ from tubempc.vehicle.speed_pid import SpeedPID, SpeedPIDState, speed_pid_step
 LOG_COLUMNS = (
     "t", "X", "Y", "psi", "s_cg", "e_y", "e_phi", "v_y", "r", "e_y_cg", "e_phi_cg", "rho",
     "delta_cmd", "delta", "v_x", "a_y", "torque", "qp_status", "iterations", "n_active",
-    "slack", "fallback", "actuator_limited", "step_time_ms", "solve_time_ms",
+    "slack", "fallback", "tightening_floored", "actuator_limited", "step_time_ms",
+    "solve_time_ms",
 )
 
 
@@ -32,7 +33,8 @@ class SimResult:
     controller: str
     log: pd.DataFrame  # one row per control step, columns LOG_COLUMNS
     metrics: dict[str, object]
-    plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (for tube plots)
+    plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (NaN past a plan)
+    tube_half_width: np.ndarray | None  # (T, N_p+1, 4) interval hull of X~_i (tube controllers)
 
 
 def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = None,
@@ -76,8 +78,17 @@ def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = 
         rows.append((k * Ts, X, Y, psi, err.s_cg, err.e_y, err.e_phi, x[2], x[3], err.e_y_cg,
                      err.e_phi_cg, err.rho, cmd.steering, state[PlantState.DELTA], v_x, a_y,
                      torque, int(d.status), d.iterations, d.n_active, d.slack, int(d.fallback),
-                     out.actuator_limited, 1e3 * step_time, 1e3 * d.solve_time_s))
+                     d.tightening_floored, out.actuator_limited, 1e3 * step_time,
+                     1e3 * d.solve_time_s))
         state, a_y, u_prev = out.state, out.a_y, cmd.steering
     log = pd.DataFrame(rows, columns=list(LOG_COLUMNS))
     metrics = compute_metrics(log, controller, scenario)
-    return SimResult(scenario, controller.name, log, metrics, plans)
+    half_width = None
+    tube_at = getattr(controller, "tube_at", None)  # tube controllers expose their tube
+    if tube_at is not None:
+        tubes = [tube_at(v) for v in log["v_x"]]
+        half_width = np.stack([t.half_width for t in tubes])
+        metrics.update(tube_metrics(log, plans, tubes, tube_at(v_ref),
+                                    controller.config.constraints, mu,  # type: ignore[attr-defined]
+                                    v_ref, params.delta_max, params.delta_rate_max * Ts))
+    return SimResult(scenario, controller.name, log, metrics, plans, half_width)

@@ -13,7 +13,11 @@ from tubempc.control.qp import QPStatus
 from tubempc.vehicle.params import GRAVITY
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from tubempc.control.interface import Controller
+    from tubempc.control.std_mpc import ConstraintSet
+    from tubempc.control.tube import Tube
     from tubempc.sim.scenarios import Scenario
 
 SLACK_TOL = 1e-6  # a step counts as using slack above this normalised violation
@@ -54,6 +58,10 @@ def episode_metrics(log: pd.DataFrame, *, controller: str, scenario: str, speed_
         "slack_steps": int((log["slack"] > SLACK_TOL).sum()),
         "fallback_steps": int((log["fallback"] != Fallback.NONE).sum()),
         "infeasible_steps": int((log["qp_status"] != QPStatus.SOLVED).sum()),
+        "feasibility_rate": float(((log["qp_status"] == QPStatus.SOLVED)
+                                   & (log["slack"] <= SLACK_TOL)).mean()),
+        "max_slack": float(log["slack"].max()),
+        "floored_steps": int(log["tightening_floored"].sum()),
         "steps": len(log),
         "steering_rate_rms_rad_s": float(np.sqrt(np.mean(rate**2))) if rate.size else 0.0,
         "max_abs_a_y_m_s2": float(log["a_y"].abs().max()),
@@ -68,3 +76,64 @@ def compute_metrics(log: pd.DataFrame, controller: Controller, scenario: Scenari
     return episode_metrics(log, controller=controller.name, scenario=scenario.id,
                            speed_kmh=scenario.speed_kmh, mu=scenario.mu, corridor=c.corridor,
                            yaw_rate_factor=c.yaw_rate_factor)
+
+
+def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube]
+                     ) -> tuple[float, np.ndarray]:
+    """Whether the realised error x_{k+i} - x_bar_{k+i|k} lies in the predicted X~_i.
+
+    x (T, 4) measured states, plans (T, N_p+1, 4) the nominal predictions (NaN where a plan
+    had ended), tubes (T,) the tube used at each step. Returns the share of steps k whose
+    errors lie inside at every checkable i = 1..N_p, and the share per i (N_p,). Exact
+    membership: quick accept by the least-norm generator weights, quick reject outside the
+    interval hull, otherwise an LP.
+    """
+    T, N = len(x), plans.shape[1] - 1
+    inside_all = np.ones(T, dtype=bool)
+    counted = np.zeros(T, dtype=bool)
+    hits, totals = np.zeros(N), np.zeros(N)
+    for k in range(T):
+        for i in range(1, min(N, T - 1 - k) + 1):
+            e = x[k + i] - plans[k, i]
+            if not np.isfinite(e).all():
+                continue
+            z = tubes[k].sets[i]
+            _, hi = z.interval_hull()
+            if (np.abs(e) > hi + 1e-12).any():
+                ok = False
+            else:
+                xi = np.linalg.lstsq(z.G, e, rcond=None)[0]
+                ok = bool(np.abs(xi).max() <= 1.0) or bool(z.contains(e[None])[0])
+            counted[k] = True
+            inside_all[k] &= ok
+            hits[i - 1] += ok
+            totals[i - 1] += 1
+    share = float(inside_all[counted].mean()) if counted.any() else float("nan")
+    with np.errstate(invalid="ignore"):
+        return share, hits / totals
+
+
+def tube_metrics(log: pd.DataFrame, plans: np.ndarray, tubes: Sequence[Tube], reference: Tube,
+                 constraints: ConstraintSet, mu: float, v_x: float, delta_max: float,
+                 du_max: float) -> dict[str, object]:
+    """Containment (`tube_containment`) and the share of each bound the tube takes at the first
+    and the last horizon step (states i = 1 and N_p; inputs and increments j = 1 and N_c - 1),
+    at the reference speed `v_x` [m/s] and friction `mu`; delta_max, du_max [rad] untightened."""
+    x = log[["e_y", "e_phi", "v_y", "r"]].to_numpy()
+    share, per_step = tube_containment(x, plans, tubes)
+    yaw = constraints.yaw_rate_bound(mu, v_x)
+    m = reference.state_margin  # (N_p, 2): e_y and r at i = 1..N_p
+    j1 = min(1, len(reference.input_margin) - 1)
+    return {
+        "tube_containment": share,
+        "tube_containment_i1": float(per_step[0]),
+        "tube_containment_iN": float(per_step[-1]),
+        "corridor_tightening_i1_frac": float(m[0, 0] / constraints.corridor),
+        "corridor_tightening_iN_frac": float(m[-1, 0] / constraints.corridor),
+        "yaw_rate_tightening_i1_frac": float(m[0, 1] / yaw),
+        "yaw_rate_tightening_iN_frac": float(m[-1, 1] / yaw),
+        "steering_tightening_i1_frac": float(reference.input_margin[j1] / delta_max),
+        "steering_tightening_iN_frac": float(reference.input_margin[-1] / delta_max),
+        "rate_tightening_i1_frac": float(reference.rate_margin[j1] / du_max),
+        "rate_tightening_iN_frac": float(reference.rate_margin[-1] / du_max),
+    }

@@ -6,8 +6,11 @@ F_y = C * alpha with alpha = (v_y + l r) / v_x - delta (ISO axes: x forward, y l
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import astuple, dataclass, fields
+
+import numpy as np
 
 from tubempc.errors import require
 
@@ -101,6 +104,11 @@ class VehicleParams:
     def as_tuple(self) -> tuple[float, ...]:
         """All fields in declaration order (for hashing and for the compiled plant)."""
         return astuple(self)
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of the field values as little-endian float64 (so 1530 and 1530.0 agree):
+        artefacts record it and refuse other parameters."""
+        return hashlib.sha256(np.asarray(self.as_tuple(), dtype="<f8").tobytes()).hexdigest()
 
 
 def check_mu(mu: float, name: str = "mu") -> float:

@@ -1,0 +1,248 @@
+"""Plant data over an operating envelope, and the one-step mismatch of the nominal model (Eq. 6).
+
+An episode is one closed-loop run of the nonlinear plant with the Std MPC plus a random
+piecewise-constant steering excitation, on a tuning-style path (lane change, steady circle or
+S-bend) at a speed, friction and share of the friction limit drawn from the envelope. The
+episodes of a seed are drawn up front, so the data do not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import math
+import multiprocessing
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from tubempc.control.bound import DisturbanceBound, bound_from_samples
+from tubempc.control.interface import Command, Controller, Observation
+from tubempc.errors import InvalidInputError, require
+from tubempc.sim.scenarios import (
+    EVALUATION_SCENARIOS,
+    MAX_LIMIT_FRACTION,
+    Scenario,
+    get_scenario,
+    max_lateral_acceleration,
+)
+from tubempc.vehicle.nominal import N_X, NominalSettings
+from tubempc.vehicle.params import MU_MAX, VehicleParams
+
+PATH_KINDS = ("dlc", "circle", "s-curve")
+EXCLUSION_SPEED_KMH = 3.0  # a lane change this close to an evaluation speed ...
+EXCLUSION_MU = 0.05  # ... and friction is redrawn: no episode drives an evaluation task
+LOSS_OF_CONTROL_E_Y = 2.0  # [m] an episode is cut where |e_y| first exceeds this ...
+LOSS_OF_CONTROL_E_PHI = 0.6  # [rad] ... or |e_phi| this (the car has left the task)
+
+log = logging.getLogger(__name__)
+
+
+def _check_range(value: tuple[float, float], name: str, lo: float, hi: float) -> None:
+    require(len(value) == 2 and all(math.isfinite(v) for v in value)
+            and lo < value[0] <= value[1] <= hi, name,
+            f"must be (low, high) with {lo} < low <= high <= {hi}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """The operating envelope episodes are drawn from (uniformly in each range)."""
+
+    speed_kmh: tuple[float, float] = (60.0, 120.0)  # [km/h] reference speed
+    mu: tuple[float, float] = (0.2, 1.0)  # [-] road friction
+    limit_fraction: tuple[float, float] = (0.4, MAX_LIMIT_FRACTION)  # [-] share of the limit
+    kinds: tuple[str, ...] = PATH_KINDS
+    excitation_share: float = 0.2  # [-] largest excitation, as a share of the limit a_y
+    excitation_hold_s: tuple[float, float] = (0.2, 1.0)  # [s] duration of one excitation level
+
+    def __post_init__(self) -> None:
+        _check_range(self.speed_kmh, "speed_kmh", 0.0, 300.0)
+        _check_range(self.mu, "mu", 0.0, MU_MAX)
+        _check_range(self.limit_fraction, "limit_fraction", 0.0, MAX_LIMIT_FRACTION)
+        _check_range(self.excitation_hold_s, "excitation_hold_s", 0.0, 10.0)
+        require(len(self.kinds) > 0 and set(self.kinds) <= set(PATH_KINDS), "kinds",
+                f"must be a non-empty subset of {PATH_KINDS}, got {self.kinds!r}")
+        require(math.isfinite(self.excitation_share) and 0 <= self.excitation_share <= 1,
+                "excitation_share", f"must lie in [0, 1], got {self.excitation_share!r}")
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-friendly provenance."""
+        return {"speed_kmh": list(self.speed_kmh), "mu": list(self.mu),
+                "limit_fraction": list(self.limit_fraction), "kinds": list(self.kinds),
+                "excitation_share": self.excitation_share,
+                "excitation_hold_s": list(self.excitation_hold_s)}
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode: the task and the seed of its excitation."""
+
+    index: int
+    scenario: Scenario
+    excitation_rad: float  # [rad] amplitude of this episode's steering excitation
+    seed: int
+
+
+def _near_evaluation(kind: str, speed_kmh: float, mu: float) -> bool:
+    for sid in EVALUATION_SCENARIOS:
+        ev = get_scenario(sid)
+        if (kind == ev.kind and abs(speed_kmh - ev.speed_kmh) < EXCLUSION_SPEED_KMH
+                and abs(mu - ev.mu) < EXCLUSION_MU):
+            return True
+    return False
+
+
+def steady_lateral_gain(v_x: float, params: VehicleParams) -> float:
+    """a_y / delta [m/s^2 per rad] of the linear single-track model in steady cornering,
+    v^2 / (L + K_us v^2) with the understeer gradient K_us = m (l_r/|C_f| - l_f/|C_r|) / L."""
+    L = params.wheelbase
+    K_us = params.m * (params.l_r / -params.C_f - params.l_f / -params.C_r) / L
+    return v_x**2 / (L + K_us * v_x**2)
+
+
+def sample_episodes(envelope: Envelope, n_episodes: int, seed: int,
+                    params: VehicleParams = VehicleParams()) -> tuple[EpisodeSpec, ...]:
+    """`n_episodes` tasks drawn from `envelope` with `np.random.default_rng(seed)`; lane
+    changes near an evaluation scenario's speed and mu are redrawn. The excitation amplitude
+    is a share of the limit lateral acceleration turned into steering by the steady gain."""
+    require(isinstance(n_episodes, int) and n_episodes >= 1, "episodes",
+            f"must be a positive integer, got {n_episodes!r}")
+    rng = np.random.default_rng(seed)
+    specs = []
+    while len(specs) < n_episodes:
+        kind = str(envelope.kinds[rng.integers(len(envelope.kinds))])
+        speed = float(rng.uniform(*envelope.speed_kmh))
+        mu = float(rng.uniform(*envelope.mu))
+        fraction = float(rng.uniform(*envelope.limit_fraction))
+        share = float(rng.uniform(0.0, envelope.excitation_share))
+        episode_seed = int(rng.integers(2**62))
+        if _near_evaluation(kind, speed, mu):
+            continue
+        i = len(specs)
+        task = Scenario(f"collect-{i:04d}", kind, round(speed, 3), round(mu, 4),
+                        round(fraction, 4), True, "drawn from the collection envelope")
+        amplitude = share * max_lateral_acceleration(mu) / steady_lateral_gain(task.v_x, params)
+        specs.append(EpisodeSpec(i, task, amplitude, episode_seed))
+    return tuple(specs)
+
+
+class ExcitedController:
+    """A controller plus a piecewise-constant random steering offset (persistent excitation,
+    so that the steering in the data is not a function of the state)."""
+
+    def __init__(self, inner: Controller, amplitude: float, hold_s: tuple[float, float],
+                 seed: int) -> None:
+        self.inner, self.amplitude, self.hold_s, self.seed = inner, amplitude, hold_s, seed
+        self.name, self.nominal, self.params = inner.name, inner.nominal, inner.params
+        self.config = inner.config  # type: ignore[attr-defined]
+        self.reset()
+
+    def reset(self) -> None:
+        """Restart the inner controller and the excitation sequence."""
+        self.inner.reset()
+        self._rng = np.random.default_rng(self.seed)
+        self._level, self._left = 0.0, 0.0
+
+    def step(self, obs: Observation) -> Command:
+        """The inner command plus the current excitation level."""
+        if self._left <= 0.0:
+            self._level = float(self._rng.uniform(-self.amplitude, self.amplitude))
+            self._left = float(self._rng.uniform(*self.hold_s))
+        self._left -= self.nominal.Ts
+        cmd = self.inner.step(obs)
+        return Command(cmd.steering + self._level, cmd.diagnostics)
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeData:
+    """The 20-Hz record of one episode; arrays (T,) or (T, 4)."""
+
+    spec: EpisodeSpec
+    x: np.ndarray  # (T, 4) measured tracking state [e_y, e_phi, v_y, r]
+    u: np.ndarray  # (T,) [rad] commanded steering applied over the step
+    delta: np.ndarray  # (T,) [rad] actual steering angle at the step's start
+    v_x: np.ndarray  # (T,) [m/s]
+    rho: np.ndarray  # (T,) [1/m] curvature at the preview point
+    lost_control: bool  # the car left the task; the record ends where it did
+
+
+def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0)) -> EpisodeData:
+    """Simulate one episode with the default Std MPC plus excitation."""
+    from tubempc.control import make_controller
+    from tubempc.sim.closed_loop import simulate
+
+    controller = ExcitedController(make_controller("std"), spec.excitation_rad, hold_s,
+                                   spec.seed)
+    log_ = simulate(controller, spec.scenario).log
+    x = log_[["e_y", "e_phi", "v_y", "r"]].to_numpy()
+    lost = (np.abs(x[:, 0]) > LOSS_OF_CONTROL_E_Y) | (np.abs(x[:, 1]) > LOSS_OF_CONTROL_E_PHI)
+    end = int(np.argmax(lost)) if lost.any() else len(x)
+    if lost.any():
+        log.info("episode %d lost control at t = %.2f s; record cut there", spec.index,
+                 end * controller.nominal.Ts)
+    return EpisodeData(spec, x[:end], log_["delta_cmd"].to_numpy()[:end],
+                       log_["delta"].to_numpy()[:end], log_["v_x"].to_numpy()[:end],
+                       log_["rho"].to_numpy()[:end], bool(lost.any()))
+
+
+def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
+                 hold_s: tuple[float, float] = (0.2, 1.0), progress: bool = True
+                 ) -> list[EpisodeData]:
+    """All episodes, in the order of `specs`, on `workers` processes (1: in this process)."""
+    require(isinstance(workers, int) and workers >= 1, "workers",
+            f"must be a positive integer, got {workers!r}")
+    bar = tqdm(total=len(specs), desc="episodes", unit="ep", disable=not progress)
+    try:
+        if workers == 1:
+            out = []
+            for spec in specs:
+                out.append(run_episode(spec, hold_s))
+                bar.update()
+            return out
+        # fork: works from scripts without a __main__ guard; the workers never use torch
+        ctx = multiprocessing.get_context("fork")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futures = [pool.submit(run_episode, spec, hold_s) for spec in specs]
+            for _ in concurrent.futures.as_completed(futures):
+                bar.update()
+            return [f.result() for f in futures]
+    finally:
+        bar.close()
+
+
+def one_step_mismatch(data: EpisodeData, nominal: NominalSettings, params: VehicleParams,
+                      speed_grid: float = 0.05) -> np.ndarray:
+    """w_k = x_{k+1} - A_d x_k - B_d u_k - E_d rho_k (Eq. 6), (T-1, 4), with the model at the
+    measured speed v_x,k rounded to `speed_grid` [m/s] (the controllers' QP grid)."""
+    n = len(data.x) - 1
+    w = np.empty((max(n, 0), N_X))
+    for k in range(n):
+        m = nominal.model(round(float(data.v_x[k]) / speed_grid) * speed_grid, params)
+        w[k] = (data.x[k + 1] - m.A_d @ data.x[k] - m.B_d[:, 0] * data.u[k]
+                - m.E_d[:, 0] * data.rho[k])
+    if not np.isfinite(w).all():
+        raise InvalidInputError("episode data: non-finite mismatch (corrupt record)")
+    return w
+
+
+def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: int = 0,
+                   workers: int = 1, *, nominal: NominalSettings = NominalSettings(),
+                   params: VehicleParams = VehicleParams(), progress: bool = True
+                   ) -> DisturbanceBound:
+    """W_phys: every statistic of the raw one-step mismatch |w_k| (Eq. 6, no learning) over
+    `n_episodes` episodes of `envelope`, with its provenance."""
+    from tubempc import __version__
+
+    specs = sample_episodes(envelope, n_episodes, seed, params)
+    data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, progress=progress)
+    w = np.vstack([one_step_mismatch(d, nominal, params) for d in data])
+    provenance = {
+        "what": "componentwise statistics of |x_{k+1} - A_d x_k - B_d u_k - E_d rho_k| "
+                "(u_k commanded), Std MPC plus steering excitation in the loop",
+        "envelope": envelope.as_dict(), "episodes": n_episodes, "seed": seed,
+        "lost_control_episodes": int(sum(d.lost_control for d in data)),
+        "tubempc_version": __version__,
+    }
+    return bound_from_samples("W_phys", w, nominal, params, provenance)

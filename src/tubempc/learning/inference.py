@@ -1,0 +1,188 @@
+"""The trained residual model w_hat_DNN(xi) (Sec. III-A) as a plain NumPy ReLU MLP.
+
+NumPy only (no torch): this is what the controller queries once per control step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tubempc.errors import InvalidInputError, require
+from tubempc.learning.config import TrainingConfig, TrainingHistory
+from tubempc.learning.features import N_FEATURES, N_RESIDUAL
+from tubempc.learning.standardiser import Standardiser
+from tubempc.vehicle.nominal import NominalSettings
+
+Layer = tuple[np.ndarray, np.ndarray]  # (W (out, in), b (out,)) of h_out = W h_in + b
+
+
+@dataclass(frozen=True, eq=False)
+class ModelInfo:
+    """What a model was trained with and for; saved in the model file's header."""
+
+    config: TrainingConfig
+    history: TrainingHistory
+    settings: NominalSettings  # nominal model the residual targets were computed against
+    params_hash: str  # `VehicleParams.fingerprint()` of that nominal model
+    data_hash: str  # identifies the training data set (computed by the caller)
+    # (k, 4) [state units] componentwise bound of the filtered residual error per horizon step
+    # i = 0..k-1 (Sec. IV-B, W_err); k = 0 until it has been estimated
+    w_err: np.ndarray = field(default_factory=lambda: np.zeros((0, N_RESIDUAL)))
+    provenance: dict[str, Any] = field(default_factory=dict)  # free-form, JSON-serialisable
+
+    def __post_init__(self) -> None:
+        require(isinstance(self.config, TrainingConfig), "config", "must be a TrainingConfig")
+        require(isinstance(self.history, TrainingHistory), "history",
+                "must be a TrainingHistory")
+        require(isinstance(self.settings, NominalSettings), "settings",
+                "must be a NominalSettings")
+        require(isinstance(self.params_hash, str) and len(self.params_hash) > 0, "params_hash",
+                "must be a non-empty string")
+        require(isinstance(self.data_hash, str), "data_hash", "must be a string")
+        w_err = _w_err_array(self.w_err)
+        w_err.setflags(write=False)
+        object.__setattr__(self, "w_err", w_err)
+        require(isinstance(self.provenance, dict), "provenance", "must be a dict")
+        try:  # a JSON round trip validates and deep-copies
+            provenance = json.loads(json.dumps(self.provenance, allow_nan=False))
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"provenance: must be JSON-serialisable ({exc})") from None
+        object.__setattr__(self, "provenance", provenance)
+
+
+@dataclass(frozen=True, eq=False)
+class ResidualModel:
+    """ReLU MLP with standardised input and output: w = s_w * MLP((xi - m_xi) / s_xi) + m_w.
+
+    `layers` are kept as given (float64); the standardisation is folded into the first and last
+    layer of the float64 and float32 copies used by `predict` / `predict32` / `jacobian`.
+    """
+
+    layers: tuple[Layer, ...]  # hidden layers (ReLU) then the linear output layer
+    xi_scaler: Standardiser  # (7,) statistics of the training inputs
+    w_scaler: Standardiser  # (4,) statistics of the training targets
+    info: ModelInfo
+    _folded64: tuple[Layer, ...] = field(init=False, repr=False)  # (W^T (in, out), b)
+    _folded32: tuple[Layer, ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        layers = _check_layers(self.layers, self.info.config.hidden)
+        require(self.xi_scaler.mean.shape == (N_FEATURES,), "xi_scaler",
+                f"must have {N_FEATURES} columns, got {self.xi_scaler.mean.shape}")
+        require(self.w_scaler.mean.shape == (N_RESIDUAL,), "w_scaler",
+                f"must have {N_RESIDUAL} columns, got {self.w_scaler.mean.shape}")
+        folded = list(layers)
+        W0, b0 = folded[0]
+        folded[0] = (W0 / self.xi_scaler.std, b0 - W0 @ (self.xi_scaler.mean / self.xi_scaler.std))
+        WL, bL = folded[-1]
+        folded[-1] = (self.w_scaler.std[:, None] * WL, self.w_scaler.std * bL + self.w_scaler.mean)
+        object.__setattr__(self, "layers", layers)
+        object.__setattr__(self, "_folded64", _transposed(folded, np.float64))
+        object.__setattr__(self, "_folded32", _transposed(folded, np.float32))
+
+    def predict(self, xi: np.ndarray) -> np.ndarray:
+        """Residual w_hat_DNN [state units], (n, 4) for xi (n, 7) or (4,) for xi (7,); float64."""
+        x = _check_xi(xi)
+        out = _forward(x.reshape(-1, N_FEATURES), self._folded64)
+        return out if x.ndim == 2 else out[0]
+
+    def predict32(self, xi: np.ndarray) -> np.ndarray:
+        """As `predict` but computed in float32 (relative error ~1e-6); returned as float64."""
+        x = _check_xi(xi)
+        out = _forward(x.reshape(-1, N_FEATURES).astype(np.float32), self._folded32)
+        out = out.astype(np.float64)
+        return out if x.ndim == 2 else out[0]
+
+    def jacobian(self, xi: np.ndarray) -> np.ndarray:
+        """d w_hat / d xi, (n, 4, 7) for xi (n, 7) or (4, 7) for xi (7,); float64.
+
+        Exact where no hidden pre-activation is zero: W_L D_{L-1} ... D_1 W_1 with the
+        standardisation folded in and D_l = diag(a_l > 0); at a_l = 0 the slope 0 is taken.
+        """
+        x = _check_xi(xi)
+        h = x.reshape(-1, N_FEATURES)
+        n = h.shape[0]
+        J = np.broadcast_to(np.eye(N_FEATURES)[:, None, :], (N_FEATURES, n, N_FEATURES))
+        last = len(self._folded64) - 1
+        for i, (Wt, b) in enumerate(self._folded64):  # J: (units, n, 7), one GEMM per layer
+            a = h @ Wt + b
+            J = (Wt.T @ J.reshape(J.shape[0], -1)).reshape(-1, n, N_FEATURES)
+            if i < last:
+                active = a > 0
+                h = np.where(active, a, 0.0)
+                J = J * active.T[:, :, None]
+        J = np.ascontiguousarray(J.transpose(1, 0, 2))
+        return J if x.ndim == 2 else J[0]
+
+    def with_w_err(self, w_err: np.ndarray) -> ResidualModel:
+        """A copy whose `info.w_err` is `w_err` (k, 4), e.g. once it has been estimated."""
+        return dataclasses.replace(self, info=dataclasses.replace(self.info, w_err=w_err))
+
+
+def _w_err_array(value: object) -> np.ndarray:
+    try:
+        w_err = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"w_err: must be a (k, {N_RESIDUAL}) array of numbers, got "
+                                f"{value!r:.60}") from None
+    w_err = w_err.reshape(0, N_RESIDUAL) if w_err.size == 0 else w_err
+    require(w_err.ndim == 2 and w_err.shape[1] == N_RESIDUAL, "w_err",
+            f"must have shape (k, {N_RESIDUAL}), got {w_err.shape}")
+    require(bool(np.isfinite(w_err).all() and (w_err >= 0).all()), "w_err",
+            "must be finite and non-negative")
+    return w_err
+
+
+def _check_layers(layers: Sequence[Layer], hidden: tuple[int, ...]) -> tuple[Layer, ...]:
+    sizes = (N_FEATURES, *hidden, N_RESIDUAL)
+    require(len(layers) == len(sizes) - 1, "layers",
+            f"expected {len(sizes) - 1} layers for hidden sizes {hidden}, got {len(layers)}")
+    out = []
+    for i, (W, b) in enumerate(layers):
+        W = np.array(W, dtype=np.float64)
+        b = np.array(b, dtype=np.float64)
+        expected = (sizes[i + 1], sizes[i])
+        require(W.shape == expected, "layers", f"layer {i} weight: expected shape {expected}, "
+                f"got {W.shape}")
+        require(b.shape == expected[:1], "layers", f"layer {i} bias: expected shape "
+                f"{expected[:1]}, got {b.shape}")
+        require(bool(np.isfinite(W).all() and np.isfinite(b).all()), "layers",
+                f"layer {i}: weights must be finite")
+        W.setflags(write=False)
+        b.setflags(write=False)
+        out.append((W, b))
+    return tuple(out)
+
+
+def _transposed(layers: Sequence[Layer], dtype: type) -> tuple[Layer, ...]:
+    out = []
+    for W, b in layers:
+        Wt = np.ascontiguousarray(W.T, dtype=dtype)
+        b = b.astype(dtype)
+        Wt.setflags(write=False)
+        b.setflags(write=False)
+        out.append((Wt, b))
+    return tuple(out)
+
+
+def _check_xi(xi: np.ndarray) -> np.ndarray:
+    x = np.asarray(xi, dtype=np.float64)
+    require(x.ndim in (1, 2) and x.shape[-1] == N_FEATURES, "xi",
+            f"must have shape ({N_FEATURES},) or (n, {N_FEATURES}), got {x.shape}")
+    require(bool(np.isfinite(x).all()), "xi", "must be finite")
+    return x
+
+
+def _forward(h: np.ndarray, layers: tuple[Layer, ...]) -> np.ndarray:
+    for Wt, b in layers[:-1]:
+        h = h @ Wt
+        h += b
+        np.maximum(h, 0, out=h)
+    Wt, b = layers[-1]
+    return h @ Wt + b

@@ -1,0 +1,226 @@
+"""The tube (Eq. 11-13), its margins and the Tube-MPC, against enumeration, sampling, closed
+forms and forced solver failures."""
+
+import itertools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tubempc.control import Fallback, Observation, make_controller
+from tubempc.control.bound import bound_from_samples, default_w_phys_path, load_bound
+from tubempc.control.condensed import CondensedQP
+from tubempc.control.lqr import dlqr
+from tubempc.control.qp import QPStatus
+from tubempc.control.tube import LQRWeights, TubeMPC, TubeMPCConfig, build_tube
+from tubempc.control.zonotope import box_tube_support
+from tubempc.errors import InvalidInputError
+from tubempc.vehicle import VehicleParams, nominal_model
+from tubempc.vehicle.nominal import NominalSettings
+
+V = 80 / 3.6
+
+
+def _error_vertices(A_K, w_bar):
+    """Every x~_1..x~_N from x~_0 = 0 with each w_j at a vertex of its box: (V, N+1, 4)."""
+    N = len(w_bar)
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=4)))
+    out = []
+    for seq in itertools.product(range(16), repeat=N):
+        x, traj = np.zeros(4), [np.zeros(4)]
+        for j, s in enumerate(seq):
+            x = A_K @ x + signs[s] * w_bar[j]
+            traj.append(x)
+        out.append(traj)
+    return np.array(out)
+
+
+def test_margins_equal_vertex_enumeration_4d():
+    """Independent check: the margins are maxima over all 16^3 vertex sequences of the
+    disturbance (a linear function is maximised at a vertex), with per-step boxes; rtol 1e-12.
+    """
+    m = nominal_model(V)
+    w_bar = np.array([[0.02, 0.001, 0.03, 0.01], [0.01, 0.002, 0.02, 0.02],
+                      [0.03, 0.0005, 0.01, 0.015]])
+    tube = build_tube(m.A_d, m.B_d, w_bar, LQRWeights(R=10.0), N_c=3)
+    X = _error_vertices(tube.A_K, w_bar)
+    k = tube.K[0]
+    for i in range(1, 4):
+        np.testing.assert_allclose(tube.state_margin[i - 1], np.abs(X[:, i][:, [0, 3]]).max(0),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(tube.half_width[i], np.abs(X[:, i]).max(0), rtol=1e-12)
+    np.testing.assert_allclose(tube.input_margin, np.abs(X[:, :3] @ k).max(0), rtol=1e-12,
+                               atol=1e-15)
+    # The applied increment's ancillary part K (x~_j - x~_{j-1}), j = 1, 2; none at j = 0.
+    rate = np.abs((X[:, 1:3] - X[:, 0:2]) @ k).max(0)
+    np.testing.assert_allclose(tube.rate_margin, np.concatenate(([0.0], rate)), rtol=1e-12)
+
+
+def test_margins_equal_closed_form_for_a_constant_box_2d_and_4d():
+    """With W_j = W the state margin is Eq. (13)'s sum_j ||diag(w) (A_K^j)^T a||_1; in 2-D
+    (lateral position and velocity of a double integrator) and on the vehicle; rtol 1e-12."""
+    m = nominal_model(V)
+    w = np.array([0.04, 0.0005, 0.02, 0.007])
+    tube = build_tube(m.A_d, m.B_d, np.tile(w, (10, 1)), LQRWeights(), N_c=10)
+    for i in range(1, 11):
+        powers = [np.linalg.matrix_power(tube.A_K, j) for j in range(i)]
+        for c, state in enumerate((0, 3)):
+            a = np.eye(4)[state]
+            assert tube.state_margin[i - 1, c] == pytest.approx(
+                box_tube_support(powers, w, a), rel=1e-12)
+    A2 = np.array([[1.0, 0.05], [0.0, 1.0]])
+    B2 = np.array([[0.00125], [0.05]])
+    K2, _ = dlqr(A2, B2, np.eye(2), np.array([[1.0]]))
+    A_K2 = A2 + B2 @ K2
+    w2 = np.array([0.01, 0.02])
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=2)))
+    for a in np.random.default_rng(1).normal(size=(5, 2)):
+        brute = max(a @ sum(np.linalg.matrix_power(A_K2, 2 - j) @ (signs[s[j]] * w2)
+                            for j in range(3)) for s in itertools.product(range(4), repeat=3))
+        powers = [np.linalg.matrix_power(A_K2, j) for j in range(3)]
+        assert box_tube_support(powers, w2, a) == pytest.approx(brute, rel=1e-12)
+
+
+def test_sampled_error_trajectories_stay_in_the_tube():
+    """x~+ = A_K x~ + w, w drawn from W (half the draws at vertices), 10^4 steps in 1000
+    horizons of 10: every x~_i lies within the state margins and K x~_i within the input
+    margins (support functions are exact upper bounds; tolerance 1e-12)."""
+    m = nominal_model(100 / 3.6)
+    w = np.array([0.04, 0.0005, 0.02, 0.007])
+    tube = build_tube(m.A_d, m.B_d, np.tile(w, (10, 1)), LQRWeights(), N_c=10)
+    rng = np.random.default_rng(3)
+    for _ in range(1000):
+        x = np.zeros(4)
+        for i in range(10):
+            assert abs(tube.K[0] @ x) <= tube.input_margin[i] + 1e-12
+            draw = rng.choice([-1.0, 1.0], 4) if rng.random() < 0.5 else rng.uniform(-1, 1, 4)
+            x = tube.A_K @ x + w * draw
+            assert (np.abs(x[[0, 3]]) <= tube.state_margin[i] + 1e-12).all()
+
+
+def test_gain_is_schur_stable_and_matches_the_dare():
+    """K from the tube equals -(R + B'PB)^-1 B'PA with scipy's P; |eig(A_K)| < 1."""
+    import scipy.linalg
+
+    m = nominal_model(V)
+    weights = LQRWeights()
+    tube = build_tube(m.A_d, m.B_d, np.zeros((10, 4)), weights, N_c=10)
+    P = scipy.linalg.solve_discrete_are(m.A_d, m.B_d, np.diag(weights.Q), [[weights.R]])
+    K = -np.linalg.solve(weights.R + m.B_d.T @ P @ m.B_d, m.B_d.T @ P @ m.A_d)
+    np.testing.assert_allclose(tube.K, K, rtol=1e-9)
+    assert max(abs(np.linalg.eigvals(tube.A_K))) < 1.0
+
+
+def _bound(w_row, nominal=NominalSettings(), params=VehicleParams()):
+    samples = np.tile(np.asarray(w_row), (5, 1)) * np.linspace(0.2, 1.0, 5)[:, None]
+    return bound_from_samples("W_phys", samples, nominal, params, {"test": True})
+
+
+def test_tightened_bounds_subtract_the_margins():
+    ctrl = make_controller("tube")
+    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0)
+    tube = ctrl.tube_at(V)
+    u_lo, u_hi, y_lo, y_hi, du, floored = ctrl.tightened_bounds(obs, tube)
+    c = ctrl.config.constraints
+    np.testing.assert_allclose(y_hi[:, 0], np.maximum(c.corridor - tube.state_margin[:, 0], 0))
+    np.testing.assert_allclose(y_hi[:, 1], np.maximum(
+        c.yaw_rate_bound(0.85, V) - tube.state_margin[:, 1], 0))
+    np.testing.assert_allclose(u_hi, 0.5 - tube.input_margin)
+    np.testing.assert_allclose(du, 0.03 - tube.rate_margin)
+    assert du[0] == 0.03 and not floored and (u_lo == -u_hi).all() and (y_lo == -y_hi).all()
+
+
+def test_a_huge_bound_floors_the_input_authority_and_says_so():
+    big = _bound([0.2, 0.0084, 0.55, 0.29])  # the scratch prototype's componentwise max
+    ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max"))
+    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0)
+    _, u_hi, _, y_hi, du, floored = ctrl.tightened_bounds(obs, ctrl.tube_at(V))
+    assert floored and (u_hi >= 0.05 - 1e-12).all() and (du >= 0.003 - 1e-12).all()
+    assert y_hi[-1, 0] == 0.0  # the corridor is exhausted at i = N_p
+    cmd = ctrl.step(obs)
+    assert cmd.diagnostics.tightening_floored and np.isfinite(cmd.steering)
+
+
+def test_solver_failure_falls_back_to_corrected_shifted_plan_then_feedback(monkeypatch):
+    ctrl = make_controller("tube")
+    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.full(10, 0.002), 0.0)
+    assert ctrl.step(obs).diagnostics.fallback == Fallback.NONE
+    plan = ctrl._plan
+    real = CondensedQP.solve
+
+    def failing(self, *args, **kwargs):
+        return replace(real(self, *args, **kwargs), status=QPStatus.FAILED)
+
+    monkeypatch.setattr(CondensedQP, "solve", failing)
+    moved = Observation(np.array([0.25, 0.01, 0.1, 0.02]), V, 0.85, np.full(10, 0.002), 0.0)
+    cmds = [ctrl.step(moved) for _ in range(plan.u.size)]
+    K = ctrl.tube_at(V).K[0]
+    for age, cmd in enumerate(cmds[:-1], start=1):
+        assert cmd.diagnostics.fallback == Fallback.SHIFTED_PLAN
+        expected = plan.u[age] + K @ (moved.x - plan.x_pred[age])  # Chisci's candidate
+        assert cmd.steering == pytest.approx(np.clip(expected, -0.5, 0.5), abs=1e-12)
+        np.testing.assert_array_equal(cmd.diagnostics.x_pred[:11 - age], plan.x_pred[age:])
+        assert np.isnan(cmd.diagnostics.x_pred[11 - age:]).all()
+    assert cmds[-1].diagnostics.fallback == Fallback.FEEDBACK
+    assert cmds[-1].steering == pytest.approx(K @ moved.x, abs=1e-12)
+
+
+def test_bound_file_round_trip_and_refusals(tmp_path):
+    from tubempc.control.bound import save_bound
+
+    b = _bound([0.05, 0.001, 0.03, 0.01])
+    path = tmp_path / "w.json"
+    save_bound(b, path)
+    back = load_bound(path)
+    for k in b.w_bar:
+        np.testing.assert_array_equal(back.w_bar[k], b.w_bar[k])
+    assert back.provenance == {"test": True} and back.samples == 5
+    with pytest.raises(InvalidInputError, match="no such file"):
+        load_bound(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_bytes(path.read_bytes()[:40])
+    with pytest.raises(InvalidInputError, match="not a readable bound file"):
+        load_bound(tmp_path / "bad.json")
+    (tmp_path / "other.json").write_text('{"format": "something else"}')
+    with pytest.raises(InvalidInputError, match="not a tubempc-bound-1 file"):
+        load_bound(tmp_path / "other.json")
+    with pytest.raises(InvalidInputError, match="t_pre"):
+        TubeMPCConfig(bound=back, nominal=NominalSettings(t_pre=0.3))
+    with pytest.raises(InvalidInputError, match="vehicle parameters"):
+        TubeMPCConfig(bound=back, params=VehicleParams(m=1600.0))
+    with pytest.raises(InvalidInputError, match="statistic"):
+        TubeMPCConfig(bound=back, statistic="q50")
+
+
+def test_statistics_are_max_and_quantiles():
+    """Independent check: numpy's max and 'higher' percentile of |w| per component."""
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(1000, 4))
+    b = bound_from_samples("W_phys", w, NominalSettings(), VehicleParams(), {})
+    np.testing.assert_array_equal(b.w_bar["max"][0], np.abs(w).max(0))
+    np.testing.assert_array_equal(b.w_bar["q95"][0],
+                                  np.percentile(np.abs(w), 95, axis=0, method="higher"))
+    assert (b.w_bar["q90"] <= b.w_bar["q99"]).all() and (b.w_bar["q99"] <= b.w_bar["max"]).all()
+
+
+def test_packaged_w_phys_matches_the_current_model_settings():
+    b = load_bound(default_w_phys_path())
+    b.check_settings(NominalSettings(), VehicleParams())  # raises on a mismatch
+    assert b.name == "W_phys" and b.samples > 10_000 and b.rows == 1
+    assert {"envelope", "episodes", "seed"} <= set(b.provenance)
+
+
+@pytest.mark.parametrize("scenario", ["dlc-80-0.85", "dlc-100-0.3"])
+def test_tube_mpc_completes_the_evaluation_scenarios(scenario):
+    import tubempc
+
+    res = tubempc.run("tube", scenario)
+    m = res.metrics
+    assert np.isfinite(res.log[["e_y", "e_phi", "v_y", "r", "delta_cmd"]].to_numpy()).all()
+    for key in ("violation_steps", "clipped_steps", "slack_steps", "fallback_steps",
+                "infeasible_steps", "floored_steps"):
+        assert isinstance(m[key], int) and 0 <= m[key] <= m["steps"]
+    for key in ("feasibility_rate", "tube_containment", "tube_containment_i1",
+                "tube_containment_iN"):
+        assert 0.0 <= m[key] <= 1.0
+    assert 0 < m["corridor_tightening_i1_frac"] < m["corridor_tightening_iN_frac"]
+    assert res.tube_half_width.shape == (m["steps"], 11, 4)
