@@ -43,6 +43,24 @@ def test_bound_then_simulate_tube_with_it(tmp_path, capsys):
     assert metrics["controller"] == "tube" and 0 <= metrics["tube_containment"] <= 1
 
 
+def test_collect_train_then_simulate_tube_dnn(tmp_path, capsys):
+    data, model = tmp_path / "d.npz", tmp_path / "m.safetensors"
+    assert main(["collect", "--out", str(data), "--episodes", "4", "--seed", "2",
+                 "--workers", "2"]) == 0
+    assert "train/val/test" in capsys.readouterr().out
+    assert main(["train", "--data", str(data), "--out", str(model), "--epochs", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "W_err (q90)" in out and "least_squares" in out
+    js = tmp_path / "m.json"
+    assert main(["simulate", "--controller", "tube-dnn", "--scenario", "tune-dlc-60-0.5",
+                 "--model", str(model), "--json", str(js)]) == 0
+    assert json.loads(js.read_text())["controller"] == "tube-dnn"
+    (tmp_path / "bad.safetensors").write_bytes(b"not a model")
+    assert main(["simulate", "--controller", "tube-dnn", "--scenario", "dlc-80-0.85",
+                 "--model", str(tmp_path / "bad.safetensors")]) == 2
+    assert main(["train", "--data", str(tmp_path / "none.npz"), "--out", str(model)]) == 2
+
+
 @pytest.mark.parametrize("argv, fragment", [
     (["simulate", "--controller", "mpc", "--scenario", "dlc-80-0.85"], "controller"),
     (["simulate", "--controller", "std", "--scenario", "nope"], "scenario"),

@@ -54,7 +54,7 @@ def test_mismatch_recovers_a_known_disturbance_of_the_nominal_model():
     for k in range(T - 1):
         x[k + 1] = m.A_d @ x[k] + m.B_d[:, 0] * u[k] + m.E_d[:, 0] * rho[k] + w[k]
     spec = sample_episodes(Envelope(), 1, 0)[0]
-    data = EpisodeData(spec, x, u, u, v, rho, False)
+    data = EpisodeData(spec, x, u, u, v, rho, np.zeros((T, 11, 4)), np.zeros((T, 10)), False)
     np.testing.assert_allclose(one_step_mismatch(data, nominal, params), w[:-1], atol=1e-12)
 
 

@@ -107,9 +107,9 @@ def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
                             dict(provenance))
 
 
-def save_bound(bound: DisturbanceBound, path: str | os.PathLike[str]) -> None:
-    """Write `bound` as JSON to `path` (callers write atomically)."""
-    doc = {
+def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
+    """The JSON document of `bound` (the file's content; also embedded in model files)."""
+    return {
         "format": FORMAT,
         "name": bound.name,
         "samples": bound.samples,
@@ -119,8 +119,26 @@ def save_bound(bound: DisturbanceBound, path: str | os.PathLike[str]) -> None:
         "w_bar": {k: v.tolist() for k, v in bound.w_bar.items()},
         "provenance": bound.provenance,
     }
+
+
+def bound_from_doc(doc: object, source: str) -> DisturbanceBound:
+    """Parse a bound document; a malformed one raises `InvalidInputError` naming `source`."""
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise InvalidInputError(f"{source}: not a {FORMAT} file")
+    try:
+        settings = NominalSettings(**doc["nominal"])
+        w_bar = {k: np.asarray(v, dtype=np.float64) for k, v in doc["w_bar"].items()}
+        return DisturbanceBound(str(doc["name"]), w_bar, int(doc["samples"]), settings,
+                                str(doc["params_fingerprint"]), dict(doc["provenance"]),
+                                source)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise InvalidInputError(f"{source}: malformed ({type(exc).__name__}: {exc})") from None
+
+
+def save_bound(bound: DisturbanceBound, path: str | os.PathLike[str]) -> None:
+    """Write `bound` as JSON to `path` (callers write atomically)."""
     with open(path, "w", encoding="utf-8") as fh:
-        json.dump(doc, fh, indent=1)
+        json.dump(bound_to_doc(bound), fh, indent=1)
         fh.write("\n")
 
 
@@ -135,17 +153,7 @@ def load_bound(path: str | os.PathLike[str]) -> DisturbanceBound:
         raise InvalidInputError(f"{source}: no such file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InvalidInputError(f"{source}: not a readable bound file ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise InvalidInputError(f"{source}: not a {FORMAT} file")
-    try:
-        settings = NominalSettings(**doc["nominal"])
-        w_bar = {k: np.asarray(v, dtype=np.float64) for k, v in doc["w_bar"].items()}
-        bound = DisturbanceBound(str(doc["name"]), w_bar, int(doc["samples"]), settings,
-                                 str(doc["params_fingerprint"]), dict(doc["provenance"]),
-                                 source)
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise InvalidInputError(f"{source}: malformed ({type(exc).__name__}: {exc})") from None
-    return bound
+    return bound_from_doc(doc, source)
 
 
 def default_w_phys_path() -> Path:

@@ -51,6 +51,7 @@ class Diagnostics:
     fallback: Fallback
     x_pred: np.ndarray  # (N_p+1, 4) predicted nominal states of the plan used (NaN past its end)
     tightening_floored: bool = False  # a tightened input bound was held at its floor
+    u_plan: np.ndarray | None = None  # (N_c,) [rad] planned inputs from now on (NaN past the end)
 
 
 @dataclass(frozen=True)

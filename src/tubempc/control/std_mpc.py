@@ -111,6 +111,7 @@ class CondensedMPC:
         if sol.status == QPStatus.SOLVED:
             self._plan, self._plan_age = sol, 0
             steering, fallback, x_pred = float(sol.u[0]), Fallback.NONE, sol.x_pred
+            u_plan = sol.u
         elif self._plan is not None and self._plan_age + 1 < self._plan.u.size:
             self._plan_age += 1
             plan, age = self._plan, self._plan_age
@@ -121,12 +122,15 @@ class CondensedMPC:
             steering = min(max(steering, -delta_max), delta_max)
             x_pred = np.full_like(plan.x_pred, np.nan)  # the plan's prediction from now on
             x_pred[:plan.x_pred.shape[0] - age] = plan.x_pred[age:]
+            u_plan = np.full_like(plan.u, np.nan)
+            u_plan[:plan.u.size - age] = plan.u[age:]
             fallback, slack = Fallback.SHIFTED_PLAN, math.nan
         else:
             self._plan = None
             steering, fallback, x_pred, slack = fallback_feedback, no_plan, sol.x_pred, math.nan
+            u_plan = sol.u
         diag = Diagnostics(sol.solve_time_s, sol.status, sol.iterations, int(sol.active.sum()),
-                           slack, fallback, x_pred, floored)
+                           slack, fallback, x_pred, floored, u_plan)
         return Command(steering, diag)
 
 

@@ -7,10 +7,14 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import tubempc
 from tubempc.errors import InvalidInputError
 from tubempc.sim.scenarios import scenarios
+
+if TYPE_CHECKING:
+    from tubempc.learning.pipeline import TrainingReport
 
 CONTROLLER_CHOICES = ("std", "tube", "tube-dnn")
 METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [cm]", 100),
@@ -112,6 +116,84 @@ def _cmd_bound(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from tubempc.experiments.artifacts import check_output_file, write_all_atomic
+    from tubempc.learning.collect import Envelope
+    from tubempc.learning.dataset import collect_dataset, save_dataset
+
+    out = check_output_file(args.out, "--out")
+    ds = collect_dataset(Envelope(), args.episodes, args.seed, args.workers)
+    write_all_atomic({out: lambda tmp: save_dataset(ds, tmp)})
+    splits = ds.meta["splits"]
+    print(f"{len(ds.xi)} steps from {args.episodes} episodes (seed {args.seed}); episodes "
+          f"train/val/test {'/'.join(str(len(v)) for v in splits.values())}; "  # type: ignore[attr-defined]
+          f"lost control {ds.meta['lost_control_episodes']}; hash {ds.content_hash[:12]}")
+    log.info("wrote %s", out)
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from tubempc.experiments.artifacts import check_output_file, write_all_atomic
+    from tubempc.learning.config import TrainingConfig
+    from tubempc.learning.dataset import load_dataset
+    from tubempc.learning.model_file import save_model
+    from tubempc.learning.pipeline import train_model
+    from tubempc.vehicle.nominal import NominalSettings
+    from tubempc.vehicle.params import VehicleParams
+
+    out = check_output_file(args.out, "--out")
+    nominal, params = NominalSettings(), VehicleParams()
+    ds = load_dataset(args.data, nominal, params)
+    config = TrainingConfig(epochs=args.epochs, seed=args.seed)
+    model, report = train_model(ds, config, nominal, params)
+    write_all_atomic({out: lambda tmp: save_model(tmp, model)})
+    print(training_report_table(report))
+    log.info("wrote %s", out)
+    return 0
+
+
+def training_report_table(report: TrainingReport) -> str:
+    """Markdown tables of a `TrainingReport`: RMSE per component, open loop, W_err."""
+    from tubempc.control.tube import DEFAULT_STATISTIC
+
+    names = ("e_y [m]", "e_phi [rad]", "v_y [m/s]", "r [rad/s]")
+    lines = [f"samples: {report.samples}", "",
+             "| split | predictor | " + " | ".join(names) + " |", "|---|---|---|---|---|---|"]
+    for split, preds in report.rmse.items():
+        for name, values in preds.items():
+            lines.append(f"| {split} | {name} | " + " | ".join(f"{v:.3g}" for v in values) + " |")
+    lines += ["", "N_p-step open-loop RMSE on test data:"]
+    lines += [f"- {name}: " + ", ".join(f"{v:.3g}" for v in values)
+              for name, values in report.open_loop_rmse.items()]
+    lines += ["", f"W_err ({DEFAULT_STATISTIC}) per horizon step and its test coverage:",
+              "| i | " + " | ".join(names) + " | coverage |", "|---|---|---|---|---|---|"]
+    w = report.w_err.w_bar[DEFAULT_STATISTIC]
+    for i, (row, cov) in enumerate(zip(w, report.coverage_test, strict=True)):
+        lines.append(f"| {i} | " + " | ".join(f"{v:.3g}" for v in row)
+                     + f" | {min(cov):.2f}-{max(cov):.2f} |")
+    return "\n".join(lines)
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from tubempc.experiments.artifacts import check_output_dir
+    from tubempc.experiments.config import ReproduceConfig, load_config, quick_config
+    from tubempc.experiments.reproduce import reproduce
+
+    if args.ablation:
+        raise InvalidInputError("--ablation: not available yet (the ablation study is the "
+                                "next step of the project)")
+    if args.quick and args.config is not None:
+        raise InvalidInputError("--quick: cannot be combined with --config (edit the file)")
+    config = (load_config(args.config) if args.config is not None
+              else quick_config() if args.quick else ReproduceConfig())
+    out = check_output_dir(args.out)
+    doc = reproduce(out, config, force=args.force)
+    for sid, red in doc["reduction_vs_tube_pct"].items():  # type: ignore[attr-defined]
+        print(f"{sid}: lateral RMSE of Tube-DNN-MPC vs Tube-MPC {red:+.1f} % reduction")
+    print(f"wrote {out / 'report.md'}, results.json, config.toml and the figures")
+    return 0
+
+
 def _int_arg(name: str, minimum: int):  # noqa: ANN202 - argparse type converter
     def convert(text: str) -> int:
         try:
@@ -157,6 +239,25 @@ def build_parser() -> argparse.ArgumentParser:
     bnd.add_argument("--workers", type=_int_arg("--workers", 1), default=1)
     bnd.add_argument("--episodes", type=_int_arg("--episodes", 1), default=128)
     bnd.set_defaults(func=_cmd_bound)
+    col = sub.add_parser("collect", help="collect plant data for the residual network")
+    col.add_argument("--out", required=True, help="the dataset file to write (.npz)")
+    col.add_argument("--episodes", type=_int_arg("--episodes", 3), default=500)
+    col.add_argument("--seed", type=_int_arg("--seed", 0), default=0)
+    col.add_argument("--workers", type=_int_arg("--workers", 1), default=1)
+    col.set_defaults(func=_cmd_collect)
+    trn = sub.add_parser("train", help="train the residual network and estimate W_err")
+    trn.add_argument("--data", required=True, help="dataset from 'tubempc collect'")
+    trn.add_argument("--out", required=True, help="the model file to write (.safetensors)")
+    trn.add_argument("--epochs", type=_int_arg("--epochs", 1), default=1000)
+    trn.add_argument("--seed", type=_int_arg("--seed", 0), default=0)
+    trn.set_defaults(func=_cmd_train)
+    rep = sub.add_parser("reproduce", help="the paper's experiments end to end (cached)")
+    rep.add_argument("--out", default="reproduction", help="output folder (default: %(default)s)")
+    rep.add_argument("--quick", action="store_true", help="small data, few epochs (< 60 s)")
+    rep.add_argument("--force", action="store_true", help="redo every stage")
+    rep.add_argument("--config", default=None, help="TOML configuration (see config.toml)")
+    rep.add_argument("--ablation", action="store_true", help="add the ablation study")
+    rep.set_defaults(func=_cmd_reproduce)
     return parser
 
 

@@ -13,8 +13,9 @@ from tubempc.sim.closed_loop import SimResult
 def tracking_figure(results: Sequence[SimResult], title: str = "") -> Figure:
     """Path and reference, e_y, e_phi, steering, yaw rate and lateral acceleration over time,
     one line per result (controllers overlaid on the same scenario)."""
-    fig = Figure(figsize=(11, 9), layout="constrained")
-    ax = fig.subplots(3, 2)
+    tubes = [r for r in results if r.tube_half_width is not None]
+    fig = Figure(figsize=(11, 12 if tubes else 9), layout="constrained")
+    ax = fig.subplots(4 if tubes else 3, 2)
     path = results[0].scenario.path()
     s = np.linspace(0.0, path.length, 2000)
     ref = path.position(s)
@@ -33,6 +34,14 @@ def tracking_figure(results: Sequence[SimResult], title: str = "") -> Figure:
               ("t [s]", "e_phi [1e-2 rad]", "heading error at the preview point"),
               ("t [s]", "delta_f [deg]", "road-wheel steering angle"),
               ("t [s]", "r [rad/s]", "yaw rate"), ("t [s]", "a_y [m/s^2]", "lateral acceleration")]
+    for res in tubes:  # the reachable sets X~_i over the horizon (median over the episode)
+        i = np.arange(res.tube_half_width.shape[1])
+        half = np.median(res.tube_half_width, axis=0)
+        ax[3, 0].plot(i, 100 * half[:, 0], marker="o", label=res.controller)
+        ax[3, 1].plot(i, half[:, 3], marker="o", label=res.controller)
+    if tubes:
+        labels += [("horizon step i", "half width [cm]", "tube X~_i: e_y"),
+                   ("horizon step i", "half width [rad/s]", "tube X~_i: yaw rate")]
     for a, (xl, yl, name) in zip(ax.flat, labels, strict=True):
         a.set_xlabel(xl)
         a.set_ylabel(yl)

@@ -165,6 +165,8 @@ class EpisodeData:
     delta: np.ndarray  # (T,) [rad] actual steering angle at the step's start
     v_x: np.ndarray  # (T,) [m/s]
     rho: np.ndarray  # (T,) [1/m] curvature at the preview point
+    plan_x: np.ndarray  # (T, N_p+1, 4) the controller's nominal prediction at each step
+    plan_u: np.ndarray  # (T, N_c) [rad] its planned inputs (without the excitation)
     lost_control: bool  # the car left the task; the record ends where it did
 
 
@@ -175,7 +177,8 @@ def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0)) -> 
 
     controller = ExcitedController(make_controller("std"), spec.excitation_rad, hold_s,
                                    spec.seed)
-    log_ = simulate(controller, spec.scenario).log
+    result = simulate(controller, spec.scenario)
+    log_ = result.log
     x = log_[["e_y", "e_phi", "v_y", "r"]].to_numpy()
     lost = (np.abs(x[:, 0]) > LOSS_OF_CONTROL_E_Y) | (np.abs(x[:, 1]) > LOSS_OF_CONTROL_E_PHI)
     end = int(np.argmax(lost)) if lost.any() else len(x)
@@ -184,7 +187,8 @@ def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0)) -> 
                  end * controller.nominal.Ts)
     return EpisodeData(spec, x[:end], log_["delta_cmd"].to_numpy()[:end],
                        log_["delta"].to_numpy()[:end], log_["v_x"].to_numpy()[:end],
-                       log_["rho"].to_numpy()[:end], bool(lost.any()))
+                       log_["rho"].to_numpy()[:end], result.plans[:end],
+                       result.input_plans[:end], bool(lost.any()))
 
 
 def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,

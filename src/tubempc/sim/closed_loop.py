@@ -34,6 +34,7 @@ class SimResult:
     log: pd.DataFrame  # one row per control step, columns LOG_COLUMNS
     metrics: dict[str, object]
     plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (NaN past a plan)
+    input_plans: np.ndarray  # (T, N_c) [rad] planned inputs of that prediction
     tube_half_width: np.ndarray | None  # (T, N_p+1, 4) interval hull of X~_i (tube controllers)
 
 
@@ -51,13 +52,14 @@ def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = 
     duration = scenario_duration(scenario, path) if duration is None else duration
     n_steps = int(round(duration / Ts))
     plant = Plant(params, plant_dt)
-    N_p = controller.config.weights.N_p  # type: ignore[attr-defined]
+    N_p, N_c = controller.config.weights.N_p, controller.config.weights.N_c  # type: ignore[attr-defined]
     v_ref, mu = scenario.v_x, scenario.mu
     x0, y0 = path.position(0.0)
     state = initial_plant_state(float(x0), float(y0), float(path.heading(0.0)), v_ref, params)
     pid_state, u_prev, s_hint, a_y, torque = SpeedPIDState(), 0.0, 0.0, 0.0, 0.0
     controller.reset()
     rows, plans = [], np.empty((n_steps, N_p + 1, 4))
+    input_plans = np.full((n_steps, N_c), np.nan)
     for k in range(n_steps):
         X, Y, psi = state[PlantState.X], state[PlantState.Y], state[PlantState.PSI]
         v_x = state[PlantState.V_X]
@@ -75,6 +77,8 @@ def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = 
         out = plant.step(state, cmd.steering, torque, mu, Ts)
         d = cmd.diagnostics
         plans[k] = d.x_pred
+        if d.u_plan is not None:
+            input_plans[k] = d.u_plan
         rows.append((k * Ts, X, Y, psi, err.s_cg, err.e_y, err.e_phi, x[2], x[3], err.e_y_cg,
                      err.e_phi_cg, err.rho, cmd.steering, state[PlantState.DELTA], v_x, a_y,
                      torque, int(d.status), d.iterations, d.n_active, d.slack, int(d.fallback),
@@ -91,4 +95,4 @@ def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = 
         metrics.update(tube_metrics(log, plans, tubes, tube_at(v_ref),
                                     controller.config.constraints, mu,  # type: ignore[attr-defined]
                                     v_ref, params.delta_max, params.delta_rate_max * Ts))
-    return SimResult(scenario, controller.name, log, metrics, plans, half_width)
+    return SimResult(scenario, controller.name, log, metrics, plans, input_plans, half_width)

@@ -1,0 +1,103 @@
+"""The Tube-DNN-MPC (Sec. III-IV, last column of Tables III-IV): the Tube-MPC with the learned
+residual sequence in the prediction (Eq. 10, the affine term B_w W_f of Eq. 15-19b) and the tube
+sized by the network's remaining error W_err instead of W_phys.
+
+Per step: features along the previous plan shifted to now (`learning.residual.horizon_features`),
+one batched float32 forward of the network for the whole horizon, the filter of Eq. 9 across
+control steps (`filter_horizon`), then the tightened QP with W_f fixed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from tubempc.control.interface import Command, Observation
+from tubempc.control.tube import TubeMPC, TubeMPCConfig
+from tubempc.errors import require
+from tubempc.learning.inference import ResidualModel
+from tubempc.learning.lowpass import check_alpha
+from tubempc.learning.model_file import load_model
+from tubempc.learning.pipeline import w_err_of
+from tubempc.learning.residual import filter_horizon, horizon_features
+from tubempc.vehicle.nominal import NominalSettings
+from tubempc.vehicle.params import VehicleParams
+
+DEFAULT_MODEL = "residual_model.safetensors"  # in the package data
+
+
+@dataclass(frozen=True, kw_only=True)
+class TubeDNNConfig(TubeMPCConfig):
+    """`TubeMPCConfig` with the residual model; `bound` is the model's W_err."""
+
+    model: ResidualModel
+    alpha: float  # [-] Eq. (9); must be the one W_err was estimated with
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_alpha(self.alpha)
+        info = self.model.info
+        for key in ("Ts", "t_pre", "preview_kinematics"):
+            require(getattr(info.settings, key) == getattr(self.nominal, key), "model",
+                    f"trained for {key} = {getattr(info.settings, key)!r}, the controller "
+                    f"uses {getattr(self.nominal, key)!r}")
+        require(info.params_hash == self.params.fingerprint(), "model",
+                "trained for other vehicle parameters")
+        trained_alpha = self.bound.provenance.get("alpha")
+        require(trained_alpha is None or math.isclose(float(trained_alpha), self.alpha), "alpha",
+                f"the model's W_err was estimated with alpha = {trained_alpha}; "
+                f"retrain ('tubempc train') for alpha = {self.alpha}")
+
+
+class TubeDNNMPC(TubeMPC):
+    """Tube-DNN-MPC: hybrid prediction with W_f, tube from W_err (Sec. IV)."""
+
+    name = "tube-dnn"
+
+    def __init__(self, config: TubeDNNConfig) -> None:
+        super().__init__(config)
+        self.config: TubeDNNConfig = config
+        self._w_f: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the plan and put the filter at rest."""
+        super().reset()
+        self._w_f = None
+
+    def residual_sequence(self, obs: Observation) -> np.ndarray:
+        """W_f(k) (N_p, 4): the filtered network residual along the shifted previous plan."""
+        plan = self._plan
+        xi = horizon_features(obs.x, None if plan is None else plan.x_pred,
+                              None if plan is None else plan.u, self._plan_age + 1, obs.u_prev,
+                              obs.v_x, obs.mu, self.config.weights.N_p)
+        self._w_f = filter_horizon(self._w_f, self.config.model.predict32(xi), self.config.alpha)
+        return self._w_f
+
+    def step(self, obs: Observation) -> Command:
+        """One Tube-DNN-MPC step."""
+        return self.solve_tube(obs, self.residual_sequence(obs))
+
+
+def default_model_path() -> Path:
+    """The model shipped in the package data (made by the full pipeline)."""
+    return Path(str(resources.files("tubempc") / "data" / DEFAULT_MODEL))
+
+
+def make_tube_dnn(model_file: str | Path | None = None, alpha: float | None = None,
+                  **options: object) -> TubeDNNMPC:
+    """Factory for the registry: the model from `model_file` (default: the packaged one);
+    `alpha` defaults to the one its W_err was estimated with; other options are
+    `TubeMPCConfig` fields."""
+    path = default_model_path() if model_file is None else Path(model_file)
+    nominal = options.get("nominal", NominalSettings())
+    params = options.get("params", VehicleParams())
+    model = load_model(path, nominal, params)  # type: ignore[arg-type]
+    bound = w_err_of(model, f"model file {str(path)!r}")
+    if alpha is None:
+        alpha = float(bound.provenance.get("alpha", 0.9))  # type: ignore[arg-type]
+    return TubeDNNMPC(TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha,
+                                                 **options))

@@ -1,0 +1,160 @@
+"""The configuration of `tubempc reproduce`: one TOML file mapped onto frozen dataclasses.
+
+Sections and keys are exactly the fields below; an unknown section or key, or an invalid value,
+is refused naming it. Defaults are the paper's (Tables I-II) where it gives them and our
+documented choices (docs/method.md) elsewhere.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from tubempc.control.bound import STATISTICS
+from tubempc.control.tube import DEFAULT_STATISTIC, LQRWeights
+from tubempc.errors import InvalidInputError, require
+from tubempc.learning.config import TrainingConfig
+from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
+from tubempc.sim.scenarios import EVALUATION_SCENARIOS, get_scenario
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """How many episodes, and which seed, for the training data and for W_phys."""
+
+    episodes: int = 500  # training data (80 / 10 / 10 by episode)
+    seed: int = 0
+    w_phys_episodes: int = 128
+    w_phys_seed: int = 0
+    workers: int = 2  # processes (the data do not depend on it)
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "w_phys_episodes", "workers"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                    name, f"must be a positive integer, got {value!r}")
+        require(self.episodes >= 3, "episodes", "needs >= 3 (train, validation, test)")
+        for name in ("seed", "w_phys_seed"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= 0,
+                    name, f"must be a non-negative integer, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The tube and filter settings shared by the tube controllers."""
+
+    statistic: str = DEFAULT_STATISTIC  # of W_phys and of W_err alike
+    lqr_Q: tuple[float, float, float, float] = LQRWeights().Q
+    lqr_R: float = LQRWeights().R
+    alpha: float = DEFAULT_ALPHA  # Eq. (9), Table II
+
+    def __post_init__(self) -> None:
+        require(self.statistic in STATISTICS, "statistic",
+                f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
+        object.__setattr__(self, "lqr_Q", tuple(self.lqr_Q))
+        LQRWeights(self.lqr_Q, self.lqr_R)
+        check_alpha(self.alpha)
+
+    @property
+    def lqr(self) -> LQRWeights:
+        """The ancillary LQR weights."""
+        return LQRWeights(self.lqr_Q, self.lqr_R)
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """Everything `reproduce` depends on."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainingConfig = field(default_factory=TrainingConfig)
+    controllers: ControllerConfig = field(default_factory=ControllerConfig)
+    scenarios: tuple[str, ...] = EVALUATION_SCENARIOS
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "scenarios", tuple(self.scenarios))
+        require(len(self.scenarios) >= 1, "scenarios", "needs at least one scenario")
+        for sid in self.scenarios:
+            get_scenario(sid)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data (for hashing and for the TOML file)."""
+        return asdict(self)
+
+
+def quick_config() -> ReproduceConfig:
+    """The `--quick` run: small data and few epochs, same code path (< 60 s)."""
+    return ReproduceConfig(DataConfig(episodes=12, w_phys_episodes=6),
+                           TrainingConfig(epochs=4))
+
+
+_SECTIONS = {"data": DataConfig, "train": TrainingConfig, "controllers": ControllerConfig}
+
+
+def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceConfig:
+    """Map a parsed TOML document onto `ReproduceConfig`; unknown keys are refused by name."""
+    parts: dict[str, Any] = {}
+    for key, value in doc.items():
+        if key == "scenarios":
+            parts["scenarios"] = value
+            continue
+        if key not in _SECTIONS:
+            raise InvalidInputError(f"{source}: unknown section or key {key!r}; known: "
+                                    f"{', '.join([*_SECTIONS, 'scenarios'])}")
+        cls = _SECTIONS[key]
+        if not isinstance(value, dict):
+            raise InvalidInputError(f"{source}: [{key}] must be a table")
+        known = {f.name for f in fields(cls)}
+        for k in value:
+            if k not in known:
+                raise InvalidInputError(f"{source}: [{key}] unknown key {k!r}; known: "
+                                        f"{', '.join(sorted(known))}")
+        try:
+            parts[key] = cls(**value)
+        except InvalidInputError as exc:
+            raise InvalidInputError(f"{source}: [{key}] {exc}") from None
+        except TypeError as exc:
+            raise InvalidInputError(f"{source}: [{key}] {exc}") from None
+    return ReproduceConfig(**parts)
+
+
+def load_config(path: str | os.PathLike[str]) -> ReproduceConfig:
+    """Read a TOML configuration file."""
+    source = f"config {str(path)!r}"
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise InvalidInputError(f"{source}: no such file") from None
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise InvalidInputError(f"{source}: not valid TOML ({exc})") from None
+    return config_from_dict(doc, source)
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else "nan"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def config_to_toml(config: ReproduceConfig) -> str:
+    """The TOML text that `load_config` reads back to an equal config."""
+    doc = config.as_dict()
+    lines = ["# tubempc reproduce configuration (all keys; edit and pass with --config)",
+             f"scenarios = {_toml_value(doc.pop('scenarios'))}", ""]
+    for section, values in doc.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,138 @@
+"""report.md of `reproduce`: Tables III-IV with the paper side by side, the headline, evidence."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from matplotlib.figure import Figure
+
+from tubempc.experiments.config import ReproduceConfig
+from tubempc.experiments.plots import tracking_figure
+from tubempc.sim.closed_loop import SimResult
+from tubempc.sim.scenarios import get_scenario
+
+CONTROLLERS = ("std", "tube", "tube-dnn")
+TITLES = {"std": "Std MPC", "tube": "Tube-MPC", "tube-dnn": "Tube-DNN-MPC"}
+TABLE_ROWS = (  # key, label, scale; the first four are the paper's rows
+    ("rmse_e_y_m", "RMSE e_y (10^-2 m)", 100.0),
+    ("max_e_y_m", "Max e_y (10^-2 m)", 100.0),
+    ("rmse_e_phi_rad", "RMSE e_phi (10^-2 rad)", 100.0),
+    ("step_time_mean_ms", "Avg. time (ms)", 1.0),
+    ("rmse_e_y_cg_m", "RMSE e_y CG (10^-2 m)", 100.0),
+    ("max_e_y_cg_m", "Max e_y CG (10^-2 m)", 100.0),
+    ("step_time_p50_ms", "time p50 (ms)", 1.0),
+    ("step_time_p99_ms", "time p99 (ms)", 1.0),
+    ("steering_rate_rms_rad_s", "steering rate RMS (rad/s)", 1.0),
+)
+COUNT_ROWS = ("feasibility_rate", "tube_containment", "slack_steps", "violation_steps",
+              "fallback_steps", "infeasible_steps", "clipped_steps", "floored_steps")
+TABLE_NAMES = {"dlc-80-0.85": "Table III", "dlc-100-0.3": "Table IV"}
+COMPONENTS = ("e_y [m]", "e_phi [rad]", "v_y [m/s]", "r [rad/s]")
+
+
+def figure_for(results: Sequence[SimResult], scenario: str) -> Figure:
+    """Fig. 2 / Fig. 3 of the paper: the three controllers overlaid, with their tubes."""
+    sc = get_scenario(scenario)
+    name = {"dlc-80-0.85": "Fig. 2", "dlc-100-0.3": "Fig. 3"}.get(scenario, scenario)
+    return tracking_figure(results, f"{name}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu} "
+                                    "(Std MPC, Tube-MPC, Tube-DNN-MPC)")
+
+
+def _cell(value: object, scale: float, paper: float | None) -> str:
+    if not isinstance(value, int | float):
+        return "-"
+    ours = f"{float(value) * scale:.2f}"
+    return ours if paper is None else f"{ours} ({paper * scale:.2f})"
+
+
+def _scenario_table(sid: str, ours: dict, paper: dict) -> list[str]:
+    sc = get_scenario(sid)
+    title = TABLE_NAMES.get(sid, sid)
+    lines = [f"## {title}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu} (`{sid}`)", "",
+             "Ours (paper's value in brackets; rows without brackets are ours only).", "",
+             "| Metric | " + " | ".join(TITLES[c] for c in CONTROLLERS) + " |",
+             "|---|" + "---:|" * len(CONTROLLERS)]
+    for key, label, scale in TABLE_ROWS:
+        cells = [_cell(ours[c].get(key), scale, paper.get(c, {}).get(key)) for c in CONTROLLERS]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for key in COUNT_ROWS:
+        cells = []
+        for c in CONTROLLERS:
+            v = ours[c].get(key)
+            cells.append("-" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v)))
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _claims(doc: dict) -> list[str]:
+    lines = ["## The paper's claims on our plant", ""]
+    for sid, by in doc["scenarios"].items():
+        dnn = by["tube-dnn"]
+        for key, label in (("rmse_e_y_m", "RMSE e_y"), ("max_e_y_m", "max e_y"),
+                           ("rmse_e_phi_rad", "RMSE e_phi")):
+            beats = all(dnn[key] < by[c][key] for c in ("std", "tube"))
+            lines.append(f"- `{sid}`: Tube-DNN-MPC beats both baselines on {label}: "
+                         f"**{'yes' if beats else 'no'}** (Std {100 * by['std'][key]:.2f}, "
+                         f"Tube {100 * by['tube'][key]:.2f}, Tube-DNN {100 * dnn[key]:.2f})")
+    lines.append("")
+    return lines
+
+
+def report_markdown(doc: dict, config: ReproduceConfig) -> str:
+    """The whole report.md."""
+    from tubempc.experiments.reproduce import PAPER_REDUCTION_PCT
+
+    lines = ["# Reproduction of Tables III-IV (He and Zheng, Learning-Augmented Tube MPC)", "",
+             f"Plant: our two-track model (docs/method.md); training {config.train.epochs} "
+             f"epochs on {config.data.episodes} episodes (seed {config.data.seed}); tube "
+             f"statistic `{doc['statistic']}`; code `{doc['hashes']['code'][:12]}`.", ""]
+    for sid in doc["scenarios"]:
+        lines += _scenario_table(sid, doc["scenarios"][sid], doc["paper"].get(sid, {}))
+    lines += ["## Headline: lateral RMSE of Tube-DNN-MPC relative to Tube-MPC", "",
+              "| scenario | ours | paper |", "|---|---:|---:|"]
+    for sid, red in doc["reduction_vs_tube_pct"].items():
+        paper = PAPER_REDUCTION_PCT.get(sid)
+        lines.append(f"| `{sid}` | {red:.1f} % | "
+                     + ("-" if paper is None else f"{paper:.1f} %") + " |")
+    lines += [""] + _claims(doc)
+    lines += _evidence(doc)
+    lines += ["## Run", "", "| stage | seconds |", "|---|---:|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in doc["stage_seconds"].items()]
+    lines += ["", f"Reused from the cache: {', '.join(doc['cached_stages']) or 'nothing'}. "
+              f"Peak memory {doc['peak_rss_mb']:.0f} MB. Versions: "
+              + ", ".join(f"{k} {v}" for k, v in doc["versions"].items()) + ".", ""]
+    return "\n".join(lines)
+
+
+def _evidence(doc: dict) -> list[str]:
+    tr = doc["training"]
+    lines = ["## Evidence: the residual, its error, the tubes", "",
+             "One-step residual RMSE per component (held-out episodes):", "",
+             "| split | predictor | " + " | ".join(COMPONENTS) + " |", "|---|---|---|---|---|---|"]
+    for split, preds in tr.get("rmse", {}).items():
+        for name, values in preds.items():
+            lines.append(f"| {split} | {name} | " + " | ".join(f"{v:.3g}" for v in values) + " |")
+    ol = tr.get("open_loop_rmse", {})
+    lines += ["", "10-step open-loop prediction RMSE on test episodes: "
+              + "; ".join(f"{k}: " + ", ".join(f"{v:.3g}" for v in vals)
+                          for k, vals in ol.items()) + " (" + ", ".join(COMPONENTS) + ")", ""]
+    lines += [f"Disturbance boxes at `{doc['statistic']}` (per step):", "",
+              "| bound | " + " | ".join(COMPONENTS) + " | test coverage |",
+              "|---|---|---|---|---|---|",
+              "| W_phys | " + " | ".join(f"{v:.3g}" for v in doc["w_phys"]) + " | - |"]
+    cov = tr.get("coverage_test", [])
+    for i, row in enumerate(doc["w_err"]):
+        c = f"{min(cov[i]):.2f}-{max(cov[i]):.2f}" if i < len(cov) else "-"
+        lines.append(f"| W_err i = {i} | " + " | ".join(f"{v:.3g}" for v in row) + f" | {c} |")
+    lines += ["", "Share of each bound the tube takes (reference speed; i = 1 and N_p):", "",
+              "| scenario | controller | corridor i1 | corridor iN | yaw rate iN "
+              "| steering iN | rate iN |", "|---|---|---:|---:|---:|---:|---:|"]
+    for sid, by in doc["scenarios"].items():
+        for c in ("tube", "tube-dnn"):
+            m = by[c]
+            lines.append(f"| `{sid}` | {TITLES[c]} | {m['corridor_tightening_i1_frac']:.2f} "
+                         f"| {m['corridor_tightening_iN_frac']:.2f} "
+                         f"| {m['yaw_rate_tightening_iN_frac']:.2f} "
+                         f"| {m['steering_tightening_iN_frac']:.2f} "
+                         f"| {m['rate_tightening_iN_frac']:.2f} |")
+    return lines + [""]

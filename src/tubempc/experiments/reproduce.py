@@ -1,0 +1,231 @@
+"""`tubempc reproduce`: collect -> W_phys -> train -> simulate the three controllers on the
+evaluation scenarios -> report, each stage cached by a content hash of its inputs.
+
+A stage's artefact lives in DIR/stages/ under a name that carries its key (configuration, code
+fingerprint, upstream artefacts); it is written atomically, and a small JSON beside it records
+how long it took. A second run reuses every artefact whose key is unchanged; `force` redoes
+them; an interrupted run leaves only complete artefacts and the next run resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import platform
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from importlib import metadata, resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from tubempc.control.bound import load_bound, save_bound
+from tubempc.experiments.artifacts import json_writer, write_all_atomic
+from tubempc.experiments.config import ReproduceConfig, config_to_toml
+from tubempc.sim.closed_loop import SimResult, simulate
+from tubempc.sim.scenarios import get_scenario
+from tubempc.vehicle.nominal import NominalSettings
+from tubempc.vehicle.params import VehicleParams
+
+log = logging.getLogger(__name__)
+
+CONTROLLERS = ("std", "tube", "tube-dnn")
+CONTROLLER_TITLES = {"std": "Std MPC", "tube": "Tube-MPC", "tube-dnn": "Tube-DNN-MPC"}
+PAPER: dict[str, dict[str, dict[str, float]]] = {  # Tables III-IV of the paper (SI units)
+    "dlc-80-0.85": {
+        "std": {"rmse_e_y_m": 0.0970, "max_e_y_m": 0.2006, "rmse_e_phi_rad": 0.0084,
+                "step_time_mean_ms": 6.45},
+        "tube": {"rmse_e_y_m": 0.1023, "max_e_y_m": 0.2049, "rmse_e_phi_rad": 0.0089,
+                 "step_time_mean_ms": 9.97},
+        "tube-dnn": {"rmse_e_y_m": 0.0288, "max_e_y_m": 0.0665, "rmse_e_phi_rad": 0.0011,
+                     "step_time_mean_ms": 24.02},
+    },
+    "dlc-100-0.3": {
+        "std": {"rmse_e_y_m": 0.3315, "max_e_y_m": 0.7746, "rmse_e_phi_rad": 0.0508,
+                "step_time_mean_ms": 5.81},
+        "tube": {"rmse_e_y_m": 0.2636, "max_e_y_m": 0.6747, "rmse_e_phi_rad": 0.0190,
+                 "step_time_mean_ms": 10.36},
+        "tube-dnn": {"rmse_e_y_m": 0.1272, "max_e_y_m": 0.3026, "rmse_e_phi_rad": 0.0095,
+                     "step_time_mean_ms": 25.15},
+    },
+}
+PAPER_REDUCTION_PCT = {"dlc-80-0.85": 71.8, "dlc-100-0.3": 51.7}
+FIGURES = {"dlc-80-0.85": "fig2.png", "dlc-100-0.3": "fig3.png"}
+
+
+def code_fingerprint() -> str:
+    """SHA-256 of the package's source files: any code change invalidates every stage."""
+    h = hashlib.sha256()
+    root = Path(str(resources.files("tubempc")))
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _key(*parts: object) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _file_hash(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _stage(folder: Path, name: str, key: str, suffix: str, compute: Callable[[str], None],
+           force: bool) -> tuple[Path, float, bool]:
+    """Run `compute(tmp_path)` unless folder/name-key.suffix exists; (path, seconds, cached)."""
+    path = folder / f"{name}-{key[:16]}{suffix}"
+    record = folder / f"{name}-{key[:16]}.stage.json"
+    if path.exists() and record.exists() and not force:
+        return path, float(json.loads(record.read_text())["seconds"]), True
+    t0 = time.perf_counter()
+    write_all_atomic({path: compute})
+    seconds = time.perf_counter() - t0
+    write_all_atomic({record: json_writer({"stage": name, "key": key, "seconds": seconds})})
+    return path, seconds, False
+
+
+def _save_result(result: SimResult, tmp: str) -> None:
+    arrays = {f"log.{c}": result.log[c].to_numpy() for c in result.log.columns}
+    extra = {} if result.tube_half_width is None else {"tube_half_width": result.tube_half_width}
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, plans=result.plans, input_plans=result.input_plans,
+                            metrics=np.array(json.dumps(result.metrics)), **arrays, **extra)
+
+
+def _load_result(path: Path, controller: str, scenario: str) -> SimResult:
+    with np.load(path, allow_pickle=False) as f:
+        log_ = pd.DataFrame({k[4:]: f[k] for k in f.files if k.startswith("log.")})
+        half = f["tube_half_width"] if "tube_half_width" in f.files else None
+        return SimResult(get_scenario(scenario), controller, log_,
+                         json.loads(str(f["metrics"])), f["plans"], f["input_plans"], half)
+
+
+def versions() -> dict[str, str]:
+    """Versions of the code and its numerical dependencies."""
+    out = {"python": platform.python_version()}
+    for dist in ("tubempc", "numpy", "scipy", "daqp", "numba", "torch", "safetensors"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
+              progress: bool = True) -> dict[str, object]:
+    """Run (or reuse) every stage and write report.md, fig2.png, fig3.png, results.json and
+    config.toml into `out`; returns the results document."""
+    from tubempc.control import make_controller
+    from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
+    from tubempc.learning.model_file import load_model, save_model
+    from tubempc.learning.pipeline import train_model, w_err_of
+
+    nominal, params = NominalSettings(), VehicleParams()
+    stages = out / "stages"
+    code = code_fingerprint()
+    seconds: dict[str, float] = {}
+    cached: list[str] = []
+    data_cfg, ctrl_cfg = config.data, config.controllers
+
+    def note(name: str, s: float, was_cached: bool) -> None:
+        seconds[name] = seconds.get(name, 0.0) + s
+        if was_cached:
+            cached.append(name)
+        log.info("stage %s: %s (%.1f s)", name, "up to date" if was_cached else "done", s)
+
+    log.info("stage 1/5: collect %d episodes", data_cfg.episodes)
+    data_path, s, c = _stage(stages, "collect", _key("collect", data_cfg.episodes, data_cfg.seed,
+                                                     code), ".npz",
+                             lambda tmp: save_dataset(collect_dataset(
+                                 n_episodes=data_cfg.episodes, seed=data_cfg.seed,
+                                 workers=data_cfg.workers, progress=progress), tmp), force)
+    note("collect", s, c)
+    log.info("stage 2/5: W_phys from %d episodes", data_cfg.w_phys_episodes)
+    from tubempc.learning.collect import Envelope, measure_w_phys
+    w_phys_path, s, c = _stage(stages, "bound", _key("bound", data_cfg.w_phys_episodes,
+                                                     data_cfg.w_phys_seed, code), ".json",
+                               lambda tmp: save_bound(measure_w_phys(
+                                   Envelope(), data_cfg.w_phys_episodes, data_cfg.w_phys_seed,
+                                   data_cfg.workers, progress=progress), tmp), force)
+    note("bound", s, c)
+    dataset = load_dataset(data_path, nominal, params)
+    log.info("stage 3/5: train (%d epochs)", config.train.epochs)
+
+    def train(tmp: str) -> None:
+        model, _ = train_model(dataset, config.train, nominal, params, alpha=ctrl_cfg.alpha,
+                               statistic=ctrl_cfg.statistic, progress=progress)
+        save_model(tmp, model)
+
+    model_path, s, c = _stage(stages, "train", _key("train", asdict(config.train),
+                                                    ctrl_cfg.alpha, ctrl_cfg.statistic,
+                                                    dataset.content_hash, code),
+                              ".safetensors", train, force)
+    note("train", s, c)
+    model = load_model(model_path, nominal, params)
+    w_phys = load_bound(w_phys_path)
+    upstream = (_file_hash(w_phys_path), _file_hash(model_path))
+    options = {"std": {},
+               "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
+                        "lqr": ctrl_cfg.lqr},
+               "tube-dnn": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
+                            "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha}}
+    results: dict[str, dict[str, SimResult]] = {}
+    for n, (scenario, ctrl) in enumerate((s_, c_) for s_ in config.scenarios
+                                         for c_ in CONTROLLERS):
+        log.info("stage 4/5: simulate %s on %s (%d/%d)", ctrl, scenario, n + 1,
+                 len(config.scenarios) * len(CONTROLLERS))
+
+        def run(tmp: str, ctrl: str = ctrl, scenario: str = scenario) -> None:
+            _save_result(simulate(make_controller(ctrl, **options[ctrl]),
+                                  get_scenario(scenario)), tmp)
+
+        path, s, c = _stage(stages, f"simulate-{ctrl}-{scenario}",
+                            _key("simulate", ctrl, scenario, asdict(ctrl_cfg), upstream, code),
+                            ".npz", run, force)
+        note("simulate", s, c)
+        results.setdefault(scenario, {})[ctrl] = _load_result(path, ctrl, scenario)
+
+    log.info("stage 5/5: report")
+    from tubempc.experiments.report import figure_for, report_markdown
+
+    w_err = w_err_of(model, str(model_path))
+    doc: dict[str, object] = {
+        "scenarios": {sc: {c: r.metrics for c, r in by.items()} for sc, by in results.items()},
+        "paper": {sc: PAPER[sc] for sc in config.scenarios if sc in PAPER},
+        "reduction_vs_tube_pct": {
+            sc: 100.0 * (1.0 - by["tube-dnn"].metrics["rmse_e_y_m"]  # type: ignore[operator]
+                         / by["tube"].metrics["rmse_e_y_m"]) for sc, by in results.items()},
+        "w_phys": w_phys.w_bar[ctrl_cfg.statistic][0].tolist(),
+        "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
+        "statistic": ctrl_cfg.statistic,
+        "hashes": {"code": code, "dataset": dataset.content_hash,
+                   "w_phys": upstream[0], "model": upstream[1]},
+        "versions": versions(),
+        "stage_seconds": seconds,
+        "cached_stages": sorted(set(cached)),
+        "peak_rss_mb": max(resource.getrusage(who).ru_maxrss for who in
+                           (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024,
+        "training": model.info.provenance,
+    }
+    files: dict[Path, Callable[[str], None]] = {
+        out / "results.json": json_writer({k: v for k, v in doc.items() if k != "training"}),
+        out / "report.md": _text_writer(report_markdown(doc, config)),
+        out / "config.toml": _text_writer(config_to_toml(config)),
+    }
+    for sc, by in results.items():
+        fig = figure_for([by[c] for c in CONTROLLERS], sc)
+        name = FIGURES.get(sc, f"fig-{sc}.png")
+        files[out / name] = lambda tmp, fig=fig: fig.savefig(tmp, dpi=120, format="png")
+    write_all_atomic(files)
+    return doc
+
+
+def _text_writer(text: str) -> Callable[[str], None]:
+    def write(tmp: str) -> None:
+        Path(tmp).write_text(text, encoding="utf-8")
+    return write

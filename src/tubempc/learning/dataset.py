@@ -1,0 +1,146 @@
+"""The training data of the residual network: features xi (Eq. 7), targets w (Eq. 6) and the
+controller's plans, per step of every episode, in one compressed `.npz` (read with
+`allow_pickle=False`) with a JSON metadata string and a content hash that loading checks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tubempc.errors import InvalidInputError, require
+from tubempc.learning.collect import (
+    Envelope,
+    EpisodeData,
+    one_step_mismatch,
+    run_episodes,
+    sample_episodes,
+)
+from tubempc.learning.features import N_FEATURES, Feature
+from tubempc.vehicle.nominal import N_X, NominalSettings
+from tubempc.vehicle.params import VehicleParams
+
+FORMAT = "tubempc-dataset-1"
+ARRAYS = ("xi", "w", "rho", "episode", "plan_x", "plan_u")
+SPLIT_SHARES = (0.8, 0.1, 0.1)  # train, validation, test (by episode)
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """Rows are the steps k of all episodes that have a successor (w_k needs x_{k+1})."""
+
+    xi: np.ndarray  # (n, 7) [e_y, e_phi, v_y, r, delta_f (commanded), v_x, mu]
+    w: np.ndarray  # (n, 4) one-step mismatch of the nominal model, Eq. (6)
+    rho: np.ndarray  # (n,) [1/m] curvature at the preview point
+    episode: np.ndarray  # (n,) int episode index; rows of an episode are consecutive in time
+    plan_x: np.ndarray  # (n, N_p+1, 4) float32 nominal prediction of the controller at step k
+    plan_u: np.ndarray  # (n, N_c) float32 [rad] its planned inputs
+    meta: dict[str, object]  # seed, envelope, settings, fingerprint, splits, hash, version
+
+    @property
+    def content_hash(self) -> str:
+        """SHA-256 of the arrays (what the training stage is keyed by)."""
+        return str(self.meta["content_hash"])
+
+    def rows(self, split: str) -> np.ndarray:
+        """Boolean mask of the rows of `split` ("train", "val" or "test")."""
+        require(split in SPLITS, "split", f"must be one of {SPLITS}, got {split!r}")
+        return np.isin(self.episode, np.asarray(self.meta["splits"][split], dtype=np.int64))  # type: ignore[index]
+
+
+def _hash_arrays(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in ARRAYS:
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def split_episodes(n_episodes: int, seed: int) -> dict[str, list[int]]:
+    """Episode indices per split, 80 / 10 / 10 by a permutation drawn from `seed` (each split
+    gets at least one episode when there are three or more)."""
+    order = np.random.default_rng([seed, 1]).permutation(n_episodes)
+    n_val = max(1, round(SPLIT_SHARES[1] * n_episodes)) if n_episodes >= 3 else 0
+    n_test = max(1, round(SPLIT_SHARES[2] * n_episodes)) if n_episodes >= 3 else 0
+    n_train = n_episodes - n_val - n_test
+    parts = (order[:n_train], order[n_train:n_train + n_val], order[n_train + n_val:])
+    return {name: sorted(int(i) for i in part) for name, part in zip(SPLITS, parts, strict=True)}
+
+
+def episode_rows(data: EpisodeData, nominal: NominalSettings, params: VehicleParams
+                 ) -> dict[str, np.ndarray]:
+    """xi, w, plans of one episode's steps that have a successor."""
+    w = one_step_mismatch(data, nominal, params)
+    n = len(w)
+    xi = np.empty((n, N_FEATURES))
+    xi[:, :N_X] = data.x[:n]
+    xi[:, Feature.DELTA_F] = data.u[:n]
+    xi[:, Feature.V_X] = data.v_x[:n]
+    xi[:, Feature.MU] = data.spec.scenario.mu
+    return {"xi": xi, "w": w, "rho": data.rho[:n],
+            "episode": np.full(n, data.spec.index, dtype=np.int64),
+            "plan_x": data.plan_x[:n].astype(np.float32),
+            "plan_u": data.plan_u[:n].astype(np.float32)}
+
+
+def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed: int = 0,
+                    workers: int = 1, *, nominal: NominalSettings = NominalSettings(),
+                    params: VehicleParams = VehicleParams(), progress: bool = True) -> Dataset:
+    """Run `n_episodes` episodes of `envelope` (Std MPC plus excitation) and tabulate them."""
+    from tubempc import __version__
+
+    specs = sample_episodes(envelope, n_episodes, seed, params)
+    data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, progress=progress)
+    parts = [episode_rows(d, nominal, params) for d in data]
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in ARRAYS}
+    meta: dict[str, object] = {
+        "format": FORMAT, "seed": seed, "episodes": n_episodes, "envelope": envelope.as_dict(),
+        "lost_control_episodes": int(sum(d.lost_control for d in data)),
+        "nominal": {"Ts": nominal.Ts, "t_pre": nominal.t_pre,
+                    "preview_kinematics": nominal.preview_kinematics},
+        "params_fingerprint": params.fingerprint(), "splits": split_episodes(n_episodes, seed),
+        "tubempc_version": __version__, "content_hash": _hash_arrays(arrays),
+    }
+    return Dataset(**arrays, meta=meta)
+
+
+def save_dataset(ds: Dataset, path: str | os.PathLike[str]) -> None:
+    """Write `ds` as one compressed npz (callers write atomically)."""
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, **{k: getattr(ds, k) for k in ARRAYS},
+                            meta=np.array(json.dumps(ds.meta)))
+
+
+def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
+                 params: VehicleParams) -> Dataset:
+    """Read a dataset file; a missing, corrupt, altered or mismatched file raises
+    `InvalidInputError` naming the file and the problem."""
+    source = f"data file {str(path)!r}"
+    if not Path(path).is_file():
+        raise InvalidInputError(f"{source}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in ARRAYS}
+            meta = json.loads(str(f["meta"]))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise InvalidInputError(f"{source}: not a readable dataset ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise InvalidInputError(f"{source}: not a {FORMAT} file")
+    if _hash_arrays(arrays) != meta.get("content_hash"):
+        raise InvalidInputError(f"{source}: content hash mismatch (file altered or corrupt)")
+    for key in ("Ts", "t_pre", "preview_kinematics"):
+        if meta["nominal"][key] != getattr(nominal, key):
+            raise InvalidInputError(f"{source}: collected for {key} = {meta['nominal'][key]!r}, "
+                                    f"not {getattr(nominal, key)!r}")
+    if meta["params_fingerprint"] != params.fingerprint():
+        raise InvalidInputError(f"{source}: collected for other vehicle parameters")
+    return Dataset(**arrays, meta=meta)

@@ -1,0 +1,93 @@
+"""From a dataset to a model file: train (Table II), estimate W_err on validation data, measure
+on test data, and label the model with what it was trained for."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tubempc.control.bound import DisturbanceBound, bound_from_doc, bound_to_doc
+from tubempc.control.tube import DEFAULT_STATISTIC
+from tubempc.learning.config import TrainingConfig
+from tubempc.learning.dataset import Dataset
+from tubempc.learning.inference import ResidualModel
+from tubempc.learning.lowpass import DEFAULT_ALPHA
+from tubempc.learning.residual import (
+    coverage,
+    estimate_w_err,
+    least_squares_fit,
+    least_squares_predict,
+    open_loop_error,
+    residual_errors,
+)
+from tubempc.vehicle.nominal import NominalSettings
+from tubempc.vehicle.params import VehicleParams
+
+W_ERR_KEY = "w_err_bound"  # provenance key of the model file holding every W_err statistic
+
+
+@dataclass(frozen=True, eq=False)
+class TrainingReport:
+    """What `train_model` measured, for the CLI and the reproduction report."""
+
+    rmse: dict[str, dict[str, list[float]]]  # split -> predictor -> RMSE per component of w
+    open_loop_rmse: dict[str, list[float]]  # "nominal" / "network": N_p-step error per state
+    coverage_test: list[list[float]]  # (N_p, 4) share of test errors inside W_err
+    w_err: DisturbanceBound
+    samples: dict[str, int]  # rows per split
+
+
+def _rmse(e: np.ndarray) -> list[float]:
+    return np.sqrt(np.mean(np.square(e), axis=0)).tolist()
+
+
+def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
+                nominal: NominalSettings = NominalSettings(),
+                params: VehicleParams = VehicleParams(), *, alpha: float = DEFAULT_ALPHA,
+                statistic: str = DEFAULT_STATISTIC, N_p: int = 10, progress: bool = True
+                ) -> tuple[ResidualModel, TrainingReport]:
+    """Train on the training episodes, keep the best-validation epoch, estimate W_err per
+    horizon step from the validation episodes with the closed loop's filtering (alpha), and
+    measure the test episodes. The model's `w_err` is W_err at `statistic`; every statistic is
+    in its provenance under `W_ERR_KEY`."""
+    from tubempc.learning.network import train_residual_model
+
+    rows = {s: ds.rows(s) for s in ("train", "val", "test")}
+    trained = train_residual_model(ds.xi[rows["train"]], ds.w[rows["train"]],
+                                   ds.xi[rows["val"]], ds.w[rows["val"]], config, progress)
+    model = trained.residual_model(nominal, params, ds.content_hash)
+    errors_val = residual_errors(model, ds, rows["val"], alpha, N_p)
+    w_err = estimate_w_err(errors_val, nominal, params, {
+        "what": "statistics of |w_{k+i} - W_f(k)[i]| per horizon step i on validation "
+                "episodes, features along the recorded plans, filtered as in the loop",
+        "alpha": alpha, "data_hash": ds.content_hash})
+    errors_test = residual_errors(model, ds, rows["test"], alpha, N_p)
+    beta = least_squares_fit(ds.xi[rows["train"]], ds.w[rows["train"]])
+    rmse = {split: {"zero": _rmse(ds.w[m]),
+                    "least_squares": _rmse(ds.w[m] - least_squares_predict(beta, ds.xi[m])),
+                    "network": _rmse(ds.w[m] - model.predict(ds.xi[m]))}
+            for split, m in rows.items() if split != "train"}
+    open_loop = {"nominal": _rmse(open_loop_error(None, ds, rows["test"], nominal, params, N_p)),
+                 "network": _rmse(open_loop_error(model, ds, rows["test"], nominal, params,
+                                                  N_p))}
+    cov = coverage(errors_test, w_err.w_bar[statistic]).tolist()
+    report = TrainingReport(rmse, open_loop, cov, w_err,
+                            {s: int(m.sum()) for s, m in rows.items()})
+    provenance = {"dataset": {k: ds.meta[k] for k in ("seed", "episodes", "envelope")},
+                  "statistic": statistic, "alpha": alpha, "rmse": rmse,
+                  "open_loop_rmse": open_loop, "coverage_test": cov,
+                  "samples": report.samples, W_ERR_KEY: bound_to_doc(w_err)}
+    model = trained.residual_model(nominal, params, ds.content_hash, w_err.w_bar[statistic],
+                                   provenance)
+    return model, report
+
+
+def w_err_of(model: ResidualModel, source: str) -> DisturbanceBound:
+    """The W_err bound (every statistic) stored in a model file's provenance."""
+    from tubempc.errors import InvalidInputError
+
+    doc = model.info.provenance.get(W_ERR_KEY)
+    if doc is None:
+        raise InvalidInputError(f"{source}: has no W_err (train it with 'tubempc train')")
+    return bound_from_doc(doc, f"{source} (W_err)")

@@ -1,0 +1,123 @@
+"""The residual over the horizon (Eq. 9-10) and its remaining error W_err (Sec. IV-A/B).
+
+Horizon features. At step k the network is evaluated along the previous plan shifted to start
+at k: slot i = 0..N_p-1 takes the state x_bar_{k+i|k-a} (slot 0 the measured x_k) and the input
+u_{k+i|k-a} of the plan made a steps ago (the last available entries held beyond its end), with
+the measured v_x and the known mu, all fixed before the QP.
+
+Filter (Eq. 9 across control steps k, for each predicted instant): the estimate of the residual
+at time k+i is an exponential average of its successive predictions,
+    W_f(k)[i] = alpha W_f(k-1)[i+1] + (1 - alpha) W_hat(k)[i],
+with W_f(k-1)[N_p] := W_f(k-1)[N_p-1] (the slot entering the horizon starts from its neighbour)
+and W_f(-1) = 0 (the filter at rest when the controller starts).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tubempc.control.bound import DisturbanceBound, bound_from_samples
+from tubempc.learning.dataset import Dataset
+from tubempc.learning.features import N_FEATURES, Feature
+from tubempc.learning.inference import ResidualModel
+from tubempc.learning.lowpass import check_alpha
+from tubempc.vehicle.nominal import N_X, NominalSettings
+from tubempc.vehicle.params import VehicleParams
+
+
+def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarray | None,
+                     age: int, u_prev: float, v_x: float, mu: float, N_p: int) -> np.ndarray:
+    """xi (N_p, 7) along the plan made `age` >= 1 steps ago (plan_x (N_p+1, 4), plan_u (N_c,));
+    without a plan (None) the measured state x (4,) and u_prev [rad] are held."""
+    xi = np.empty((N_p, N_FEATURES))
+    if plan_x is None or plan_u is None:
+        xi[:, :N_X] = x
+        xi[:, Feature.DELTA_F] = u_prev
+    else:
+        idx_x = np.minimum(age + np.arange(N_p), plan_x.shape[0] - 1)
+        idx_u = np.minimum(age + np.arange(N_p), plan_u.shape[0] - 1)
+        xi[:, :N_X] = plan_x[idx_x]
+        xi[0, :N_X] = x
+        xi[:, Feature.DELTA_F] = plan_u[idx_u]
+    xi[:, Feature.V_X] = v_x
+    xi[:, Feature.MU] = mu
+    return xi
+
+
+def filter_horizon(previous: np.ndarray | None, w_hat: np.ndarray, alpha: float) -> np.ndarray:
+    """W_f(k) (N_p, 4) from W_f(k-1) (None: at rest) and the new predictions W_hat(k)."""
+    if previous is None:
+        return (1.0 - alpha) * w_hat
+    shifted = np.vstack((previous[1:], previous[-1:]))
+    return alpha * shifted + (1.0 - alpha) * w_hat
+
+
+def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, alpha: float,
+                    N_p: int) -> np.ndarray:
+    """w_{k+i} - W_f(k)[i] on the episodes of the `rows` mask, emulating the loop on the
+    recorded plans (plan age 1; `model` None: the zero predictor, i.e. the raw w); (m, N_p, 4)
+    for the m steps whose whole horizon lies inside their episode."""
+    check_alpha(alpha)
+    out = []
+    for ep in np.unique(ds.episode[rows]):
+        idx = np.flatnonzero(ds.episode == ep)
+        xi, w = ds.xi[idx], ds.w[idx]
+        prev = None
+        for k in range(1, len(idx)):
+            if model is None:
+                W_f = np.zeros((N_p, N_X))
+            else:
+                feats = horizon_features(xi[k, :N_X], ds.plan_x[idx[k - 1]],
+                                         ds.plan_u[idx[k - 1]], 1, 0.0, xi[k, Feature.V_X],
+                                         xi[k, Feature.MU], N_p)
+                W_f = filter_horizon(prev, model.predict32(feats), alpha)
+                prev = W_f
+            if k + N_p <= len(idx):
+                out.append(w[k:k + N_p] - W_f)
+    return np.array(out).reshape(-1, N_p, N_X)
+
+
+def estimate_w_err(errors_val: np.ndarray, nominal: NominalSettings, params: VehicleParams,
+                   provenance: dict[str, object]) -> DisturbanceBound:
+    """W_err per horizon step, every statistic of |errors| (m, N_p, 4) from validation data."""
+    return bound_from_samples("W_err", errors_val, nominal, params, provenance)
+
+
+def coverage(errors: np.ndarray, w_bar: np.ndarray) -> np.ndarray:
+    """Share of |errors| (m, N_p, 4) inside the bound w_bar (N_p, 4), per step and component."""
+    return (np.abs(errors) <= w_bar[None]).mean(axis=0)
+
+
+def open_loop_error(model: ResidualModel | None, ds: Dataset, rows: np.ndarray,
+                    nominal: NominalSettings, params: VehicleParams, N_p: int,
+                    speed_grid: float = 0.05) -> np.ndarray:
+    """Error x_{k+N_p} - x_hat of the N_p-step open-loop prediction from x_k under the applied
+    inputs and recorded curvature, with the network's residual added along the predicted
+    states (`model` None: the nominal model alone), every N_p-th step of the `rows` episodes;
+    (m, 4)."""
+    out = []
+    for ep in np.unique(ds.episode[rows]):
+        idx = np.flatnonzero(ds.episode == ep)
+        xi, rho = ds.xi[idx], ds.rho[idx]
+        for k in range(0, len(idx) - N_p, N_p):
+            x = xi[k, :N_X].copy()
+            for i in range(k, k + N_p):
+                m = nominal.model(round(float(xi[i, Feature.V_X]) / speed_grid) * speed_grid,
+                                  params)
+                x_next = m.A_d @ x + m.B_d[:, 0] * xi[i, Feature.DELTA_F] + m.E_d[:, 0] * rho[i]
+                if model is not None:
+                    x_next += model.predict(np.concatenate((x, xi[i, N_X:])))
+                x = x_next
+            out.append(xi[k + N_p, :N_X] - x)
+    return np.array(out).reshape(-1, N_X)
+
+
+def least_squares_fit(xi: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Affine least-squares residual model w ~ [xi, 1] beta; beta (8, 4)."""
+    X = np.hstack((xi, np.ones((len(xi), 1))))
+    return np.linalg.lstsq(X, w, rcond=None)[0]
+
+
+def least_squares_predict(beta: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """w_hat (n, 4) of `least_squares_fit`."""
+    return np.hstack((xi, np.ones((len(xi), 1)))) @ beta

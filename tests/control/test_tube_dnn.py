@@ -1,0 +1,95 @@
+"""The Tube-DNN-MPC: the residual it feeds the QP, its tube, its refusals, the closed loop."""
+
+import numpy as np
+import pytest
+
+from tubempc.control import Fallback, Observation, make_controller
+from tubempc.errors import InvalidInputError
+from tubempc.learning.pipeline import w_err_of
+from tubempc.learning.residual import filter_horizon, horizon_features
+
+V = 90 / 3.6
+
+
+def _obs(x, u_prev=0.0):
+    return Observation(np.asarray(x, dtype=float), V, 0.6, np.full(10, 0.003), u_prev)
+
+
+def test_residual_sequence_is_the_filtered_network_along_the_shifted_plan(small_model_file):
+    """Independent recomputation of W_f(k) from the plan, the network and Eq. 9; and the QP
+    solved with it equals the controller's plan (atol 1e-12)."""
+    path, model, _ = small_model_file
+    ctrl = make_controller("tube-dnn", model_file=path)
+    first = _obs([0.1, 0.01, 0.0, 0.0])
+    xi0 = horizon_features(first.x, None, None, 1, 0.0, V, 0.6, 10)
+    W = filter_horizon(None, model.predict32(xi0), 0.9)
+    cmd = ctrl.step(first)
+    np.testing.assert_allclose(ctrl._w_f, W, atol=1e-12)
+    plan = ctrl._plan
+    second = _obs([0.12, 0.008, 0.05, 0.01], cmd.steering)
+    xi1 = horizon_features(second.x, plan.x_pred, plan.u, 1, cmd.steering, V, 0.6, 10)
+    W = filter_horizon(W, model.predict32(xi1), 0.9)
+    ctrl.step(second)
+    np.testing.assert_allclose(ctrl._w_f, W, atol=1e-12)
+    qp, tube = ctrl.qp_at(V), ctrl.tube_at(V)
+    u_lo, u_hi, y_lo, y_hi, du, _ = ctrl.tightened_bounds(second, tube)
+    sol = qp.solve(second.x, second.u_prev, W, second.rho, du, u_lo, u_hi, y_lo, y_hi)
+    np.testing.assert_allclose(ctrl._plan.u, sol.u, atol=1e-12)
+
+
+def test_tube_uses_w_err_per_horizon_step(small_model_file):
+    path, model, _ = small_model_file
+    ctrl = make_controller("tube-dnn", model_file=path)
+    w_err = w_err_of(model, "m").horizon("q90", 10)
+    np.testing.assert_array_equal(ctrl._w_bar, w_err)
+    tube = ctrl.tube_at(V)
+    # X~_1 is the box W_err[0]; X~_2 adds A_K W_err[0] to the box W_err[1].
+    np.testing.assert_allclose(tube.half_width[1], w_err[0], rtol=1e-12)
+    np.testing.assert_allclose(tube.half_width[2],
+                               np.abs(tube.A_K) @ w_err[0] + w_err[1], rtol=1e-12)
+
+
+def test_reset_puts_the_filter_at_rest(small_model_file):
+    ctrl = make_controller("tube-dnn", model_file=small_model_file[0])
+    a = ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).steering
+    ctrl.step(_obs([0.2, 0.0, 0.0, 0.0]))
+    ctrl.reset()
+    assert ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).steering == a
+
+
+def test_refusals_name_the_problem(small_model_file, tmp_path):
+    path = small_model_file[0]
+    with pytest.raises(InvalidInputError, match="alpha"):
+        make_controller("tube-dnn", model_file=path, alpha=0.5)
+    from tubempc.vehicle import NominalSettings
+    with pytest.raises(InvalidInputError, match="t_pre"):
+        make_controller("tube-dnn", model_file=path, nominal=NominalSettings(t_pre=0.3))
+    with pytest.raises(InvalidInputError, match="no such file|not found|missing"):
+        make_controller("tube-dnn", model_file=tmp_path / "none.safetensors")
+
+
+def test_solver_failure_falls_back(small_model_file, monkeypatch):
+    from dataclasses import replace
+
+    from tubempc.control.condensed import CondensedQP
+    from tubempc.control.qp import QPStatus
+
+    ctrl = make_controller("tube-dnn", model_file=small_model_file[0])
+    ctrl.step(_obs([0.1, 0.0, 0.0, 0.0]))
+    real = CondensedQP.solve
+    monkeypatch.setattr(CondensedQP, "solve", lambda self, *a, **k: replace(
+        real(self, *a, **k), status=QPStatus.FAILED))
+    kinds = [ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).diagnostics.fallback for _ in range(10)]
+    assert kinds == [Fallback.SHIFTED_PLAN] * 9 + [Fallback.FEEDBACK]
+
+
+@pytest.mark.parametrize("scenario", ["dlc-80-0.85", "dlc-100-0.3"])
+def test_tube_dnn_completes_the_evaluation_scenarios(scenario, small_model_file):
+    import tubempc
+
+    res = tubempc.run("tube-dnn", scenario, model_file=small_model_file[0])
+    m = res.metrics
+    assert np.isfinite(res.log[["e_y", "e_phi", "delta_cmd"]].to_numpy()).all()
+    assert m["controller"] == "tube-dnn" and 0 <= m["tube_containment"] <= 1
+    for key in ("violation_steps", "slack_steps", "fallback_steps", "infeasible_steps"):
+        assert 0 <= m[key] <= m["steps"]

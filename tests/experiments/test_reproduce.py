@@ -1,0 +1,90 @@
+"""`tubempc reproduce --quick` end to end: files, CONTRACT keys, the cache, interruption, config."""
+
+import json
+
+import pytest
+
+from tubempc.errors import InvalidInputError
+from tubempc.experiments.cli import main
+from tubempc.experiments.config import (
+    ReproduceConfig,
+    config_from_dict,
+    config_to_toml,
+    load_config,
+    quick_config,
+)
+
+METRIC_KEYS = {"controller", "scenario", "speed_kmh", "mu", "rmse_e_y_m", "max_e_y_m",
+               "rmse_e_y_cg_m", "max_e_y_cg_m", "rmse_e_phi_rad", "step_time_mean_ms",
+               "step_time_p50_ms", "step_time_p99_ms", "violation_steps", "clipped_steps",
+               "slack_steps", "fallback_steps", "infeasible_steps"}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduction")
+    assert main(["reproduce", "--quick", "--out", str(out)]) == 0
+    return out
+
+
+def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
+    for name in ("report.md", "results.json", "config.toml", "fig2.png", "fig3.png"):
+        assert (quick_run / name).stat().st_size > 0
+    doc = json.loads((quick_run / "results.json").read_text())
+    assert set(doc) >= {"scenarios", "paper", "reduction_vs_tube_pct", "w_phys", "w_err",
+                        "hashes", "versions", "stage_seconds"}
+    for sid in ("dlc-80-0.85", "dlc-100-0.3"):
+        for c in ("std", "tube", "tube-dnn"):
+            assert METRIC_KEYS <= set(doc["scenarios"][sid][c])
+            assert doc["paper"][sid][c]["rmse_e_y_m"] > 0
+        red = doc["reduction_vs_tube_pct"][sid]
+        by = doc["scenarios"][sid]
+        assert red == pytest.approx(100 * (1 - by["tube-dnn"]["rmse_e_y_m"]
+                                           / by["tube"]["rmse_e_y_m"]))
+    assert len(doc["w_phys"]) == 4 and len(doc["w_err"]) == 10
+    report = (quick_run / "report.md").read_text()
+    assert "Table III" in report and "Table IV" in report and "(9.70)" in report
+    assert load_config(quick_run / "config.toml") == quick_config()
+
+
+def test_second_run_reuses_every_stage(quick_run, capsys):
+    assert main(["reproduce", "--quick", "--out", str(quick_run)]) == 0
+    doc = json.loads((quick_run / "results.json").read_text())
+    assert set(doc["cached_stages"]) == {"collect", "bound", "train", "simulate"}
+
+
+def test_a_failing_stage_leaves_no_artefact_and_the_next_run_completes(tmp_path, monkeypatch):
+    import tubempc.learning.pipeline as pipeline
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(pipeline, "train_model", broken)
+    assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 1
+    stages = tmp_path / "stages"
+    assert list(stages.glob("collect-*.npz")) and list(stages.glob("bound-*.json"))
+    assert not list(stages.glob("train-*")) and not list(stages.glob("*.part"))
+    assert not (tmp_path / "results.json").exists()
+    monkeypatch.undo()
+    assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert {"collect", "bound"} <= set(doc["cached_stages"]) and "train" not in doc["cached_stages"]
+
+
+def test_config_round_trip_and_refusals(tmp_path, capsys):
+    cfg = ReproduceConfig()
+    path = tmp_path / "c.toml"
+    path.write_text(config_to_toml(cfg))
+    assert load_config(path) == cfg
+    with pytest.raises(InvalidInputError, match="epochz"):
+        config_from_dict({"train": {"epochz": 3}})
+    with pytest.raises(InvalidInputError, match="lr"):
+        config_from_dict({"train": {"lr": -1.0}})
+    with pytest.raises(InvalidInputError, match="statistic"):
+        config_from_dict({"controllers": {"statistic": "q50"}})
+    with pytest.raises(InvalidInputError, match="planets"):
+        config_from_dict({"planets": {}})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[data]\nepisodes = 2\n")
+    assert main(["reproduce", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "episodes" in capsys.readouterr().err
