@@ -56,6 +56,19 @@ def test_margins_equal_vertex_enumeration_4d():
     np.testing.assert_allclose(tube.rate_margin, np.concatenate(([0.0], rate)), rtol=1e-12)
 
 
+def test_held_last_input_takes_the_largest_margin_of_its_steps():
+    """N_p = 3, N_c = 2: u_1 is applied at steps 1 and 2, so its margin is the larger of
+    max |K x~_1| and max |K x~_2| over all vertex sequences; rtol 1e-12."""
+    m = nominal_model(V)
+    w_bar = np.array([[0.02, 0.001, 0.03, 0.01]] * 3)
+    tube = build_tube(m.A_d, m.B_d, w_bar, LQRWeights(R=10.0), N_c=2)
+    X = _error_vertices(tube.A_K, w_bar)
+    k = tube.K[0]
+    assert tube.input_margin[0] == 0.0
+    assert tube.input_margin[1] == pytest.approx(np.abs(X[:, 1:3] @ k).max(), rel=1e-12)
+    assert tube.input_margin[1] > np.abs(X[:, 1] @ k).max()  # step 2 is the binding one
+
+
 def test_margins_equal_closed_form_for_a_constant_box_2d_and_4d():
     """With W_j = W the state margin is Eq. (13)'s sum_j ||diag(w) (A_K^j)^T a||_1; in 2-D
     (lateral position and velocity of a double integrator) and on the vehicle; rtol 1e-12."""

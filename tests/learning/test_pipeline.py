@@ -8,7 +8,6 @@ from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
 from tubempc.learning.features import Feature
 from tubempc.learning.pipeline import w_err_of
 from tubempc.learning.residual import (
-    estimate_w_err,
     filter_horizon,
     horizon_features,
     residual_errors,
@@ -87,20 +86,64 @@ def test_filter_matches_the_closed_form_step_response():
         np.testing.assert_allclose(W, (1 - 0.9 ** (k + 1)) * c, rtol=1e-12)
 
 
+def test_filter_averages_the_predictions_of_each_instant():
+    """Independent check: with predictions p(k)[i] = f(k + i) + g(k) of the residual at time
+    k + i, slot i of W_f(k) is the exponential average over the steps j <= k that predicted
+    time t = k + i (the entering slot inheriting from its neighbour), by explicit sums."""
+    alpha, N, K = 0.8, 5, 12
+    rng = np.random.default_rng(0)
+    f, g = rng.normal(size=K + N), rng.normal(size=K)
+    preds = [np.array([[f[k + i] + g[k]] * 4 for i in range(N)]) for k in range(K)]
+    W = None
+    for k in range(K):
+        W = filter_horizon(W, preds[k], alpha)
+    # Estimate of time t after step k: its slot at step j is t - j; slots beyond N-1 were
+    # not predicted yet and inherit the value of slot N-1 (time j + N - 1) at that step.
+    def estimate(t: int, k: int) -> float:
+        if k < 0:
+            return 0.0
+        slot = t - k
+        if slot > N - 1:
+            return estimate(t - 1, k)
+        return alpha * estimate(t, k - 1) + (1 - alpha) * preds[k][slot, 0]
+
+    for i in range(N):
+        assert W[i, 0] == pytest.approx(estimate(K - 1 + i, K - 1), rel=1e-12)
+
+
 def test_w_err_comes_from_validation_episodes_only(small_model_file, small_dataset):
     _, model, report = small_model_file
     ds = small_dataset
     val = ds.rows("val")
     errors = residual_errors(model, ds, val, 0.9, 10)
-    expected = estimate_w_err(errors, NOMINAL, PARAMS, {})
-    for s, w in expected.w_bar.items():
-        np.testing.assert_array_equal(report.w_err.w_bar[s], w)
+    # One row per validation step whose horizon fits in its episode; the max is the max.
+    n_val_eps = len(np.unique(ds.episode[val]))
+    assert len(errors) == int(val.sum()) - 9 * n_val_eps
+    np.testing.assert_array_equal(report.w_err.w_bar["max"], np.abs(errors).max(axis=0))
     # Changing every non-validation row leaves the estimate unchanged.
     from dataclasses import replace
     other = replace(ds, w=np.where(val[:, None], ds.w, 10.0 * ds.w))
     np.testing.assert_array_equal(residual_errors(model, other, val, 0.9, 10), errors)
     assert w_err_of(model, "m").rows == 10
     assert report.samples["val"] == int(val.sum())
+
+
+def test_errors_follow_the_latest_solved_plan_across_fallbacks(small_model_file, small_dataset):
+    """A step whose recorded plan is NaN (a fallback) neither crashes the estimate nor is
+    used: its features come from the previous solved plan, two steps old."""
+    from dataclasses import replace
+
+    _, model, _ = small_model_file
+    ds = small_dataset
+    val = ds.rows("val")
+    first = np.flatnonzero(val)[0]
+    plan_x = ds.plan_x.copy()
+    plan_x[first + 5, 3:] = np.nan  # a shifted-plan fallback at step 5
+    errors = residual_errors(model, replace(ds, plan_x=plan_x), val, 0.9, 10)
+    assert np.isfinite(errors).all()
+    clean = residual_errors(model, ds, val, 0.9, 10)
+    np.testing.assert_array_equal(errors[:6], clean[:6])  # steps 0..5 do not see it
+    assert not np.array_equal(errors[6], clean[6])  # step 6 uses the plan of step 4
 
 
 def test_network_beats_zero_predictor_on_held_out_steps(small_model_file):

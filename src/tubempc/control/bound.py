@@ -53,6 +53,7 @@ class DisturbanceBound:
     source: str = "in-memory bound"  # where it was read from, for messages
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "w_bar", dict(self.w_bar))  # never alter the caller's dict
         require(set(self.w_bar) == set(STATISTICS), "w_bar",
                 f"must hold every statistic {STATISTICS}")
         rows = {np.shape(v)[0] if np.ndim(v) == 2 else -1 for v in self.w_bar.values()}

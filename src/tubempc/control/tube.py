@@ -14,7 +14,9 @@ with generators G_i = [A_K G_{i-1}, diag(w_bar_{i-1})]. Every margin below is th
   input takes the largest margin of the steps it covers)
 * increments  |du_bar_j| <= du_max - ||D_j^T K^T||_1 with D_j = [(A_K - I) G_{j-1},
   diag(w_bar_{j-1})], the generators of x~_j - x~_{j-1}: the applied increment is
-  du_bar_j + K (x~_j - x~_{j-1}); j = 0 is exact (x~_0 = 0 and u_prev is known).
+  du_bar_j + K (x~_j - x~_{j-1}); j = 0 is exact (x~_0 = 0 and u_prev is known). With
+  N_c < N_p the increments K (x~_j - x~_{j-1}) of the held input, j >= N_c, are not covered
+  (the default N_c = N_p has none).
 """
 
 from __future__ import annotations
@@ -53,7 +55,8 @@ class LQRWeights:
         require(len(self.Q) == N_X and all(math.isfinite(q) and q >= 0 for q in self.Q)
                 and any(q > 0 for q in self.Q), "lqr.Q",
                 f"must be {N_X} finite non-negative weights, not all zero, got {self.Q}")
-        require(isinstance(self.R, int | float) and math.isfinite(self.R) and self.R > 0,
+        require(isinstance(self.R, int | float) and not isinstance(self.R, bool)
+                and math.isfinite(self.R) and self.R > 0,
                 "lqr.R", f"must be a finite positive number, got {self.R!r}")
 
 

@@ -20,7 +20,7 @@ from tubempc.control.interface import Command, Observation
 from tubempc.control.tube import TubeMPC, TubeMPCConfig
 from tubempc.errors import require
 from tubempc.learning.inference import ResidualModel
-from tubempc.learning.lowpass import check_alpha
+from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.learning.model_file import load_model
 from tubempc.learning.pipeline import w_err_of
 from tubempc.learning.residual import filter_horizon, horizon_features
@@ -93,11 +93,12 @@ def make_tube_dnn(model_file: str | Path | None = None, alpha: float | None = No
     `alpha` defaults to the one its W_err was estimated with; other options are
     `TubeMPCConfig` fields."""
     path = default_model_path() if model_file is None else Path(model_file)
+    # The settings the model must match (unknown option names are refused by from_options).
     nominal = options.get("nominal", NominalSettings())
     params = options.get("params", VehicleParams())
     model = load_model(path, nominal, params)  # type: ignore[arg-type]
     bound = w_err_of(model, f"model file {str(path)!r}")
     if alpha is None:
-        alpha = float(bound.provenance.get("alpha", 0.9))  # type: ignore[arg-type]
+        alpha = float(bound.provenance.get("alpha", DEFAULT_ALPHA))  # type: ignore[arg-type]
     return TubeDNNMPC(TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha,
                                                  **options))

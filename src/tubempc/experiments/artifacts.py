@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -30,8 +31,8 @@ def check_output_file(path: str | os.PathLike[str], name: str) -> Path:
 
 
 def write_all_atomic(files: dict[Path, Callable[[str], None]]) -> None:
-    """Write every file to a temporary name first, then rename them all into place: on a
-    failure no target is touched."""
+    """Write every file to a temporary name first, then rename them all into place: a failure
+    while writing touches no target (the renames themselves are not one transaction)."""
     tmps: dict[Path, str] = {}
     try:
         for target, write in files.items():
@@ -49,11 +50,22 @@ def write_all_atomic(files: dict[Path, Callable[[str], None]]) -> None:
                 os.unlink(tmp)
 
 
+def json_safe(obj: object) -> object:
+    """`obj` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def json_writer(obj: object) -> Callable[[str], None]:
-    """A writer for `write_all_atomic`: indented JSON."""
+    """A writer for `write_all_atomic`: indented, strictly valid JSON (NaN -> null)."""
     def _write(tmp: str) -> None:
         with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=False)
+            json.dump(json_safe(obj), fh, indent=2, sort_keys=False, allow_nan=False)
             fh.write("\n")
     return _write
 

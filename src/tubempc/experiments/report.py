@@ -13,6 +13,25 @@ from tubempc.sim.scenarios import get_scenario
 
 CONTROLLERS = ("std", "tube", "tube-dnn")
 TITLES = {"std": "Std MPC", "tube": "Tube-MPC", "tube-dnn": "Tube-DNN-MPC"}
+PAPER: dict[str, dict[str, dict[str, float]]] = {  # Tables III-IV of the paper (SI units)
+    "dlc-80-0.85": {
+        "std": {"rmse_e_y_m": 0.0970, "max_e_y_m": 0.2006, "rmse_e_phi_rad": 0.0084,
+                "step_time_mean_ms": 6.45},
+        "tube": {"rmse_e_y_m": 0.1023, "max_e_y_m": 0.2049, "rmse_e_phi_rad": 0.0089,
+                 "step_time_mean_ms": 9.97},
+        "tube-dnn": {"rmse_e_y_m": 0.0288, "max_e_y_m": 0.0665, "rmse_e_phi_rad": 0.0011,
+                     "step_time_mean_ms": 24.02},
+    },
+    "dlc-100-0.3": {
+        "std": {"rmse_e_y_m": 0.3315, "max_e_y_m": 0.7746, "rmse_e_phi_rad": 0.0508,
+                "step_time_mean_ms": 5.81},
+        "tube": {"rmse_e_y_m": 0.2636, "max_e_y_m": 0.6747, "rmse_e_phi_rad": 0.0190,
+                 "step_time_mean_ms": 10.36},
+        "tube-dnn": {"rmse_e_y_m": 0.1272, "max_e_y_m": 0.3026, "rmse_e_phi_rad": 0.0095,
+                     "step_time_mean_ms": 25.15},
+    },
+}
+PAPER_REDUCTION_PCT = {"dlc-80-0.85": 71.8, "dlc-100-0.3": 51.7}
 TABLE_ROWS = (  # key, label, scale; the first four are the paper's rows
     ("rmse_e_y_m", "RMSE e_y (10^-2 m)", 100.0),
     ("max_e_y_m", "Max e_y (10^-2 m)", 100.0),
@@ -80,8 +99,6 @@ def _claims(doc: dict) -> list[str]:
 
 def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     """The whole report.md."""
-    from tubempc.experiments.reproduce import PAPER_REDUCTION_PCT
-
     lines = ["# Reproduction of Tables III-IV (He and Zheng, Learning-Augmented Tube MPC)", "",
              f"Plant: our two-track model (docs/method.md); training {config.train.epochs} "
              f"epochs on {config.data.episodes} episodes (seed {config.data.seed}); tube "
@@ -113,7 +130,7 @@ def _evidence(doc: dict) -> list[str]:
         for name, values in preds.items():
             lines.append(f"| {split} | {name} | " + " | ".join(f"{v:.3g}" for v in values) + " |")
     ol = tr.get("open_loop_rmse", {})
-    lines += ["", "10-step open-loop prediction RMSE on test episodes: "
+    lines += ["", f"{len(doc['w_err'])}-step open-loop prediction RMSE on test episodes: "
               + "; ".join(f"{k}: " + ", ".join(f"{v:.3g}" for v in vals)
                           for k, vals in ol.items()) + " (" + ", ".join(COMPONENTS) + ")", ""]
     lines += [f"Disturbance boxes at `{doc['statistic']}` (per step):", "",

@@ -26,6 +26,7 @@ import pandas as pd
 from tubempc.control.bound import load_bound, save_bound
 from tubempc.experiments.artifacts import json_writer, write_all_atomic
 from tubempc.experiments.config import ReproduceConfig, config_to_toml
+from tubempc.experiments.report import CONTROLLERS, PAPER, figure_for, report_markdown
 from tubempc.sim.closed_loop import SimResult, simulate
 from tubempc.sim.scenarios import get_scenario
 from tubempc.vehicle.nominal import NominalSettings
@@ -33,37 +34,23 @@ from tubempc.vehicle.params import VehicleParams
 
 log = logging.getLogger(__name__)
 
-CONTROLLERS = ("std", "tube", "tube-dnn")
-CONTROLLER_TITLES = {"std": "Std MPC", "tube": "Tube-MPC", "tube-dnn": "Tube-DNN-MPC"}
-PAPER: dict[str, dict[str, dict[str, float]]] = {  # Tables III-IV of the paper (SI units)
-    "dlc-80-0.85": {
-        "std": {"rmse_e_y_m": 0.0970, "max_e_y_m": 0.2006, "rmse_e_phi_rad": 0.0084,
-                "step_time_mean_ms": 6.45},
-        "tube": {"rmse_e_y_m": 0.1023, "max_e_y_m": 0.2049, "rmse_e_phi_rad": 0.0089,
-                 "step_time_mean_ms": 9.97},
-        "tube-dnn": {"rmse_e_y_m": 0.0288, "max_e_y_m": 0.0665, "rmse_e_phi_rad": 0.0011,
-                     "step_time_mean_ms": 24.02},
-    },
-    "dlc-100-0.3": {
-        "std": {"rmse_e_y_m": 0.3315, "max_e_y_m": 0.7746, "rmse_e_phi_rad": 0.0508,
-                "step_time_mean_ms": 5.81},
-        "tube": {"rmse_e_y_m": 0.2636, "max_e_y_m": 0.6747, "rmse_e_phi_rad": 0.0190,
-                 "step_time_mean_ms": 10.36},
-        "tube-dnn": {"rmse_e_y_m": 0.1272, "max_e_y_m": 0.3026, "rmse_e_phi_rad": 0.0095,
-                     "step_time_mean_ms": 25.15},
-    },
-}
-PAPER_REDUCTION_PCT = {"dlc-80-0.85": 71.8, "dlc-100-0.3": 51.7}
 FIGURES = {"dlc-80-0.85": "fig2.png", "dlc-100-0.3": "fig3.png"}
+KEYED_DEPENDENCIES = ("numpy", "scipy", "daqp", "numba", "torch", "safetensors")
 
 
 def code_fingerprint() -> str:
-    """SHA-256 of the package's source files: any code change invalidates every stage."""
+    """SHA-256 of the package's source files outside `experiments/` (reporting, plotting and
+    the CLI do not change an artefact) and of the numerical dependencies' versions: any change
+    there redoes every stage."""
     h = hashlib.sha256()
     root = Path(str(resources.files("tubempc")))
     for p in sorted(root.rglob("*.py")):
-        h.update(str(p.relative_to(root)).encode())
-        h.update(p.read_bytes())
+        rel = p.relative_to(root)
+        if rel.parts[0] != "experiments":
+            h.update(str(rel).encode())
+            h.update(p.read_bytes())
+    deps = versions()
+    h.update(json.dumps({k: deps[k] for k in KEYED_DEPENDENCIES}).encode())
     return h.hexdigest()
 
 
@@ -168,7 +155,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     note("train", s, c)
     model = load_model(model_path, nominal, params)
     w_phys = load_bound(w_phys_path)
-    upstream = (_file_hash(w_phys_path), _file_hash(model_path))
+    upstream = {"std": (), "tube": (_file_hash(w_phys_path),),
+                "tube-dnn": (_file_hash(model_path),)}
     options = {"std": {},
                "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
                         "lqr": ctrl_cfg.lqr},
@@ -185,13 +173,13 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                                   get_scenario(scenario)), tmp)
 
         path, s, c = _stage(stages, f"simulate-{ctrl}-{scenario}",
-                            _key("simulate", ctrl, scenario, asdict(ctrl_cfg), upstream, code),
+                            _key("simulate", ctrl, scenario, asdict(ctrl_cfg), upstream[ctrl],
+                                 code),
                             ".npz", run, force)
         note("simulate", s, c)
         results.setdefault(scenario, {})[ctrl] = _load_result(path, ctrl, scenario)
 
     log.info("stage 5/5: report")
-    from tubempc.experiments.report import figure_for, report_markdown
 
     w_err = w_err_of(model, str(model_path))
     doc: dict[str, object] = {
@@ -204,7 +192,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
         "statistic": ctrl_cfg.statistic,
         "hashes": {"code": code, "dataset": dataset.content_hash,
-                   "w_phys": upstream[0], "model": upstream[1]},
+                   "w_phys": upstream["tube"][0], "model": upstream["tube-dnn"][0]},
         "versions": versions(),
         "stage_seconds": seconds,
         "cached_stages": sorted(set(cached)),

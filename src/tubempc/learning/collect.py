@@ -170,13 +170,15 @@ class EpisodeData:
     lost_control: bool  # the car left the task; the record ends where it did
 
 
-def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0)) -> EpisodeData:
-    """Simulate one episode with the default Std MPC plus excitation."""
+def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0),
+                nominal: NominalSettings = NominalSettings(),
+                params: VehicleParams = VehicleParams()) -> EpisodeData:
+    """Simulate one episode with the Std MPC (of `nominal`, `params`) plus excitation."""
     from tubempc.control import make_controller
     from tubempc.sim.closed_loop import simulate
 
-    controller = ExcitedController(make_controller("std"), spec.excitation_rad, hold_s,
-                                   spec.seed)
+    controller = ExcitedController(make_controller("std", nominal=nominal, params=params),
+                                   spec.excitation_rad, hold_s, spec.seed)
     result = simulate(controller, spec.scenario)
     log_ = result.log
     x = log_[["e_y", "e_phi", "v_y", "r"]].to_numpy()
@@ -192,7 +194,9 @@ def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0)) -> 
 
 
 def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
-                 hold_s: tuple[float, float] = (0.2, 1.0), progress: bool = True
+                 hold_s: tuple[float, float] = (0.2, 1.0),
+                 nominal: NominalSettings = NominalSettings(),
+                 params: VehicleParams = VehicleParams(), progress: bool = True
                  ) -> list[EpisodeData]:
     """All episodes, in the order of `specs`, on `workers` processes (1: in this process)."""
     require(isinstance(workers, int) and workers >= 1, "workers",
@@ -202,13 +206,14 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
         if workers == 1:
             out = []
             for spec in specs:
-                out.append(run_episode(spec, hold_s))
+                out.append(run_episode(spec, hold_s, nominal, params))
                 bar.update()
             return out
         # fork: works from scripts without a __main__ guard; the workers never use torch
         ctx = multiprocessing.get_context("fork")
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = [pool.submit(run_episode, spec, hold_s) for spec in specs]
+            futures = [pool.submit(run_episode, spec, hold_s, nominal, params)
+                       for spec in specs]
             for _ in concurrent.futures.as_completed(futures):
                 bar.update()
             return [f.result() for f in futures]
@@ -240,7 +245,8 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
     from tubempc import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
-    data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, progress=progress)
+    data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,
+                        params=params, progress=progress)
     w = np.vstack([one_step_mismatch(d, nominal, params) for d in data])
     provenance = {
         "what": "componentwise statistics of |x_{k+1} - A_d x_k - B_d u_k - E_d rho_k| "

@@ -99,7 +99,8 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
     from tubempc import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
-    data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, progress=progress)
+    data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,
+                        params=params, progress=progress)
     parts = [episode_rows(d, nominal, params) for d in data]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in ARRAYS}
     meta: dict[str, object] = {

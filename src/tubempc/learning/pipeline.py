@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tubempc.control.bound import DisturbanceBound, bound_from_doc, bound_to_doc
+from tubempc.control.condensed import MPCWeights
 from tubempc.control.tube import DEFAULT_STATISTIC
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.dataset import Dataset
@@ -45,7 +46,8 @@ def _rmse(e: np.ndarray) -> list[float]:
 def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
                 nominal: NominalSettings = NominalSettings(),
                 params: VehicleParams = VehicleParams(), *, alpha: float = DEFAULT_ALPHA,
-                statistic: str = DEFAULT_STATISTIC, N_p: int = 10, progress: bool = True
+                statistic: str = DEFAULT_STATISTIC, N_p: int = MPCWeights().N_p,
+                progress: bool = True
                 ) -> tuple[ResidualModel, TrainingReport]:
     """Train on the training episodes, keep the best-validation epoch, estimate W_err per
     horizon step from the validation episodes with the closed loop's filtering (alpha), and

@@ -55,23 +55,33 @@ def filter_horizon(previous: np.ndarray | None, w_hat: np.ndarray, alpha: float)
 def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, alpha: float,
                     N_p: int) -> np.ndarray:
     """w_{k+i} - W_f(k)[i] on the episodes of the `rows` mask, emulating the loop on the
-    recorded plans (plan age 1; `model` None: the zero predictor, i.e. the raw w); (m, N_p, 4)
-    for the m steps whose whole horizon lies inside their episode."""
+    recorded plans: from k = 0 with the filter at rest, features along the latest solved plan
+    shifted by its age (none at the start or once it has run out, as in the controller);
+    `model` None: the zero predictor (the raw w). (m, N_p, 4) for the m steps whose whole
+    horizon lies inside their episode."""
     check_alpha(alpha)
     out = []
     for ep in np.unique(ds.episode[rows]):
         idx = np.flatnonzero(ds.episode == ep)
         xi, w = ds.xi[idx], ds.w[idx]
-        prev = None
-        for k in range(1, len(idx)):
+        prev, plan_at = None, None  # filter state; row of the latest solved plan
+        for k in range(len(idx)):
             if model is None:
                 W_f = np.zeros((N_p, N_X))
             else:
-                feats = horizon_features(xi[k, :N_X], ds.plan_x[idx[k - 1]],
-                                         ds.plan_u[idx[k - 1]], 1, 0.0, xi[k, Feature.V_X],
-                                         xi[k, Feature.MU], N_p)
+                plan = None if plan_at is None else (ds.plan_x[idx[plan_at]],
+                                                     ds.plan_u[idx[plan_at]])
+                age = 0 if plan_at is None else k - plan_at
+                if plan is not None and age > plan[1].shape[0]:
+                    plan = None  # the plan has run out and was dropped (CondensedMPC)
+                u_prev = xi[k - 1, Feature.DELTA_F] if k > 0 else 0.0  # applied command
+                feats = horizon_features(xi[k, :N_X], None if plan is None else plan[0],
+                                         None if plan is None else plan[1], age, u_prev,
+                                         xi[k, Feature.V_X], xi[k, Feature.MU], N_p)
                 W_f = filter_horizon(prev, model.predict32(feats), alpha)
                 prev = W_f
+            if np.isfinite(ds.plan_x[idx[k]]).all():  # solved at k (fallback plans have NaN)
+                plan_at = k
             if k + N_p <= len(idx):
                 out.append(w[k:k + N_p] - W_f)
     return np.array(out).reshape(-1, N_p, N_X)

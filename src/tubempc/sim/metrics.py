@@ -78,21 +78,21 @@ def compute_metrics(log: pd.DataFrame, controller: Controller, scenario: Scenari
                            yaw_rate_factor=c.yaw_rate_factor)
 
 
-def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube]
-                     ) -> tuple[float, np.ndarray]:
+def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube],
+                     planned: np.ndarray) -> tuple[float, np.ndarray]:
     """Whether the realised error x_{k+i} - x_bar_{k+i|k} lies in the predicted X~_i.
 
-    x (T, 4) measured states, plans (T, N_p+1, 4) the nominal predictions (NaN where a plan
-    had ended), tubes (T,) the tube used at each step. Returns the share of steps k whose
-    errors lie inside at every checkable i = 1..N_p, and the share per i (N_p,). Exact
-    membership: quick accept by the least-norm generator weights, quick reject outside the
-    interval hull, otherwise an LP.
+    x (T, 4) measured states, plans (T, N_p+1, 4) the nominal predictions, tubes (T,) the tube
+    used at each step, planned (T,) bool: the step solved its own QP (x_bar_k = x_k; fallback
+    steps are skipped). Returns the share of planned steps whose errors lie inside at every
+    checkable i = 1..N_p, and the share per i (N_p,). Exact membership: quick accept by the
+    least-norm generator weights, quick reject outside the interval hull, otherwise an LP.
     """
     T, N = len(x), plans.shape[1] - 1
     inside_all = np.ones(T, dtype=bool)
     counted = np.zeros(T, dtype=bool)
     hits, totals = np.zeros(N), np.zeros(N)
-    for k in range(T):
+    for k in np.flatnonzero(planned):
         for i in range(1, min(N, T - 1 - k) + 1):
             e = x[k + i] - plans[k, i]
             if not np.isfinite(e).all():
@@ -120,7 +120,8 @@ def tube_metrics(log: pd.DataFrame, plans: np.ndarray, tubes: Sequence[Tube], re
     and the last horizon step (states i = 1 and N_p; inputs and increments j = 1 and N_c - 1),
     at the reference speed `v_x` [m/s] and friction `mu`; delta_max, du_max [rad] untightened."""
     x = log[["e_y", "e_phi", "v_y", "r"]].to_numpy()
-    share, per_step = tube_containment(x, plans, tubes)
+    share, per_step = tube_containment(x, plans, tubes,
+                                       (log["fallback"] == Fallback.NONE).to_numpy())
     yaw = constraints.yaw_rate_bound(mu, v_x)
     m = reference.state_margin  # (N_p, 2): e_y and r at i = 1..N_p
     j1 = min(1, len(reference.input_margin) - 1)
