@@ -93,3 +93,18 @@ def test_tube_dnn_completes_the_evaluation_scenarios(scenario, small_model_file)
     assert m["controller"] == "tube-dnn" and 0 <= m["tube_containment"] <= 1
     for key in ("violation_steps", "slack_steps", "fallback_steps", "infeasible_steps"):
         assert 0 <= m[key] <= m["steps"]
+
+
+def test_packaged_model_matches_the_current_model_settings():
+    """The shipped model loads under the default nominal settings and vehicle parameters (the
+    loader refuses any mismatch), carries its W_err and provenance, and drives the loop."""
+    from tubempc.control.tube_dnn import default_model_path
+    from tubempc.learning.model_file import load_model
+    from tubempc.vehicle import NominalSettings, VehicleParams
+
+    model = load_model(default_model_path(), NominalSettings(), VehicleParams())
+    assert model.info.config.hidden == (256, 256, 256) and model.info.config.epochs == 1000
+    assert w_err_of(model, "packaged").rows == 10
+    assert {"dataset", "rmse", "coverage_test"} <= set(model.info.provenance)
+    ctrl = make_controller("tube-dnn")
+    assert np.isfinite(ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).steering)

@@ -1,7 +1,9 @@
 """Design sweeps on the tuning scenarios only (never the evaluation ones).
 
 `python -m tubempc.experiments.tuning preview` prints the preview-time sweep of docs/method.md,
-`python -m tubempc.experiments.tuning tube` the sweep that chose the tube's statistic and LQR.
+`python -m tubempc.experiments.tuning tube` the sweep that chose the tube's statistic and LQR,
+`python -m tubempc.experiments.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
+training episodes on the residual's held-out error and on W_err.
 """
 
 from __future__ import annotations
@@ -97,10 +99,53 @@ def _print_tube() -> None:
           else f"statistic {best['statistic']}, R {best['R']:g}")
 
 
+def dataset_size_sweep(data_file: str, epochs: int = 100,
+                       shares: Sequence[float] = (0.125, 0.25, 0.5, 1.0)
+                       ) -> list[dict[str, float]]:
+    """Train on the first share of the training episodes (validation and test fixed): held-out
+    one-step RMSE of e_y and v_y, best epoch, and W_err (q90) of e_y at i = 0 and N_p - 1."""
+    from dataclasses import replace
+
+    from tubempc.learning.config import TrainingConfig
+    from tubempc.learning.dataset import load_dataset
+    from tubempc.learning.pipeline import train_model
+    from tubempc.vehicle.params import VehicleParams
+
+    ds = load_dataset(data_file, NominalSettings(), VehicleParams())
+    train_eps = list(ds.meta["splits"]["train"])  # type: ignore[index]
+    rows = []
+    for share in shares:
+        n = max(1, round(share * len(train_eps)))
+        splits = dict(ds.meta["splits"], train=train_eps[:n])  # type: ignore[arg-type]
+        sub = replace(ds, meta=dict(ds.meta, splits=splits))
+        model, report = train_model(sub, TrainingConfig(epochs=epochs), progress=False)
+        w = report.w_err.w_bar["q90"]
+        rows.append({"episodes": n, "samples": report.samples["train"],
+                     "best_epoch": model.info.history.best_epoch,
+                     "test_rmse_e_y_m": report.rmse["test"]["network"][0],
+                     "test_rmse_v_y_m_s": report.rmse["test"]["network"][2],
+                     "w_err_e_y_i0_m": float(w[0, 0]), "w_err_e_y_iN_m": float(w[-1, 0])})
+    return rows
+
+
+def _print_datasize(argv: Sequence[str]) -> None:
+    rows = dataset_size_sweep(argv[0], int(argv[1]) if len(argv) > 1 else 100)
+    print("| training episodes | samples | best epoch | test RMSE e_y [mm] | test RMSE v_y [mm/s] "
+          "| W_err e_y i=0 [cm] | W_err e_y i=N_p-1 [cm] |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['episodes']} | {r['samples']} | {r['best_epoch']} "
+              f"| {1e3 * r['test_rmse_e_y_m']:.2f} | {1e3 * r['test_rmse_v_y_m_s']:.2f} "
+              f"| {100 * r['w_err_e_y_i0_m']:.2f} | {100 * r['w_err_e_y_iN_m']:.2f} |")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    """Print the sweep named on the command line (`preview` or `tube`) as a markdown table."""
-    which = (sys.argv[1:] if argv is None else list(argv)) or ["preview"]
-    {"preview": _print_preview, "tube": _print_tube}[which[0]]()
+    """Print the sweep named on the command line (`preview`, `tube`, `datasize`)."""
+    args = list(sys.argv[1:] if argv is None else argv) or ["preview"]
+    if args[0] == "datasize":
+        _print_datasize(args[1:])
+        return
+    {"preview": _print_preview, "tube": _print_tube}[args[0]]()
 
 
 if __name__ == "__main__":

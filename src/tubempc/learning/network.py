@@ -79,6 +79,10 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
     X_val, Y_val = _tensor(xi_scaler.apply(xi_val)), _tensor(w_scaler.apply(w_val))
     n = X.shape[0]
 
+    # Late in training Adam's moment estimates and many gradients fall into the float32
+    # subnormal range, where this CPU is ~100x slower (measured); flush them to zero. This is
+    # a process-wide torch setting, left on (it only affects values below 1.2e-38).
+    torch.set_flush_denormal(True)
     bar = trange(config.epochs, desc="residual MLP", unit="epoch", disable=not progress)
     with torch.random.fork_rng(devices=[]), bar:
         torch.manual_seed(config.seed)
