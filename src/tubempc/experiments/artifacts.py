@@ -11,6 +11,9 @@ from pathlib import Path
 
 from tubempc.errors import InvalidInputError
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)  # read the process umask (there is no getter)
+
 
 def check_output_dir(path: str | os.PathLike[str], name: str = "--out") -> Path:
     """Check, without creating anything, that `path` is or can become a writable folder."""
@@ -40,6 +43,7 @@ def write_all_atomic(files: dict[Path, Callable[[str], None]]) -> None:
             fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.",
                                        suffix=".part")
             os.close(fd)
+            os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 would survive the rename
             tmps[target] = tmp
             write(tmp)
         for target, tmp in tmps.items():

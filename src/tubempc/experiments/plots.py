@@ -20,16 +20,17 @@ def tracking_figure(results: Sequence[SimResult], title: str = "") -> Figure:
     s = np.linspace(0.0, path.length, 2000)
     ref = path.position(s)
     ax[0, 0].plot(ref[:, 0], ref[:, 1], "k--", lw=1.0, label="reference")
+    colour = {id(res): f"C{n}" for n, res in enumerate(results)}  # one colour per controller
     for res in results:
-        log = res.log
+        log, c = res.log, colour[id(res)]
         t = log["t"]
-        ax[0, 0].plot(log["X"], log["Y"], label=res.controller)
-        ax[0, 1].plot(t, 100 * log["e_y"], label=f"{res.controller} preview")
-        ax[0, 1].plot(t, 100 * log["e_y_cg"], ls=":", label=f"{res.controller} CG")
-        ax[1, 0].plot(t, 100 * log["e_phi"], label=res.controller)
-        ax[1, 1].plot(t, np.degrees(log["delta"]), label=res.controller)
-        ax[2, 0].plot(t, log["r"], label=res.controller)
-        ax[2, 1].plot(t, log["a_y"], label=res.controller)
+        ax[0, 0].plot(log["X"], log["Y"], c, label=res.controller)
+        ax[0, 1].plot(t, 100 * log["e_y"], c, label=f"{res.controller} preview")
+        ax[0, 1].plot(t, 100 * log["e_y_cg"], c, ls=":", label=f"{res.controller} CG")
+        ax[1, 0].plot(t, 100 * log["e_phi"], c, label=res.controller)
+        ax[1, 1].plot(t, np.degrees(log["delta"]), c, label=res.controller)
+        ax[2, 0].plot(t, log["r"], c, label=res.controller)
+        ax[2, 1].plot(t, log["a_y"], c, label=res.controller)
     labels = [("X [m]", "Y [m]", "path"), ("t [s]", "e_y [cm]", "lateral error"),
               ("t [s]", "e_phi [1e-2 rad]", "heading error at the preview point"),
               ("t [s]", "delta_f [deg]", "road-wheel steering angle"),
@@ -37,8 +38,8 @@ def tracking_figure(results: Sequence[SimResult], title: str = "") -> Figure:
     for res in tubes:  # the reachable sets X~_i over the horizon (median over the episode)
         i = np.arange(res.tube_half_width.shape[1])
         half = np.median(res.tube_half_width, axis=0)
-        ax[3, 0].plot(i, 100 * half[:, 0], marker="o", label=res.controller)
-        ax[3, 1].plot(i, half[:, 3], marker="o", label=res.controller)
+        ax[3, 0].plot(i, 100 * half[:, 0], colour[id(res)], marker="o", label=res.controller)
+        ax[3, 1].plot(i, half[:, 3], colour[id(res)], marker="o", label=res.controller)
     if tubes:
         labels += [("horizon step i", "half width [cm]", "tube X~_i: e_y"),
                    ("horizon step i", "half width [rad/s]", "tube X~_i: yaw rate")]

@@ -5,8 +5,10 @@ xi (n, 7) -> standardise -> [Linear, ReLU] x L -> Linear -> standardised w (n, 4
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -79,12 +81,8 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
     X_val, Y_val = _tensor(xi_scaler.apply(xi_val)), _tensor(w_scaler.apply(w_val))
     n = X.shape[0]
 
-    # Late in training Adam's moment estimates and many gradients fall into the float32
-    # subnormal range, where this CPU is ~100x slower (measured); flush them to zero. This is
-    # a process-wide torch setting, left on (it only affects values below 1.2e-38).
-    torch.set_flush_denormal(True)
     bar = trange(config.epochs, desc="residual MLP", unit="epoch", disable=not progress)
-    with torch.random.fork_rng(devices=[]), bar:
+    with torch.random.fork_rng(devices=[]), bar, _subnormals_flushed():
         torch.manual_seed(config.seed)
         model = build_mlp(config.hidden)
         optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -122,6 +120,19 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
     params = [p.numpy() for p in best]
     layers = tuple(_frozen_layer(W, b) for W, b in zip(params[::2], params[1::2], strict=True))
     return TrainedModel(layers, xi_scaler, w_scaler, config, history)
+
+
+@contextlib.contextmanager
+def _subnormals_flushed() -> Iterator[None]:
+    """Late in training Adam's moment estimates and many gradients fall into the float32
+    subnormal range, where this CPU is ~100x slower (measured); flush them to zero while
+    training. The setting is process-wide (it also changes NumPy's arithmetic), so it is
+    switched back off afterwards (off is the default; torch has no getter)."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def _check_pair(xi: np.ndarray, w: np.ndarray, name: str, min_rows: int
