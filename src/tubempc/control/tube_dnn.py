@@ -21,7 +21,7 @@ from tubempc.control.tube import TubeMPC, TubeMPCConfig
 from tubempc.errors import require
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
-from tubempc.learning.model_file import load_model
+from tubempc.learning.model_file import check_compatible, load_model
 from tubempc.learning.pipeline import w_err_of
 from tubempc.learning.residual import filter_horizon, horizon_features
 from tubempc.vehicle.nominal import NominalSettings
@@ -40,13 +40,7 @@ class TubeDNNConfig(TubeMPCConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         check_alpha(self.alpha)
-        info = self.model.info
-        for key in ("Ts", "t_pre", "preview_kinematics"):
-            require(getattr(info.settings, key) == getattr(self.nominal, key), "model",
-                    f"trained for {key} = {getattr(info.settings, key)!r}, the controller "
-                    f"uses {getattr(self.nominal, key)!r}")
-        require(info.params_hash == self.params.fingerprint(), "model",
-                "trained for other vehicle parameters")
+        check_compatible(self.model.info, self.nominal, self.params)
         trained_alpha = self.bound.provenance.get("alpha")
         require(trained_alpha is None or math.isclose(float(trained_alpha), self.alpha), "alpha",
                 f"the model's W_err was estimated with alpha = {trained_alpha}; "

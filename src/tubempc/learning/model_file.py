@@ -85,7 +85,7 @@ def load_model(path: str | os.PathLike[str], expected_settings: NominalSettings,
             raise InvalidInputError("not a regular file" if path.exists() else "no such file")
         metadata, tensors = _read(path)
         info = _parse_metadata(metadata)
-        _check_compatible(info, expected_settings, expected_params)
+        check_compatible(info, expected_settings, expected_params)
         return _build(tensors, info)
     except InvalidInputError as exc:
         raise InvalidInputError(f"model file {path}: {exc}") from None
@@ -141,7 +141,8 @@ def _object(header: dict[str, Any], key: str) -> dict[str, Any]:
     return header[key]
 
 
-def _check_compatible(info: ModelInfo, settings: NominalSettings, params: VehicleParams) -> None:
+def check_compatible(info: ModelInfo, settings: NominalSettings, params: VehicleParams) -> None:
+    """Refuse a model trained for other nominal-model settings or vehicle parameters."""
     for f in dataclasses.fields(NominalSettings):
         trained, expected = getattr(info.settings, f.name), getattr(settings, f.name)
         require(trained == expected, f.name,

@@ -98,8 +98,7 @@ def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube],
             if not np.isfinite(e).all():
                 continue
             z = tubes[k].sets[i]
-            _, hi = z.interval_hull()
-            if (np.abs(e) > hi + 1e-12).any():
+            if (np.abs(e) > tubes[k].half_width[i] + 1e-12).any():  # outside the interval hull
                 ok = False
             else:
                 xi = np.linalg.lstsq(z.G, e, rcond=None)[0]
