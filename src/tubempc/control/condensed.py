@@ -21,7 +21,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from tubempc.control.qp import DAQP_INF, SOLVERS, QPStatus, Solver, solve_qp_stacked
+from tubempc.control.qp import (
+    DAQP_INF,
+    SOLVERS,
+    DAQPWorkspace,
+    QPStatus,
+    Solver,
+    solve_qp_stacked,
+)
 from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.nominal import N_U, N_X, TrackingState
 
@@ -182,6 +189,7 @@ class CondensedQP:
     forced: np.ndarray  # (4 (N_p+1) + N_c, n_z) response of [x_pred, u] to z
     K_unc: np.ndarray  # (N_c, one) unconstrained minimiser dU = K_unc [x0, u_prev, W, Rho]
     layout: _Layout
+    workspace: DAQPWorkspace  # H_z and A_z set up once (the only mutable part: solver state)
 
     def solve(self, x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,
               du_max: float | np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, y_lo: np.ndarray,
@@ -212,8 +220,11 @@ class CondensedQP:
         if not (math.isfinite(q @ q) and du.min() > 0):  # w, rho or a wrong-signed inf bound
             _name_bad_argument(x0, u_prev, w, rho, u_lo, u_hi, y_lo, y_hi, du)
         out = self.fused @ q  # gradient Eq. (19b), bounds and free response Eq. (15) at once
-        res = solve_qp_stacked(self.H_z, out[:L.upper], self.A_z, out[L.upper:L.lower],
-                               out[L.lower:L.tail], solver)
+        if solver == "daqp":
+            res = self.workspace.solve(out[:L.upper], out[L.upper:L.lower], out[L.lower:L.tail])
+        else:
+            res = solve_qp_stacked(self.H_z, out[:L.upper], self.A_z, out[L.upper:L.lower],
+                                   out[L.lower:L.tail], solver)
         tail = out[L.tail:] + self.forced @ res.z
         return MPCSolution(res.z[:L.N_c], tail[L.n_x_pred:],
                            tail[:L.n_x_pred].reshape(L.N_p + 1, N_X), res.z[L.N_c:],
@@ -318,9 +329,9 @@ def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
     K_unc = -scipy.linalg.cho_solve(chol, grad)  # dU = -H^{-1} f, Eq. (18)
     for a in (H, F, forced, K_unc):
         a.setflags(write=False)
+    H_z, A_z = np.ascontiguousarray(H_z), np.ascontiguousarray(A_z)
     return CondensedQP(weights, Lf, states, scale, float(slack_linear), float(slack_quadratic),
-                       H, np.ascontiguousarray(H_z), np.ascontiguousarray(A_z), F, forced,
-                       K_unc, L)
+                       H, H_z, A_z, F, forced, K_unc, L, DAQPWorkspace(H_z, A_z))
 
 
 def _model_arrays(A_d: np.ndarray, B_d: np.ndarray,

@@ -17,7 +17,7 @@ from typing import Literal
 import daqp
 import numpy as np
 
-from tubempc.errors import require
+from tubempc.errors import NumericalError, require
 
 _log = logging.getLogger(__name__)
 
@@ -89,6 +89,40 @@ def solve_qp_stacked(H: np.ndarray, f: np.ndarray, A: np.ndarray, upper: np.ndar
     return _solve_quadprog(H, f, A, upper, lower)
 
 
+class DAQPWorkspace:
+    """A DAQP model set up once for a fixed H (n, n) and A (m, n), for the hot path.
+
+    `solve(f, upper, lower)` (layout of `solve_qp_stacked`) reuses the factorisation of H made
+    at set-up and starts every solve from the empty active set, so the result does not depend
+    on earlier solves and equals `solve_qp_stacked(..., "daqp")` to rounding. Mutable solver
+    state: one workspace per QP and thread.
+    """
+
+    def __init__(self, H: np.ndarray, A: np.ndarray) -> None:
+        n, m = H.shape[0], A.shape[0]
+        self._n, self._m = n, m
+        self._cold = np.zeros(n + m, dtype=np.int32)  # sense 0: inactive inequality
+        self._model = daqp.Model()
+        upper = np.full(n + m, DAQP_INF)
+        exitflag, _ = self._model.setup(H, np.zeros(n), A, upper, -upper)
+        if exitflag < 0:
+            raise NumericalError(f"DAQP set-up failed (exit flag {exitflag}): H must be "
+                                 "symmetric positive definite")
+        self._model.settings = {"primal_tol": DAQP_PRIMAL_TOL}
+
+    def solve(self, f: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> QPResult:
+        """Solve with new f (n,) and bounds (n + m,); preconditions of `solve_qp_stacked`."""
+        n, m = self._n, self._m
+        t0 = time.perf_counter()
+        try:
+            self._model.update(f=f, bupper=upper, blower=lower, sense=self._cold)
+            z, _, exitflag, info = self._model.solve()
+        except Exception as exc:  # a solver error is a status, not an exception
+            _log.debug("daqp raised %r", exc)
+            return _unsolved(n, m, QPStatus.FAILED, 0, time.perf_counter() - t0)
+        return _daqp_result(z, exitflag, info, n, m, time.perf_counter() - t0)
+
+
 def _solve_daqp(H: np.ndarray, f: np.ndarray, A: np.ndarray, upper: np.ndarray,
                 lower: np.ndarray) -> QPResult:
     n, m = f.shape[0], A.shape[0]
@@ -98,7 +132,11 @@ def _solve_daqp(H: np.ndarray, f: np.ndarray, A: np.ndarray, upper: np.ndarray,
     except Exception as exc:  # a solver error is a status, not an exception
         _log.debug("daqp raised %r", exc)
         return _unsolved(n, m, QPStatus.FAILED, 0, time.perf_counter() - t0)
-    elapsed = time.perf_counter() - t0
+    return _daqp_result(z, exitflag, info, n, m, time.perf_counter() - t0)
+
+
+def _daqp_result(z: np.ndarray, exitflag: int, info: dict, n: int, m: int,
+                 elapsed: float) -> QPResult:
     iterations = info["iterations"]
     if exitflag != _DAQP_OPTIMAL:
         status = QPStatus.INFEASIBLE if exitflag == _DAQP_INFEASIBLE else QPStatus.FAILED

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -13,6 +14,9 @@ from tubempc.control.qp import SOLVERS, QPStatus
 from tubempc.errors import require
 from tubempc.vehicle.nominal import NominalSettings, TrackingState
 from tubempc.vehicle.params import GRAVITY, VehicleParams, check_positive
+
+if TYPE_CHECKING:
+    from tubempc.control.tube import Tube
 
 CONSTRAINED_STATES = (TrackingState.E_Y, TrackingState.R)
 YAW_RATE_SCALE = 0.1  # [rad/s] slack normalisation of the yaw-rate bound
@@ -61,6 +65,19 @@ class MPCConfig:
         return cls(**options)  # type: ignore[arg-type]
 
 
+@dataclass(frozen=True, eq=False)
+class SpeedPoint:
+    """What a condensed-QP controller precomputes for one grid speed; arrays are read-only."""
+
+    qp: CondensedQP
+    u_lo: np.ndarray  # (N_c,) [rad] steering bounds (tightened for a tube controller)
+    u_hi: np.ndarray  # (N_c,) [rad]
+    du_max: np.ndarray  # (N_c,) [rad] increment bound per step
+    state_margin: np.ndarray  # (N_p, n_c) taken off the state bounds (zero without a tube)
+    floored: bool  # an input or increment bound is held at the authority floor
+    tube: Tube | None = None
+
+
 class CondensedMPC:
     """Shared machinery of the condensed-QP controllers: QP cache per speed, bounds, fallbacks."""
 
@@ -70,7 +87,7 @@ class CondensedMPC:
         self.config = config
         self.nominal = config.nominal
         self.params = config.params
-        self._qps: dict[int, CondensedQP] = {}
+        self._points: dict[int, SpeedPoint] = {}
         self._plan: MPCSolution | None = None
         self._plan_age = 0
 
@@ -78,18 +95,51 @@ class CondensedMPC:
         """Forget the previous plan."""
         self._plan, self._plan_age = None, 0
 
+    def prepare(self, v_lo: float, v_hi: float) -> None:
+        """Build the speed points from `v_lo` to `v_hi` [m/s] now rather than in a step."""
+        grid = self.config.speed_grid
+        for key in range(round(v_lo / grid), round(v_hi / grid) + 1):
+            self._point(key)
+
+    def point_at(self, v_x: float) -> SpeedPoint:
+        """The precomputed QP and bounds at `v_x` [m/s] rounded to the speed grid."""
+        key = round(v_x / self.config.speed_grid)
+        point = self._points.get(key)
+        return self._point(key) if point is None else point
+
     def qp_at(self, v_x: float) -> CondensedQP:
         """The condensed QP of the nominal model at `v_x` rounded to the speed grid."""
-        key = round(v_x / self.config.speed_grid)
-        qp = self._qps.get(key)
-        if qp is None:
-            model = self.nominal.model(key * self.config.speed_grid, self.params)
-            bound = self.config.constraints.corridor
-            qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, self.config.weights,
-                                    CONSTRAINED_STATES, self.config.slack_linear,
-                                    self.config.slack_quadratic, (bound, YAW_RATE_SCALE))
-            self._qps[key] = qp
-        return qp
+        return self.point_at(v_x).qp
+
+    def _point(self, key: int) -> SpeedPoint:
+        point = self._points.get(key)
+        if point is None:
+            point = self._points[key] = self._build_point(key * self.config.speed_grid)
+        return point
+
+    def _build_qp(self, v_x: float) -> CondensedQP:
+        model = self.nominal.model(v_x, self.params)
+        return build_condensed_qp(model.A_d, model.B_d, model.E_d, self.config.weights,
+                                  CONSTRAINED_STATES, self.config.slack_linear,
+                                  self.config.slack_quadratic,
+                                  (self.config.constraints.corridor, YAW_RATE_SCALE))
+
+    def _build_point(self, v_x: float) -> SpeedPoint:
+        """The untightened point (Std MPC); the tube controllers override this."""
+        w, p = self.config.weights, self.params
+        u_hi = _read_only(np.full(w.N_c, p.delta_max))
+        du_max = _read_only(np.full(w.N_c, p.delta_rate_max * self.nominal.Ts))
+        margin = _read_only(np.zeros((w.N_p, len(CONSTRAINED_STATES))))
+        return SpeedPoint(self._build_qp(v_x), _read_only(-u_hi), u_hi, du_max, margin, False)
+
+    def bounds(self, obs: Observation, point: SpeedPoint
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """u_lo, u_hi (N_c,), y_lo, y_hi (N_p, n_c), du_max (N_c,) and the floor flag at
+        `point`: the hot path of `nominal_bounds` / `TubeMPC.tightened_bounds` (tested equal)."""
+        c = self.config.constraints
+        y_hi = np.array((c.corridor, c.yaw_rate_bound(obs.mu, obs.v_x))) - point.state_margin
+        np.maximum(y_hi, 0.0, out=y_hi)  # an exhausted corridor becomes the point 0
+        return point.u_lo, point.u_hi, -y_hi, y_hi, point.du_max, point.floored
 
     def nominal_bounds(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                         np.ndarray, float]:
@@ -107,7 +157,7 @@ class CondensedMPC:
         """The first planned input if the QP was solved; else the shifted previous plan while
         one lasts (plus K (x_k - x_bar_{k|k-1}) when an ancillary gain K (1, 4) is given), else
         `fallback_feedback`; every fallback is recorded in the diagnostics."""
-        slack = float(np.max(sol.slack)) if sol.slack.size else 0.0
+        slack = float(sol.slack.max()) if sol.slack.size else 0.0
         if sol.status == QPStatus.SOLVED:
             self._plan, self._plan_age = sol, 0
             steering, fallback, x_pred = float(sol.u[0]), Fallback.NONE, sol.x_pred
@@ -129,7 +179,8 @@ class CondensedMPC:
             self._plan = None
             steering, fallback, x_pred, slack = fallback_feedback, no_plan, sol.x_pred, math.nan
             u_plan = sol.u
-        diag = Diagnostics(sol.solve_time_s, sol.status, sol.iterations, int(sol.active.sum()),
+        diag = Diagnostics(sol.solve_time_s, sol.status, sol.iterations,
+                           int(np.count_nonzero(sol.active)),
                            slack, fallback, x_pred, floored, u_plan)
         return Command(steering, diag)
 
@@ -141,11 +192,16 @@ class StdMPC(CondensedMPC):
 
     def step(self, obs: Observation) -> Command:
         """Solve the condensed QP at the measured state; hold the last command on failure."""
-        qp = self.qp_at(obs.v_x)
-        u_lo, u_hi, y_lo, y_hi, du_max = self.nominal_bounds(obs)
-        sol = qp.solve(obs.x, obs.u_prev, None, obs.rho, du_max, u_lo, u_hi, y_lo, y_hi,
-                       self.config.solver)
+        point = self.point_at(obs.v_x)
+        u_lo, u_hi, y_lo, y_hi, du_max, _ = self.bounds(obs, point)
+        sol = point.qp.solve(obs.x, obs.u_prev, None, obs.rho, du_max, u_lo, u_hi, y_lo, y_hi,
+                             self.config.solver)
         return self.solve_or_fall_back(sol, obs, obs.u_prev, Fallback.HOLD)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 def make_std_mpc(**options: object) -> StdMPC:

@@ -35,7 +35,8 @@ from tubempc.control.bound import (
 )
 from tubempc.control.interface import Command, Fallback, Observation
 from tubempc.control.lqr import dlqr
-from tubempc.control.std_mpc import CONSTRAINED_STATES, CondensedMPC, MPCConfig
+from tubempc.control.qp import QPStatus
+from tubempc.control.std_mpc import CONSTRAINED_STATES, CondensedMPC, MPCConfig, SpeedPoint
 from tubempc.control.zonotope import Zonotope
 from tubempc.errors import require
 from tubempc.vehicle.nominal import N_X
@@ -136,18 +137,31 @@ class TubeMPC(CondensedMPC):
         super().__init__(config)
         self.config: TubeMPCConfig = config
         self._w_bar = config.w_bar()
-        self._tubes: dict[int, Tube] = {}
 
     def tube_at(self, v_x: float) -> Tube:
-        """The tube at `v_x` rounded to the speed grid (cached like the QPs)."""
-        key = round(v_x / self.config.speed_grid)
-        tube = self._tubes.get(key)
-        if tube is None:
-            model = self.nominal.model(key * self.config.speed_grid, self.params)
-            tube = build_tube(model.A_d, model.B_d, self._w_bar, self.config.lqr,
-                              self.config.weights.N_c)
-            self._tubes[key] = tube
-        return tube
+        """The tube at `v_x` rounded to the speed grid (cached with the QP)."""
+        return self.point_at(v_x).tube  # type: ignore[return-value]  # never None here
+
+    def _build_point(self, v_x: float) -> SpeedPoint:
+        model = self.nominal.model(v_x, self.params)
+        tube = build_tube(model.A_d, model.B_d, self._w_bar, self.config.lqr,
+                          self.config.weights.N_c)
+        u_t, du_t, floored = self._input_tightening(tube)
+        for a in (u_t, du_t):
+            a.setflags(write=False)
+        u_lo = -u_t
+        u_lo.setflags(write=False)
+        return SpeedPoint(self._build_qp(v_x), u_lo, u_t, du_t, tube.state_margin, floored,
+                          tube)
+
+    def _input_tightening(self, tube: Tube) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Steering and increment bounds tightened by `tube`, held at the `min_authority`
+        floor, and whether one was."""
+        p, floor = self.params, self.config.min_authority
+        u_max, du_max = p.delta_max, p.delta_rate_max * self.nominal.Ts
+        u_t, du_t = u_max - tube.input_margin, du_max - tube.rate_margin
+        floored = bool((u_t < floor * u_max).any() or (du_t < floor * du_max).any())
+        return np.maximum(u_t, floor * u_max), np.maximum(du_t, floor * du_max), floored
 
     def tightened_bounds(self, obs: Observation, tube: Tube
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
@@ -155,14 +169,11 @@ class TubeMPC(CondensedMPC):
         """u_lo, u_hi, y_lo, y_hi, du_max tightened by `tube` (Pontryagin differences), and
         whether an input or increment bound hit the `min_authority` floor (then the robust
         argument does not hold at that step). An exhausted state corridor becomes the single
-        point 0, which the softened QP meets with slack."""
-        _, u_hi, _, y_hi, du_max = self.nominal_bounds(obs)
+        point 0, which the softened QP meets with slack. The plain computation; `bounds` is the
+        cached one the steps use."""
+        _, _, _, y_hi, _ = self.nominal_bounds(obs)
         y_hi = np.maximum(y_hi - tube.state_margin, 0.0)
-        floor = self.config.min_authority
-        u_t, du_t = u_hi - tube.input_margin, du_max - tube.rate_margin
-        floored = bool((u_t < floor * u_hi).any() or (du_t < floor * du_max).any())
-        u_t = np.maximum(u_t, floor * u_hi)
-        du_t = np.maximum(du_t, floor * du_max)
+        u_t, du_t, floored = self._input_tightening(tube)
         return -u_t, u_t, -y_hi, y_hi, du_t, floored
 
     def step(self, obs: Observation) -> Command:
@@ -172,13 +183,15 @@ class TubeMPC(CondensedMPC):
     def solve_tube(self, obs: Observation, w: np.ndarray | None) -> Command:
         """Solve the tightened QP from x_bar_k = x_k with the residual sequence `w` (N_p, 4)
         or None; on failure the shifted plan plus K (x_k - x_bar_{k|k-1}), then u = K x_k."""
-        qp, tube = self.qp_at(obs.v_x), self.tube_at(obs.v_x)
-        u_lo, u_hi, y_lo, y_hi, du_max, floored = self.tightened_bounds(obs, tube)
-        sol = qp.solve(obs.x, obs.u_prev, w, obs.rho, du_max, u_lo, u_hi, y_lo, y_hi,
-                       self.config.solver)
-        feedback = float(np.clip(tube.K[0] @ obs.x, -self.params.delta_max,
-                                 self.params.delta_max))
-        return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, tube.K, floored)
+        point = self.point_at(obs.v_x)
+        u_lo, u_hi, y_lo, y_hi, du_max, floored = self.bounds(obs, point)
+        sol = point.qp.solve(obs.x, obs.u_prev, w, obs.rho, du_max, u_lo, u_hi, y_lo, y_hi,
+                             self.config.solver)
+        if sol.status == QPStatus.SOLVED:  # the feedback fallback is not needed
+            return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None, floored)
+        K = point.tube.K  # type: ignore[union-attr]
+        feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max, self.params.delta_max))
+        return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, K, floored)
 
 
 def make_tube_mpc(w_phys_file: str | Path | None = None, **options: object) -> TubeMPC:

@@ -95,7 +95,7 @@ class ResidualModel:
     def predict32(self, xi: np.ndarray) -> np.ndarray:
         """As `predict` but computed in float32 (relative error ~1e-6); returned as float64."""
         x = _check_xi(xi)
-        out = _forward(x.reshape(-1, N_FEATURES).astype(np.float32), self._folded32)
+        out = _forward(x.astype(np.float32).reshape(-1, N_FEATURES), self._folded32)
         out = out.astype(np.float64)
         return out if x.ndim == 2 else out[0]
 
@@ -173,9 +173,11 @@ def _transposed(layers: Sequence[Layer], dtype: type) -> tuple[Layer, ...]:
 
 def _check_xi(xi: np.ndarray) -> np.ndarray:
     x = np.asarray(xi, dtype=np.float64)
-    require(x.ndim in (1, 2) and x.shape[-1] == N_FEATURES, "xi",
-            f"must have shape ({N_FEATURES},) or (n, {N_FEATURES}), got {x.shape}")
-    require(bool(np.isfinite(x).all()), "xi", "must be finite")
+    if x.ndim not in (1, 2) or x.shape[-1] != N_FEATURES:  # messages formatted on failure only
+        raise InvalidInputError(f"xi: must have shape ({N_FEATURES},) or (n, {N_FEATURES}), "
+                                f"got {x.shape}")
+    if not np.isfinite(x).all():
+        raise InvalidInputError("xi: must be finite")
     return x
 
 

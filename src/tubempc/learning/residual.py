@@ -33,12 +33,14 @@ def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarra
     if plan_x is None or plan_u is None:
         xi[:, :N_X] = x
         xi[:, Feature.DELTA_F] = u_prev
-    else:
-        idx_x = np.minimum(age + np.arange(N_p), plan_x.shape[0] - 1)
-        idx_u = np.minimum(age + np.arange(N_p), plan_u.shape[0] - 1)
-        xi[:, :N_X] = plan_x[idx_x]
+    else:  # rows age, age + 1, ... of the plan, its last row held once it runs out
+        rows = plan_x[age:age + N_p]
+        xi[:len(rows), :N_X] = rows
+        xi[len(rows):, :N_X] = plan_x[-1]
         xi[0, :N_X] = x
-        xi[:, Feature.DELTA_F] = plan_u[idx_u]
+        inputs = plan_u[age:age + N_p]
+        xi[:len(inputs), Feature.DELTA_F] = inputs
+        xi[len(inputs):, Feature.DELTA_F] = plan_u[-1]
     xi[:, Feature.V_X] = v_x
     xi[:, Feature.MU] = mu
     return xi
@@ -46,10 +48,11 @@ def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarra
 
 def filter_horizon(previous: np.ndarray | None, w_hat: np.ndarray, alpha: float) -> np.ndarray:
     """W_f(k) (N_p, 4) from W_f(k-1) (None: at rest) and the new predictions W_hat(k)."""
-    if previous is None:
-        return (1.0 - alpha) * w_hat
-    shifted = np.vstack((previous[1:], previous[-1:]))
-    return alpha * shifted + (1.0 - alpha) * w_hat
+    w_f = (1.0 - alpha) * w_hat
+    if previous is not None:  # slot i takes slot i + 1 of the last step; the last is held
+        w_f[:-1] += alpha * previous[1:]
+        w_f[-1] += alpha * previous[-1]
+    return w_f
 
 
 def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, alpha: float,

@@ -23,6 +23,7 @@ LOG_COLUMNS = (
     "slack", "fallback", "tightening_floored", "actuator_limited", "step_time_ms",
     "solve_time_ms",
 )
+PREPARED_SPEED_BAND = 0.5  # [m/s] around the reference speed, built before the first step
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,8 @@ def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = 
     """Run `controller` on `scenario` from rest on the path at the reference speed.
 
     The tracking errors come from the plant's pose and the path; the speed PID runs at the
-    control rate; the plant integrates with RK4 at `plant_dt` holding each command.
+    control rate; the plant integrates with RK4 at `plant_dt` holding each command. A controller
+    with `prepare(v_lo, v_hi)` builds its per-speed data for v_ref -+ PREPARED_SPEED_BAND first.
     """
     params, nominal = controller.params, controller.nominal
     Ts, t_pre = nominal.Ts, nominal.t_pre
@@ -57,6 +59,9 @@ def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = 
     x0, y0 = path.position(0.0)
     state = initial_plant_state(float(x0), float(y0), float(path.heading(0.0)), v_ref, params)
     pid_state, u_prev, s_hint, a_y, torque = SpeedPIDState(), 0.0, 0.0, 0.0, 0.0
+    prepare = getattr(controller, "prepare", None)  # build per-speed data before the loop
+    if prepare is not None:
+        prepare(v_ref - PREPARED_SPEED_BAND, v_ref + PREPARED_SPEED_BAND)
     controller.reset()
     rows, plans = [], np.empty((n_steps, N_p + 1, 4))
     input_plans = np.full((n_steps, N_c), np.nan)
