@@ -62,6 +62,47 @@ def test_sampled_points_are_inside_by_lp_and_support():
     assert not z.contains(outside).any()
 
 
+def _gauge(z, x):
+    """min t s.t. x - c = G xi, |xi| <= t: an LP of another form than `contains_by_lp`."""
+    from scipy.optimize import linprog
+
+    m = z.G.shape[1]
+    cost = np.zeros(m + 1)
+    cost[-1] = 1.0
+    rows = np.vstack((np.hstack((np.eye(m), -np.ones((m, 1)))),
+                      np.hstack((-np.eye(m), -np.ones((m, 1))))))
+    A_eq = np.hstack((z.G, np.zeros((len(x), 1))))
+    res = linprog(cost, A_ub=rows, b_ub=np.zeros(2 * m), A_eq=A_eq, b_eq=x - z.c,
+                  bounds=[(None, None)] * m + [(0, None)], method="highs")
+    return res.fun if res.status == 0 else np.inf
+
+
+@pytest.mark.parametrize("n, m", [(2, 3), (3, 5), (4, 4), (4, 9), (4, 16)])
+def test_facet_membership_equals_an_lp_gauge(n, m):
+    """Points with gauge 1 -+ 1e-6 or further are classified as the LP classifies them; the
+    facet offsets are the support function along the normals."""
+    rng = np.random.default_rng(n * 100 + m)
+    z = Zonotope(rng.normal(size=n), rng.normal(size=(n, m)))
+    V, h = z.facets
+    np.testing.assert_allclose(h, [z.support(v) - v @ z.c for v in V], rtol=1e-12)
+    lo, hi = z.interval_hull()
+    pts = np.vstack((rng.uniform(lo, hi, size=(150, n)),  # mostly outside
+                     z.c + rng.uniform(-1.05, 1.05, size=(150, m)) @ z.G.T))  # mostly inside
+    gauges = np.array([_gauge(z, p) for p in pts])
+    clear = np.abs(gauges - 1.0) > 1e-6
+    assert clear.sum() > 250 and 0.2 < (gauges < 1).mean() < 0.8
+    np.testing.assert_array_equal(z.contains(pts)[clear], gauges[clear] <= 1.0)
+    np.testing.assert_array_equal(z.contains_by_lp(pts[:40])[clear[:40]],
+                                  gauges[:40][clear[:40]] <= 1.0)
+
+
+def test_degenerate_zonotopes_fall_back_to_the_lp():
+    flat = Zonotope(np.zeros(3), np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]))
+    assert flat.facets is None
+    np.testing.assert_array_equal(flat.contains(np.array([[0.5, 0.5, 0.0], [0.5, 0.5, 0.1]])),
+                                  [True, False])
+
+
 @settings(max_examples=30, deadline=None)
 @given(zonotopes(2), st.sampled_from([1.0, 1.5, 2.0]))
 def test_reduction_encloses_the_original(z, order):

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import functools
+import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from tubempc.errors import require
+
+MAX_FACET_PAIRS = 200_000  # beyond this many (n-1)-subsets of generators, `contains` uses LPs
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,8 +64,46 @@ class Zonotope:
         r = np.abs(self.G).sum(axis=1)
         return self.c - r, self.c + r
 
+    @functools.cached_property
+    def facets(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(V (k, n), h (k,)) with Z = {x : |V (x - c)| <= h}, or None when Z is not
+        full-dimensional or has more than MAX_FACET_PAIRS candidate facets.
+
+        A facet of a full-dimensional zonotope is parallel to n - 1 independent generators:
+        its unit normal is their generalised cross product (signed (n-1)-minors) and its offset
+        the support ||G^T v||_1 (Althoff, Stursberg and Buss 2010)."""
+        n, m = self.G.shape
+        if n < 2 or m < n or math.comb(m, n - 1) > MAX_FACET_PAIRS:
+            return None
+        if np.linalg.matrix_rank(self.G) < n:
+            return None
+        subsets = np.array(list(itertools.combinations(range(m), n - 1)), dtype=np.intp)
+        M = self.G[:, subsets].transpose(1, 0, 2)  # (k, n, n-1)
+        V = np.empty((len(subsets), n))
+        for i in range(n):
+            V[:, i] = (-1.0) ** i * np.linalg.det(np.delete(M, i, axis=1))
+        norm = np.linalg.norm(V, axis=1)
+        keep = norm > 1e-12 * max(float(norm.max()), 1e-300)  # drop dependent subsets
+        V = V[keep] / norm[keep, None]
+        h = np.abs(V @ self.G).sum(axis=1)
+        V.setflags(write=False)
+        h.setflags(write=False)
+        return V, h
+
     def contains(self, points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-        """Membership of points (k, n) by an LP feasibility test per point; (k,) bool."""
+        """Membership of points (k, n) in the zonotope scaled by 1 + tol about c; (k,) bool.
+
+        Exact: the facet inequalities (`facets`) when available, else an LP feasibility test
+        per point (generator weights within +-(1 + tol))."""
+        pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        facets = self.facets
+        if facets is not None:
+            V, h = facets
+            return (np.abs((pts - self.c) @ V.T) <= (1.0 + tol) * h).all(axis=1)
+        return self.contains_by_lp(pts, tol)
+
+    def contains_by_lp(self, points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        """`contains` by an LP feasibility test per point (the reference of the facet test)."""
         from scipy.optimize import linprog
 
         pts = np.atleast_2d(np.asarray(points, dtype=np.float64))

@@ -85,8 +85,8 @@ def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube],
     x (T, 4) measured states, plans (T, N_p+1, 4) the nominal predictions, tubes (T,) the tube
     used at each step, planned (T,) bool: the step solved its own QP (x_bar_k = x_k; fallback
     steps are skipped). Returns the share of planned steps whose errors lie inside at every
-    checkable i = 1..N_p, and the share per i (N_p,). Exact membership: quick accept by the
-    least-norm generator weights, quick reject outside the interval hull, otherwise an LP.
+    checkable i = 1..N_p, and the share per i (N_p,). Exact membership (`Zonotope.contains`,
+    scaled by 1 + 1e-9) after a quick reject outside the interval hull.
     """
     T, N = len(x), plans.shape[1] - 1
     inside_all = np.ones(T, dtype=bool)
@@ -97,12 +97,10 @@ def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube],
             e = x[k + i] - plans[k, i]
             if not np.isfinite(e).all():
                 continue
-            z = tubes[k].sets[i]
             if (np.abs(e) > tubes[k].half_width[i] + 1e-12).any():  # outside the interval hull
                 ok = False
             else:
-                xi = np.linalg.lstsq(z.G, e, rcond=None)[0]
-                ok = bool(np.abs(xi).max() <= 1.0) or bool(z.contains(e[None])[0])
+                ok = bool(tubes[k].sets[i].contains(e[None])[0])
             counted[k] = True
             inside_all[k] &= ok
             hits[i - 1] += ok
