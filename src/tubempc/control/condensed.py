@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+from numba import njit
 
 from tubempc.control.qp import (
     DAQP_INF,
@@ -36,10 +37,9 @@ OUTPUT_STATES = (TrackingState.E_Y, TrackingState.E_PHI, TrackingState.V_Y)  # y
 C_D = np.eye(N_X)[list(OUTPUT_STATES)]  # (3, 4) output selection, Eq. (17)
 C_D.setflags(write=False)
 N_Y = len(OUTPUT_STATES)
-_ONE = np.ones(1)
-_ONE.setflags(write=False)
 _NO_BOUND = np.zeros(0)  # default of the bound arguments of _name_bad_argument
 _NO_BOUND.setflags(write=False)
+_F64 = np.dtype(np.float64)
 
 
 def _check_horizons(N_p: int, N_c: int) -> None:
@@ -207,19 +207,17 @@ class CondensedQP:
         if solver not in SOLVERS:
             raise InvalidInputError(f"solver: must be one of {SOLVERS}, got {solver!r}")
         u_prev = float(u_prev)
-        du = np.asarray(du_max, dtype=np.float64)
+        du = du_max if type(du_max) is np.ndarray else np.asarray(du_max, dtype=np.float64)
         du = _shaped(du, "du_max", (L.N_c,)) if du.ndim else np.full(L.N_c, du)
         y_shape = (L.N_p, L.n_c)
-        q = np.concatenate((
-            *self._dynamic_parts(x0, u_prev, w, rho), _ONE,
-            _shaped(u_lo, "u_lo", (L.N_c,)), _shaped(y_lo, "y_lo", y_shape).ravel(),
-            _shaped(u_hi, "u_hi", (L.N_c,)), _shaped(y_hi, "y_hi", y_shape).ravel(), du))
-        lows, highs = q[L.u_lo:L.u_hi], q[L.u_hi:]
-        np.maximum(lows, -DAQP_INF, out=lows)  # absent sides to DAQP's infinity; what stays
-        np.minimum(highs, DAQP_INF, out=highs)  # non-finite is a NaN, an inf in x0, u_prev,
-        if not (math.isfinite(q @ q) and du.min() > 0):  # w, rho or a wrong-signed inf bound
+        w_flat = np.zeros(L.N_p * N_X) if w is None else _shaped(w, "w", (L.N_p, N_X)).ravel()
+        out = np.empty(self.fused.shape[0])
+        if not _fused_product(  # gradient Eq. (19b), bounds and free response Eq. (15) at once
+                self.fused, _shaped(x0, "x0", (N_X,)), u_prev, w_flat,
+                _shaped(rho, "rho", (L.N_p,)), _shaped(u_lo, "u_lo", (L.N_c,)),
+                _shaped(y_lo, "y_lo", y_shape).ravel(), _shaped(u_hi, "u_hi", (L.N_c,)),
+                _shaped(y_hi, "y_hi", y_shape).ravel(), du, out):
             _name_bad_argument(x0, u_prev, w, rho, u_lo, u_hi, y_lo, y_hi, du)
-        out = self.fused @ q  # gradient Eq. (19b), bounds and free response Eq. (15) at once
         if solver == "daqp":
             res = self.workspace.solve(out[:L.upper], out[L.upper:L.lower], out[L.lower:L.tail])
         else:
@@ -347,10 +345,49 @@ def _model_arrays(A_d: np.ndarray, B_d: np.ndarray,
 
 
 def _shaped(x: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    if type(x) is np.ndarray and x.dtype is _F64 and x.shape == shape:
+        return x  # the common case, cheaply
     a = np.asarray(x, dtype=np.float64)
     if a.shape != shape:  # not `require`: its message would be formatted on every call
         raise InvalidInputError(f"{name}: must have shape {shape}, got {a.shape}")
     return a
+
+
+@njit(cache=True)
+def _put(q: np.ndarray, k: int, part: np.ndarray, lo: float, hi: float) -> int:
+    """q[k:k + len(part)] = part clipped to [lo, hi] (NaN kept); returns the next index."""
+    for v in part:
+        q[k] = lo if v < lo else (hi if v > hi else v)
+        k += 1
+    return k
+
+
+@njit(cache=True)
+def _fused_product(F: np.ndarray, x0: np.ndarray, u_prev: float, w: np.ndarray, rho: np.ndarray,
+                   u_lo: np.ndarray, y_lo: np.ndarray, u_hi: np.ndarray, y_hi: np.ndarray,
+                   du_max: np.ndarray, out: np.ndarray) -> bool:
+    """out = F q with q = [x0, u_prev, w, rho, 1, u_lo, y_lo, u_hi, y_hi, du_max] (`_Layout`),
+    absent bound sides clipped to DAQP's infinity; False (out unset) if what remains is not
+    finite (a NaN, an inf in x0, u_prev, w or rho, a wrong-signed inf bound) or du_max <= 0."""
+    q = np.empty(F.shape[1])
+    k = _put(q, 0, x0, -np.inf, np.inf)
+    q[k] = u_prev
+    k = _put(q, k + 1, w, -np.inf, np.inf)
+    k = _put(q, k, rho, -np.inf, np.inf)
+    q[k] = 1.0
+    k = _put(q, k + 1, u_lo, -DAQP_INF, np.inf)
+    k = _put(q, k, y_lo, -DAQP_INF, np.inf)
+    k = _put(q, k, u_hi, -np.inf, DAQP_INF)
+    k = _put(q, k, y_hi, -np.inf, DAQP_INF)
+    _put(q, k, du_max, -np.inf, DAQP_INF)
+    for v in q:
+        if not np.isfinite(v):
+            return False
+    for v in du_max:
+        if not v > 0.0:
+            return False
+    out[:] = F @ q
+    return True
 
 
 def _name_bad_argument(x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,

@@ -100,6 +100,7 @@ class DAQPWorkspace:
 
     def __init__(self, H: np.ndarray, A: np.ndarray) -> None:
         n, m = H.shape[0], A.shape[0]
+        self.H, self.A = H, A  # kept for reference (e.g. cross-checks); not to be changed
         self._n, self._m = n, m
         self._cold = np.zeros(n + m, dtype=np.int32)  # sense 0: inactive inequality
         self._model = daqp.Model()

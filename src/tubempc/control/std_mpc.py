@@ -157,7 +157,7 @@ class CondensedMPC:
         """The first planned input if the QP was solved; else the shifted previous plan while
         one lasts (plus K (x_k - x_bar_{k|k-1}) when an ancillary gain K (1, 4) is given), else
         `fallback_feedback`; every fallback is recorded in the diagnostics."""
-        slack = float(sol.slack.max()) if sol.slack.size else 0.0
+        slack = max(sol.slack.tolist(), default=0.0)  # tolist: cheaper than ndarray.max here
         if sol.status == QPStatus.SOLVED:
             self._plan, self._plan_age = sol, 0
             steering, fallback, x_pred = float(sol.u[0]), Fallback.NONE, sol.x_pred

@@ -4,7 +4,8 @@ sized by the network's remaining error W_err instead of W_phys.
 
 Per step: features along the previous plan shifted to now (`learning.residual.horizon_features`),
 one batched float32 forward of the network for the whole horizon, the filter of Eq. 9 across
-control steps (`filter_horizon`), then the tightened QP with W_f fixed.
+control steps (`filter_horizon`), all three in one compiled call
+(`residual_sequence_kernel`), then the tightened QP with W_f fixed.
 """
 
 from __future__ import annotations
@@ -19,15 +20,19 @@ import numpy as np
 from tubempc.control.interface import Command, Observation
 from tubempc.control.tube import TubeMPC, TubeMPCConfig
 from tubempc.errors import require
+from tubempc.learning.features import N_FEATURES
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.learning.model_file import check_compatible, load_model
 from tubempc.learning.pipeline import w_err_of
-from tubempc.learning.residual import filter_horizon, horizon_features
+from tubempc.learning.residual import residual_sequence_kernel
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
 DEFAULT_MODEL = "residual_model.safetensors"  # in the package data
+_NO_PLAN_X = np.zeros((0, 4))  # the kernel's "no plan" and "filter at rest"
+_NO_PLAN_U = np.zeros(0)
+_AT_REST = np.zeros((0, 4))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,6 +61,8 @@ class TubeDNNMPC(TubeMPC):
         super().__init__(config)
         self.config: TubeDNNConfig = config
         self._w_f: np.ndarray | None = None
+        self._xi32 = np.empty((config.weights.N_p, N_FEATURES), dtype=np.float32)
+        self._layers = config.model.kernel_layers
 
     def reset(self) -> None:
         """Forget the plan and put the filter at rest."""
@@ -65,10 +72,12 @@ class TubeDNNMPC(TubeMPC):
     def residual_sequence(self, obs: Observation) -> np.ndarray:
         """W_f(k) (N_p, 4): the filtered network residual along the shifted previous plan."""
         plan = self._plan
-        xi = horizon_features(obs.x, None if plan is None else plan.x_pred,
-                              None if plan is None else plan.u, self._plan_age + 1, obs.u_prev,
-                              obs.v_x, obs.mu, self.config.weights.N_p)
-        self._w_f = filter_horizon(self._w_f, self.config.model.predict32(xi), self.config.alpha)
+        self._w_f = residual_sequence_kernel(  # = the plain composition (tested); a non-finite
+            np.asarray(obs.x, dtype=np.float64),  # state is refused by the QP's checks
+            _NO_PLAN_X if plan is None else plan.x_pred, _NO_PLAN_U if plan is None else plan.u,
+            self._plan_age + 1, float(obs.u_prev), float(obs.v_x), float(obs.mu),
+            _AT_REST if self._w_f is None else self._w_f, self.config.alpha, *self._layers,
+            self._xi32)
         return self._w_f
 
     def step(self, obs: Observation) -> Command:

@@ -15,11 +15,12 @@ and W_f(-1) = 0 (the filter at rest when the controller starts).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from tubempc.control.bound import DisturbanceBound, bound_from_samples
 from tubempc.learning.dataset import Dataset
 from tubempc.learning.features import N_FEATURES, Feature
-from tubempc.learning.inference import ResidualModel
+from tubempc.learning.inference import ResidualModel, mlp_forward32
 from tubempc.learning.lowpass import check_alpha
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -52,6 +53,37 @@ def filter_horizon(previous: np.ndarray | None, w_hat: np.ndarray, alpha: float)
     if previous is not None:  # slot i takes slot i + 1 of the last step; the last is held
         w_f[:-1] += alpha * previous[1:]
         w_f[-1] += alpha * previous[-1]
+    return w_f
+
+
+@njit(cache=True)
+def residual_sequence_kernel(x: np.ndarray, plan_x: np.ndarray, plan_u: np.ndarray, age: int,
+                             u_prev: float, v_x: float, mu: float, previous: np.ndarray,
+                             alpha: float, weights: tuple[np.ndarray, ...],
+                             biases: tuple[np.ndarray, ...], xi: np.ndarray) -> np.ndarray:
+    """The compiled hot path of filter_horizon(previous, predict32(horizon_features(...)),
+    alpha) (equal, tested): plan_x (0, 4) and plan_u (0,) mean no plan, previous (0, 4) a
+    filter at rest; xi (N_p, 7) float32 is the caller's buffer for the features."""
+    N_p = xi.shape[0]
+    for i in range(N_p):
+        if plan_x.shape[0] == 0:
+            for j in range(N_X):
+                xi[i, j] = x[j]
+            xi[i, Feature.DELTA_F] = u_prev
+        else:
+            row = min(age + i, plan_x.shape[0] - 1)
+            for j in range(N_X):
+                xi[i, j] = x[j] if i == 0 else plan_x[row, j]
+            xi[i, Feature.DELTA_F] = plan_u[min(age + i, plan_u.shape[0] - 1)]
+        xi[i, Feature.V_X] = v_x
+        xi[i, Feature.MU] = mu
+    w_hat = mlp_forward32(xi, weights, biases)
+    w_f = np.empty((N_p, N_X))
+    for i in range(N_p):
+        for j in range(N_X):
+            w_f[i, j] = (1.0 - alpha) * np.float64(w_hat[i, j])
+            if previous.shape[0] > 0:
+                w_f[i, j] += alpha * previous[min(i + 1, N_p - 1), j]
     return w_f
 
 

@@ -1,0 +1,1 @@
+"""Latency and throughput benchmarks of tubempc: `python -m benchmarks [--quick] [--json FILE]`."""
