@@ -115,6 +115,8 @@ class DAQPWorkspace:
         """Solve with new f (n,) and bounds (n + m,); preconditions of `solve_qp_stacked`."""
         n, m = self._n, self._m
         t0 = time.perf_counter()
+        if (lower > upper).any():  # a fresh solve's presolve reports this; the model's does not
+            return _unsolved(n, m, QPStatus.INFEASIBLE, 0, time.perf_counter() - t0)
         try:
             self._model.update(f=f, bupper=upper, blower=lower, sense=self._cold)
             z, _, exitflag, info = self._model.solve()

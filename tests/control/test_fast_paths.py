@@ -1,0 +1,143 @@
+"""The hot-path implementations against their plain counterparts: the DAQP workspace against a
+fresh DAQP solve and quadprog, the cached tightened bounds against computing them, the compiled
+residual kernel and forward against the NumPy functions."""
+
+import numpy as np
+import pytest
+
+from tubempc.control import Observation, make_controller
+from tubempc.control.bound import bound_from_samples
+from tubempc.control.qp import DAQP_INF, DAQPWorkspace, QPStatus, solve_qp_stacked
+from tubempc.control.tube import TubeMPC, TubeMPCConfig
+from tubempc.learning.inference import mlp_forward32
+from tubempc.learning.residual import (
+    filter_horizon,
+    horizon_features,
+    residual_sequence_kernel,
+)
+from tubempc.vehicle import VehicleParams
+from tubempc.vehicle.nominal import NominalSettings
+
+
+def _random_qp(rng, n, m):
+    M = rng.normal(size=(n, n))
+    H = M @ M.T + n * np.eye(n)
+    A = rng.normal(size=(m, n))
+    hi = np.concatenate((np.full(n, 2.0), rng.uniform(0.1, 1.0, m)))
+    return H, A, hi, -hi
+
+
+def test_workspace_equals_a_fresh_solve_and_quadprog_in_any_order():
+    """One workspace over a sequence of problems (and an infeasible one in the middle) gives
+    what a fresh daqp.solve and quadprog give for each: no state carried between solves."""
+    rng = np.random.default_rng(3)
+    H, A, upper, lower = _random_qp(rng, 8, 20)
+    ws = DAQPWorkspace(H, A)
+    for k in range(30):
+        f = rng.normal(size=8) * 5
+        if k == 12:  # infeasible: a simple bound above its upper side
+            lo = lower.copy()
+            lo[0] = 3.0
+            assert ws.solve(f, upper, lo).status == QPStatus.INFEASIBLE
+            continue
+        got = ws.solve(f, upper, lower)
+        cold = solve_qp_stacked(H, f, A, upper, lower, "daqp")
+        slow = solve_qp_stacked(H, f, A, upper, lower, "quadprog")
+        assert got.status == QPStatus.SOLVED
+        np.testing.assert_allclose(got.z, cold.z, atol=1e-12)
+        np.testing.assert_allclose(got.z, slow.z, atol=1e-9)
+        np.testing.assert_array_equal(got.active, cold.active)
+
+
+@pytest.mark.parametrize("case", ["row lo > hi", "row against box", "lb > ub"])
+def test_workspace_reports_infeasible_problems(case):
+    """The cases of test_qp: crossed bounds (which DAQP's model API does not check itself) and
+    a row that the box cannot reach; the workspace solves normally afterwards."""
+    H, f, A = np.eye(2), np.array([-1.0, -1.0]), np.array([[1.0, 1.0]])
+    upper, lower = np.full(3, DAQP_INF), np.full(3, -DAQP_INF)
+    if case == "row lo > hi":
+        lower[2], upper[2] = 1.0, 0.0
+    elif case == "row against box":
+        lower[2], lower[:2], upper[:2] = 3.0, -1.0, 1.0
+    else:
+        lower[:2], upper[:2] = (0.5, -1.0), (0.0, 1.0)
+    ws = DAQPWorkspace(H, A)
+    res = ws.solve(f, upper, lower)
+    assert res.status == QPStatus.INFEASIBLE and np.isnan(res.z).all()
+    assert solve_qp_stacked(H, f, A, upper, lower, "daqp").status == QPStatus.INFEASIBLE
+    free = np.full(3, DAQP_INF)
+    np.testing.assert_allclose(ws.solve(f, free, -free).z, [1.0, 1.0], atol=1e-12)
+
+
+def test_absent_sides_at_daqp_infinity_are_absent():
+    H = np.eye(2)
+    ws = DAQPWorkspace(H, np.ones((1, 2)))
+    upper = np.array([DAQP_INF, DAQP_INF, DAQP_INF])
+    res = ws.solve(np.array([-3.0, -1.0]), upper, -upper)
+    np.testing.assert_allclose(res.z, [3.0, 1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["std", "tube"])
+def test_cached_bounds_equal_the_plain_ones(name):
+    ctrl = make_controller(name)
+    for v, mu in ((16.7, 0.3), (22.2, 0.85), (33.3, 1.0), (27.8, 0.2)):
+        obs = Observation(np.zeros(4), v, mu, np.zeros(10), 0.0)
+        point = ctrl.point_at(v)
+        fast = ctrl.bounds(obs, point)
+        if name == "tube":
+            plain = ctrl.tightened_bounds(obs, point.tube)
+        else:
+            u_lo, u_hi, y_lo, y_hi, du = ctrl.nominal_bounds(obs)
+            plain = (u_lo, u_hi, y_lo, y_hi, np.full(10, du), False)
+        for a, b in zip(fast[:5], plain[:5], strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert fast[5] == plain[5]
+
+
+def test_cached_bounds_keep_the_floor_and_the_exhausted_corridor():
+    big = bound_from_samples("W_phys", np.tile([0.2, 0.0084, 0.55, 0.29], (5, 1)),
+                             NominalSettings(), VehicleParams(), {"test": True})
+    ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max"))
+    obs = Observation(np.zeros(4), 22.2, 0.85, np.zeros(10), 0.0)
+    point = ctrl.point_at(22.2)
+    fast, plain = ctrl.bounds(obs, point), ctrl.tightened_bounds(obs, point.tube)
+    assert fast[5] and plain[5] and fast[3][-1, 0] == 0.0
+    for a, b in zip(fast[:5], plain[:5], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_prepare_builds_the_band_and_points_are_reused():
+    ctrl = make_controller("tube")
+    ctrl.prepare(22.0, 22.5)
+    assert len(ctrl._points) == 11  # 22.00 .. 22.50 on the 0.05 m/s grid
+    assert ctrl.point_at(22.21) is ctrl.point_at(22.19) and len(ctrl._points) == 11
+
+
+def test_residual_kernel_equals_features_forward_and_filter(small_model_file):
+    """Bit-identical to filter_horizon(previous, predict32(horizon_features(...)), alpha) with
+    and without a plan, with a plan older than its length, and from a filter at rest."""
+    model = small_model_file[1]
+    weights, biases = model.kernel_layers
+    rng = np.random.default_rng(5)
+    plan_x, plan_u = rng.normal(size=(11, 4)) * 0.1, rng.normal(size=10) * 0.05
+    x, previous = rng.normal(size=4) * 0.1, rng.normal(size=(10, 4)) * 0.01
+    xi32 = np.empty((10, 7), dtype=np.float32)
+    for age, plan, prev in ((1, True, None), (3, True, previous), (14, True, previous),
+                            (1, False, previous), (1, False, None)):
+        px, pu = (plan_x, plan_u) if plan else (None, None)
+        expected = filter_horizon(prev, model.predict32(
+            horizon_features(x, px, pu, age, 0.02, 25.0, 0.6, 10)), 0.9)
+        got = residual_sequence_kernel(
+            x, np.zeros((0, 4)) if px is None else px, np.zeros(0) if pu is None else pu, age,
+            0.02, 25.0, 0.6, np.zeros((0, 4)) if prev is None else prev, 0.9, weights, biases,
+            xi32)
+        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_array_equal(xi32, horizon_features(x, px, pu, age, 0.02, 25.0, 0.6,
+                                                             10).astype(np.float32))
+
+
+def test_compiled_forward_equals_predict32(small_model_file):
+    model = small_model_file[1]
+    xi = np.random.default_rng(2).normal(size=(50, 7)).astype(np.float32)
+    np.testing.assert_array_equal(mlp_forward32(xi, *model.kernel_layers),
+                                  model.predict32(xi.astype(np.float64)).astype(np.float32))
