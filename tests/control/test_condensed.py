@@ -312,3 +312,45 @@ def test_invalid_build_arguments_raise(model: NominalModel, kwargs: dict[str, ob
                                        name: str) -> None:
     with pytest.raises(InvalidInputError, match=f"^{name}:"):
         build_condensed_qp(model.A_d, model.B_d, model.E_d, **kwargs)
+
+
+def test_ltv_condensing_equals_the_lti_qp_for_constant_matrices(model: NominalModel) -> None:
+    """solve_ltv with A_i = A', B_i = B' (any A', not the model's) and c_i = w_i + E rho_i
+    equals the LTI QP built for (A', B', E): same increments, predictions and slack (1e-12),
+    also with active state constraints."""
+    from tubempc.control.condensed import solve_ltv
+
+    rng = np.random.default_rng(7)
+    A2 = model.A_d + 0.02 * rng.normal(size=(4, 4))
+    B2 = model.B_d * 1.3
+    qp = build_condensed_qp(A2, B2, model.E_d, state_scale=(0.5, 0.1))
+    for trial in range(4):
+        x0 = rng.normal(size=4) * [0.3, 0.02, 0.1, 0.05]
+        w, rho = rng.normal(size=(10, 4)) * 0.01, rng.normal(size=10) * 0.01
+        du, u_hi = np.full(10, 0.03), np.full(10, 0.5)
+        y_hi = np.tile([0.25, 0.2], (10, 1))
+        a = qp.solve(x0, 0.01, w, rho, du, -u_hi, u_hi, -y_hi, y_hi)
+        b = solve_ltv(qp, np.repeat(A2[None], 10, 0), np.repeat(B2[:, 0][None], 10, 0),
+                      w + rho[:, None] * model.E_d[:, 0], x0, 0.01, du, -u_hi, u_hi, -y_hi,
+                      y_hi)
+        assert a.status == b.status == QPStatus.SOLVED
+        np.testing.assert_allclose(b.du, a.du, atol=1e-12)
+        np.testing.assert_allclose(b.x_pred, a.x_pred, atol=1e-12)
+        np.testing.assert_allclose(b.slack, a.slack, atol=1e-10)
+
+
+def test_ltv_prediction_equals_stepping_the_time_varying_model(model: NominalModel) -> None:
+    from tubempc.control.condensed import solve_ltv
+
+    rng = np.random.default_rng(8)
+    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d)
+    A = model.A_d + 0.05 * rng.normal(size=(10, 4, 4))
+    B = model.B_d[:, 0] + 0.1 * rng.normal(size=(10, 4))
+    c = 0.01 * rng.normal(size=(10, 4))
+    x0, inf = np.array([0.1, 0.0, 0.05, 0.0]), np.full((10, 2), INF)
+    sol = solve_ltv(qp, A, B, c, x0, 0.0, np.full(10, 0.03), np.full(10, -0.5),
+                    np.full(10, 0.5), -inf, inf)
+    x = x0
+    for i in range(10):
+        x = A[i] @ x + B[i] * sol.u[i] + c[i]
+        np.testing.assert_allclose(sol.x_pred[i + 1], x, atol=1e-13)

@@ -108,3 +108,71 @@ def test_packaged_model_matches_the_current_model_settings():
     assert {"dataset", "rmse", "coverage_test"} <= set(model.info.provenance)
     ctrl = make_controller("tube-dnn")
     assert np.isfinite(ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).steering)
+
+
+def _constant_network(model):
+    """The model with a zero output layer: w_hat is the constant s_w b + m_w, J = 0."""
+    import dataclasses
+
+    layers = list(model.layers)
+    W, b = layers[-1]
+    layers[-1] = (np.zeros_like(W), np.linspace(-0.5, 0.5, b.size))
+    return dataclasses.replace(model, layers=tuple(layers))
+
+
+def _controller(model, **options):
+    from tubempc.control.tube_dnn import TubeDNNConfig, TubeDNNMPC
+
+    bound = w_err_of(model, "test")
+    return TubeDNNMPC(TubeDNNConfig(model=model, bound=bound,
+                                    alpha=float(bound.provenance.get("alpha", 0.9)), **options))
+
+
+def _episode(ctrl, n=6):
+    out, u = [], 0.0
+    for k in range(n):
+        cmd = ctrl.step(_obs([0.1 - 0.01 * k, 0.005, 0.02, 0.01], u))
+        out.append(cmd)
+        u = cmd.steering
+    return out
+
+
+@pytest.mark.parametrize("options", [{"iterations": 3}, {"linearise": True},
+                                     {"iterations": 3, "linearise": True}])
+def test_options_reduce_to_the_paper_step_for_a_constant_residual(small_model_file, options):
+    """With w_hat constant (J = 0, features irrelevant) re-evaluation cannot move the plan and
+    the LTV prediction is the LTI one: the same commands and plans as the paper's step."""
+    model = _constant_network(small_model_file[1])
+    plain, other = _episode(_controller(model)), _episode(_controller(model, **options))
+    for a, b in zip(plain, other, strict=True):
+        assert b.steering == pytest.approx(a.steering, abs=1e-10)
+        np.testing.assert_allclose(b.diagnostics.x_pred, a.diagnostics.x_pred, atol=1e-10)
+
+
+def test_iteration_reaches_a_fixed_point(small_model_file):
+    """Iterated to a tight tolerance, the plan reproduces itself: the network re-evaluated along
+    it (filter from the same W_f(k-1)) and the QP solved again give the same inputs."""
+    from tubempc.control.qp import QPStatus
+
+    model = small_model_file[1]
+    ctrl = _controller(model, iterations=30, tolerance=1e-10)
+    first = _obs([0.1, 0.01, 0.0, 0.0])
+    ctrl.step(first)
+    previous = ctrl._w_f.copy()
+    second = _obs([0.12, 0.008, 0.05, 0.01], ctrl._plan.u[0])
+    ctrl.step(second)
+    plan = ctrl._plan
+    xi = horizon_features(second.x, plan.x_pred, plan.u, 0, second.u_prev, V, 0.6, 10)
+    w = filter_horizon(previous, model.predict32(xi), ctrl.config.alpha)
+    point = ctrl.point_at(V)
+    u_lo, u_hi, y_lo, y_hi, du, _ = ctrl.bounds(second, point)
+    again = point.qp.solve(second.x, second.u_prev, w, second.rho, du, u_lo, u_hi, y_lo, y_hi)
+    assert again.status == QPStatus.SOLVED
+    np.testing.assert_allclose(again.u, plan.u, atol=1e-8)
+
+
+def test_invalid_options_are_refused(small_model_file):
+    for options, name in (({"iterations": 0}, "iterations"), ({"tolerance": -1.0}, "tolerance"),
+                          ({"linearise": "yes"}, "linearise")):
+        with pytest.raises(InvalidInputError, match=name):
+            make_controller("tube-dnn", model_file=small_model_file[0], **options)

@@ -332,6 +332,57 @@ def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
                        H, H_z, A_z, F, forced, K_unc, L, DAQPWorkspace(H_z, A_z))
 
 
+def solve_ltv(qp: CondensedQP, A_seq: np.ndarray, B_seq: np.ndarray, c_seq: np.ndarray,
+              x0: np.ndarray, u_prev: float, du_max: np.ndarray, u_lo: np.ndarray,
+              u_hi: np.ndarray, y_lo: np.ndarray, y_hi: np.ndarray) -> MPCSolution:
+    """`qp`'s problem (cost, constraints, slack) with a time-varying prediction
+    x_{i+1} = A_i x_i + B_i u_i + c_i, i = 0..N_p-1: A_seq (N_p, 4, 4), B_seq (N_p, 4),
+    c_seq (N_p, 4) (the affine part, curvature included); other arguments as `solve` (arrays,
+    finite, no absent sides but +-inf). Condensed per call and solved by a fresh DAQP solve;
+    equals `qp.solve` when A_i = A_d, B_i = B_d, c_i = w_i + E_d rho_i (tested)."""
+    Lf, w = qp.lifted, qp.weights
+    N_p, N_c, n_c, L = Lf.N_p, Lf.N_c, len(qp.constrained_states), qp.layout
+    # Rows of x_1..x_{N_p} as maps of [x0, c_0..c_{N_p-1}]: row_i = A_i row_{i-1} + [.., I].
+    rows = np.zeros((N_p * N_X, N_X * (N_p + 1)))
+    prev = np.hstack((np.eye(N_X), np.zeros((N_X, N_X * N_p))))
+    for i in range(N_p):
+        cur = A_seq[i] @ prev
+        cur[:, N_X * (i + 1):N_X * (i + 2)] += np.eye(N_X)
+        rows[N_X * i:N_X * (i + 1)] = prev = cur
+    Bw = rows[:, N_X:]  # (N_p 4, N_p 4): response to c_j
+    hold = np.minimum(np.arange(N_p), N_c - 1)  # u_i = U[min(i, N_c - 1)]
+    Bcal = np.zeros((N_p * N_X, N_c))
+    for j in range(N_p):
+        Bcal[:, hold[j]] += Bw[:, N_X * j:N_X * (j + 1)] @ B_seq[j]
+    free = rows[:, :N_X] @ x0 + Bw @ c_seq.ravel() + Bcal.sum(axis=1) * u_prev  # dU = 0
+    BG = Bcal @ Lf.Gamma
+    out_rows = np.array([i * N_X + c for i in range(N_p) for c in OUTPUT_STATES])
+    q_y = np.tile(w.Q0, N_p)
+    By = Bcal[out_rows]
+    M = By.T @ (q_y[:, None] * By) + w.R_u * np.eye(N_c)
+    H = 2.0 * (Lf.Gamma.T @ M @ Lf.Gamma + w.R_du * np.eye(N_c))  # Eq. (19a)
+    f_du = 2.0 * (Lf.Gamma.T @ (By.T @ (q_y * free[out_rows])
+                                + w.R_u * np.full(N_c, u_prev)))  # Eq. (19b)
+    sel = np.array([i * N_X + c for i in range(N_p) for c in qp.constrained_states])
+    slack_cols = np.kron(np.ones((N_p, 1)), np.diag(qp.state_scale))
+    A_z = np.vstack((np.hstack((Lf.Gamma, np.zeros((N_c, n_c)))),
+                     np.hstack((BG[sel], -slack_cols)), np.hstack((BG[sel], slack_cols))))
+    H_z = scipy.linalg.block_diag(0.5 * (H + H.T), qp.slack_quadratic * np.eye(n_c))
+    f_z = np.concatenate((f_du, np.full(n_c, qp.slack_linear)))
+    x_sel = free[sel]
+    upper = np.concatenate((du_max, np.full(n_c, DAQP_INF), u_hi - u_prev,
+                            y_hi.ravel() - x_sel, np.full(L.n_s, DAQP_INF)))
+    lower = np.concatenate((-du_max, np.zeros(n_c), u_lo - u_prev, np.full(L.n_s, -DAQP_INF),
+                            y_lo.ravel() - x_sel))
+    np.clip(upper, -DAQP_INF, DAQP_INF, out=upper)
+    np.clip(lower, -DAQP_INF, DAQP_INF, out=lower)
+    res = solve_qp_stacked(H_z, f_z, A_z, upper, lower, "daqp")
+    dU = res.z[:N_c]
+    x_pred = np.vstack((x0, (free + BG @ dU).reshape(N_p, N_X)))
+    return MPCSolution(dU, Lf.Gamma @ dU + u_prev, x_pred, res.z[N_c:], res.status,
+                       res.iterations, res.active, res.solve_time_s)
+
+
 def _model_arrays(A_d: np.ndarray, B_d: np.ndarray,
                   E_d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     out = []

@@ -96,10 +96,15 @@ class CondensedMPC:
         self._plan, self._plan_age = None, 0
 
     def prepare(self, v_lo: float, v_hi: float) -> None:
-        """Build the speed points from `v_lo` to `v_hi` [m/s] now rather than in a step."""
+        """Build the speed points from `v_lo` to `v_hi` [m/s] now rather than in a step, and
+        run one step (then `reset`) so that the compiled kernels are loaded before the first
+        real one (the first call of a numba function loads or compiles it: 0.1-3 s)."""
         grid = self.config.speed_grid
         for key in range(round(v_lo / grid), round(v_hi / grid) + 1):
             self._point(key)
+        self.step(Observation(np.zeros(4), 0.5 * (v_lo + v_hi), 1.0,
+                              np.zeros(self.config.weights.N_p), 0.0))  # type: ignore[attr-defined]
+        self.reset()
 
     def point_at(self, v_x: float) -> SpeedPoint:
         """The precomputed QP and bounds at `v_x` [m/s] rounded to the speed grid."""

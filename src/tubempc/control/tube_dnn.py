@@ -17,16 +17,23 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc.control.interface import Command, Observation
+from tubempc.control.condensed import MPCSolution, solve_ltv
+from tubempc.control.interface import Command, Fallback, Observation
+from tubempc.control.qp import QPStatus
+from tubempc.control.std_mpc import SpeedPoint
 from tubempc.control.tube import TubeMPC, TubeMPCConfig
 from tubempc.errors import require
-from tubempc.learning.features import N_FEATURES
+from tubempc.learning.features import N_FEATURES, Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.learning.model_file import check_compatible, load_model
 from tubempc.learning.pipeline import w_err_of
-from tubempc.learning.residual import residual_sequence_kernel
-from tubempc.vehicle.nominal import NominalSettings
+from tubempc.learning.residual import (
+    filter_horizon,
+    horizon_features,
+    residual_sequence_kernel,
+)
+from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
 DEFAULT_MODEL = "residual_model.safetensors"  # in the package data
@@ -41,9 +48,23 @@ class TubeDNNConfig(TubeMPCConfig):
 
     model: ResidualModel
     alpha: float  # [-] Eq. (9); must be the one W_err was estimated with
+    # Beyond the paper (off by default; docs/method.md): re-evaluate the network along each new
+    # plan and re-solve, up to `iterations` solves per step, until the planned inputs move less
+    # than `tolerance` [rad]; and plan with the network's Jacobian (an LTV prediction).
+    iterations: int = 1
+    tolerance: float = 1e-4
+    linearise: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        require(isinstance(self.iterations, int) and not isinstance(self.iterations, bool)
+                and self.iterations >= 1, "iterations",
+                f"must be a positive integer, got {self.iterations!r}")
+        require(isinstance(self.tolerance, int | float) and math.isfinite(self.tolerance)
+                and self.tolerance > 0, "tolerance",
+                f"must be a finite positive number, got {self.tolerance!r}")
+        require(isinstance(self.linearise, bool), "linearise",
+                f"must be true or false, got {self.linearise!r}")
         check_alpha(self.alpha)
         check_compatible(self.model.info, self.nominal, self.params)
         trained_alpha = self.bound.provenance.get("alpha")
@@ -82,7 +103,55 @@ class TubeDNNMPC(TubeMPC):
 
     def step(self, obs: Observation) -> Command:
         """One Tube-DNN-MPC step."""
-        return self.solve_tube(obs, self.residual_sequence(obs))
+        cfg = self.config
+        if cfg.iterations == 1 and not cfg.linearise:  # the paper's step
+            return self.solve_tube(obs, self.residual_sequence(obs))
+        point = self.point_at(obs.v_x)
+        u_lo, u_hi, y_lo, y_hi, du_max, floored = self.bounds(obs, point)
+        previous, plan, age = self._w_f, self._plan, self._plan_age + 1
+        ref_x = None if plan is None else plan.x_pred
+        ref_u = None if plan is None else plan.u
+        sol = None
+        for _ in range(cfg.iterations):
+            xi = horizon_features(obs.x, ref_x, ref_u, age, obs.u_prev, obs.v_x, obs.mu,
+                                  cfg.weights.N_p)
+            w_f = filter_horizon(previous, cfg.model.predict32(xi), cfg.alpha)
+            if cfg.linearise:
+                new = self._solve_linearised(point, obs, xi, w_f, du_max, u_lo, u_hi, y_lo, y_hi)
+            else:
+                new = point.qp.solve(obs.x, obs.u_prev, w_f, obs.rho, du_max, u_lo, u_hi, y_lo,
+                                     y_hi, cfg.solver)
+            if new.status != QPStatus.SOLVED:
+                break  # keep the last solved iterate (or fall back if there is none)
+            moved = math.inf if sol is None else float(np.abs(new.u - sol.u).max())
+            sol, self._w_f = new, w_f
+            if moved < cfg.tolerance:
+                break
+            ref_x, ref_u, age = new.x_pred, new.u, 0  # features along the new plan
+        if sol is None:
+            self._w_f = w_f
+            K = point.tube.K  # type: ignore[union-attr]
+            feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max,
+                                     self.params.delta_max))
+            return self.solve_or_fall_back(new, obs, feedback, Fallback.FEEDBACK, K, floored)
+        return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None, floored)
+
+    def _solve_linearised(self, point: SpeedPoint, obs: Observation, xi: np.ndarray,
+                          w_f: np.ndarray, du_max: np.ndarray, u_lo: np.ndarray,
+                          u_hi: np.ndarray, y_lo: np.ndarray, y_hi: np.ndarray) -> MPCSolution:
+        """The QP with w_f,i(x, u) ~ w_f,i + (1 - alpha) J_i [x - x_bar_i; u - u_bar_i] along the
+        features xi (only the new prediction's share (1 - alpha) of Eq. 9 depends on the plan):
+        A_i = A_d + (1 - alpha) dw/dx, B_i = B_d + (1 - alpha) dw/du."""
+        gain = 1.0 - self.config.alpha
+        J = self.config.model.jacobian(xi)  # (N_p, 4, 7)
+        J_x, J_u = gain * J[:, :, :N_X], gain * J[:, :, Feature.DELTA_F]
+        Lf = point.qp.lifted
+        A_seq = Lf.Acal[:N_X] + J_x  # Acal's first block is A_d
+        B_seq = Lf.Bcal[:N_X, 0] + J_u
+        c_seq = (w_f + obs.rho[:, None] * Lf.Ecal[:N_X, 0]
+                 - np.einsum("ijk,ik->ij", J_x, xi[:, :N_X]) - J_u * xi[:, Feature.DELTA_F, None])
+        return solve_ltv(point.qp, A_seq, B_seq, c_seq, np.asarray(obs.x, dtype=np.float64),
+                         float(obs.u_prev), du_max, u_lo, u_hi, y_lo, y_hi)
 
 
 def default_model_path() -> Path:
