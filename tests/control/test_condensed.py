@@ -314,17 +314,19 @@ def test_invalid_build_arguments_raise(model: NominalModel, kwargs: dict[str, ob
         build_condensed_qp(model.A_d, model.B_d, model.E_d, **kwargs)
 
 
-def test_ltv_condensing_equals_the_lti_qp_for_constant_matrices(model: NominalModel) -> None:
+@pytest.mark.parametrize("feedforward", [False, True])
+def test_ltv_condensing_equals_the_lti_qp_for_constant_matrices(model: NominalModel,
+                                                                feedforward: bool) -> None:
     """solve_ltv with A_i = A', B_i = B' (any A', not the model's) and c_i = w_i + E rho_i
     equals the LTI QP built for (A', B', E): same increments, predictions and slack (1e-12),
-    also with active state constraints."""
+    also with active state constraints, with and without the feedforward references."""
     from tubempc.control.condensed import solve_ltv
 
     rng = np.random.default_rng(7)
     A2 = model.A_d + 0.02 * rng.normal(size=(4, 4))
     B2 = model.B_d * 1.3
-    qp = build_condensed_qp(A2, B2, model.E_d, state_scale=(0.5, 0.1))
-    for trial in range(4):
+    qp = build_condensed_qp(A2, B2, model.E_d, state_scale=(0.5, 0.1), feedforward=feedforward)
+    for _ in range(4):
         x0 = rng.normal(size=4) * [0.3, 0.02, 0.1, 0.05]
         w, rho = rng.normal(size=(10, 4)) * 0.01, rng.normal(size=10) * 0.01
         du, u_hi = np.full(10, 0.03), np.full(10, 0.5)
@@ -332,7 +334,7 @@ def test_ltv_condensing_equals_the_lti_qp_for_constant_matrices(model: NominalMo
         a = qp.solve(x0, 0.01, w, rho, du, -u_hi, u_hi, -y_hi, y_hi)
         b = solve_ltv(qp, np.repeat(A2[None], 10, 0), np.repeat(B2[:, 0][None], 10, 0),
                       w + rho[:, None] * model.E_d[:, 0], x0, 0.01, du, -u_hi, u_hi, -y_hi,
-                      y_hi)
+                      y_hi, rho)
         assert a.status == b.status == QPStatus.SOLVED
         np.testing.assert_allclose(b.du, a.du, atol=1e-12)
         np.testing.assert_allclose(b.x_pred, a.x_pred, atol=1e-12)
@@ -354,3 +356,40 @@ def test_ltv_prediction_equals_stepping_the_time_varying_model(model: NominalMod
     for i in range(10):
         x = A[i] @ x + B[i] * sol.u[i] + c[i]
         np.testing.assert_allclose(sol.x_pred[i + 1], x, atol=1e-13)
+
+
+def test_feedforward_cost_equals_least_squares_on_the_simulated_reference_cost(
+        model: NominalModel) -> None:
+    """Independent check of the feedforward references: least squares on the simulated cost
+    sum_i Q0 (y_i - y_ref,i)^2 + R_u (u_i - g_u rho_i)^2 + R_du du_i^2 (y_ref = [0, g_ephi,
+    g_vy] rho)
+    equals the QP's unconstrained solution; the gains hold the model in equilibrium."""
+    from tubempc.control.condensed import steady_state_gains
+
+    g_u, g_ephi, g_vy = steady_state_gains(model.A_d, model.B_d, model.E_d)
+    rho0 = 0.01
+    weights = MPCWeights()
+    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, weights, feedforward=True)
+    assert qp.feedforward == (g_u, g_ephi, g_vy)
+    step = random_step(np.random.default_rng(9), weights.N_p)
+    sol = qp.solve(**step, **loose_bounds(weights.N_p, weights.N_c))
+    assert sol.status is QPStatus.SOLVED
+
+    def residual(du):
+        u = held_inputs(step["u_prev"], du, weights.N_p)
+        x = simulate(model, step["x0"], u, step["w"], step["rho"])
+        y = x[1:, [E_Y, E_PHI, V_Y]].copy()
+        y[:, 1] -= g_ephi * step["rho"]
+        y[:, 2] -= g_vy * step["rho"]
+        return np.concatenate(((y * np.sqrt(weights.Q0)).ravel(),
+                               np.sqrt(weights.R_u) * (u[:weights.N_c] - g_u * step["rho"]),
+                               np.sqrt(weights.R_du) * du))
+
+    r0 = residual(np.zeros(weights.N_c))
+    J = np.column_stack([residual(e) - r0 for e in np.eye(weights.N_c)])
+    np.testing.assert_allclose(sol.du, np.linalg.lstsq(J, -r0, rcond=None)[0], atol=1e-6)
+    # Equilibrium: some r makes x = [0, g_ephi rho, g_vy rho, r], u = g_u rho a fixed point.
+    D = model.A_d - np.eye(4)
+    rest = -(D[:, 1] * g_ephi + D[:, 2] * g_vy + model.B_d[:, 0] * g_u + model.E_d[:, 0]) * rho0
+    r_ss, *_ = np.linalg.lstsq(D[:, [3]], rest, rcond=None)
+    np.testing.assert_allclose(D[:, [3]] @ r_ss, rest, atol=1e-12)

@@ -11,9 +11,10 @@ V = 80 / 3.6
 RHO = 0.8 * 0.85 * 9.81 / V**2  # a 0.8 mu g arc at 80 km/h, mu 0.85
 
 
-def _steady_offset(R_u):
+def _steady_offset(R_u, feedforward=False):
     loose = ConstraintSet(corridor=5.0, yaw_rate_factor=5.0)  # no state constraint active
-    ctrl = make_controller("std", weights=MPCWeights(R_u=R_u), constraints=loose)
+    ctrl = make_controller("std", weights=MPCWeights(R_u=R_u), constraints=loose,
+                           feedforward=feedforward)
     model = ctrl.nominal.model(V, ctrl.params)
     x, u = np.zeros(4), 0.0
     for _ in range(400):
@@ -26,6 +27,12 @@ def test_absolute_steering_penalty_leaves_steady_arc_offset():
     # FINDINGS: ~37 cm with R_u = 1200, ~2 cm with R_u -> 0 (linear model as plant).
     assert abs(_steady_offset(1200.0)) == pytest.approx(0.37, abs=0.02)
     assert abs(_steady_offset(0.0)) < 0.04
+
+
+def test_steady_state_feedforward_removes_the_offset():
+    """Penalising steering, e_phi and v_y relative to their steady-state values for the
+    curvature (beyond the paper) leaves no offset on the arc even with R_u = 1200."""
+    assert abs(_steady_offset(1200.0, feedforward=True)) < 1e-3
 
 
 def test_unknown_option_is_refused_by_name():

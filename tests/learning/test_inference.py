@@ -76,6 +76,18 @@ def test_jacobian_equals_central_differences(table2_model):
         np.testing.assert_allclose(J[:, :, j], fd, rtol=0, atol=1e-6 * np.abs(fd).max())
 
 
+def test_jacobian_of_selected_inputs_and_in_float32(table2_model):
+    """The selected columns of the full Jacobian; float32 within 1e-5 of its scale."""
+    xi = _inputs(table2_model, 10, seed=6)
+    J = table2_model.jacobian(xi)
+    cols = (0, 1, 2, 3, 4)
+    np.testing.assert_allclose(table2_model.jacobian(xi, cols), J[:, :, cols], rtol=1e-12,
+                               atol=1e-13 * np.abs(J).max())
+    J32 = table2_model.jacobian(xi, cols, float32=True)
+    assert J32.dtype == np.float64 and J32.shape == (10, 4, 5)
+    np.testing.assert_allclose(J32, J[:, :, cols], rtol=0, atol=1e-5 * np.abs(J).max())
+
+
 def test_jacobian_equals_torch_autograd(small_model):
     xi = _inputs(small_model, 5, seed=4)
     net_input = torch.tensor(xi)

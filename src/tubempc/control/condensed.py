@@ -190,6 +190,7 @@ class CondensedQP:
     K_unc: np.ndarray  # (N_c, one) unconstrained minimiser dU = K_unc [x0, u_prev, W, Rho]
     layout: _Layout
     workspace: DAQPWorkspace  # H_z and A_z set up once (the only mutable part: solver state)
+    feedforward: tuple[float, float, float] = (0.0, 0.0, 0.0)  # (g_u, g_ephi, g_vy), 0: paper
 
     def solve(self, x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,
               du_max: float | np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, y_lo: np.ndarray,
@@ -252,12 +253,15 @@ def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
                        weights: MPCWeights = MPCWeights(),
                        constrained_states: Sequence[int] = (TrackingState.E_Y, TrackingState.R),
                        slack_linear: float = 1e4, slack_quadratic: float = 1e2,
-                       state_scale: Sequence[float] | None = None) -> CondensedQP:
+                       state_scale: Sequence[float] | None = None,
+                       feedforward: bool = False) -> CondensedQP:
     """Precompute everything of Eq. (15)-(19) that is fixed for one model (one speed).
 
     A_d (4, 4), B_d (4, 1), E_d (4, 1) from `nominal_model`; `slack_linear`/`slack_quadratic`
     weight sum(s) and 1/2 sum(s^2); `state_scale` (n_c,) normalises each constrained state
-    (default ones).
+    (default ones). `feedforward` (beyond the paper): the cost penalises the steering, e_phi and
+    v_y relative to their steady-state values for the previewed curvature
+    (`steady_state_gains`): u_j - g_u rho_j, e_phi,i+1 - g_ephi rho_i, v_y,i+1 - g_vy rho_i.
     """
     states = tuple(int(c) for c in constrained_states)
     require(len(set(states)) == len(states) and all(0 <= c < N_X for c in states),
@@ -283,7 +287,10 @@ def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
     ones = np.ones((N_c, 1))
     # Columns of q[:one] = [x0, u_prev, W, Rho]; Rho enters like W through Ecal.
     free = np.hstack((Lf.Acal, Lf.Bcal @ ones, Lf.Bw, Lf.Ecal))  # X at dU = 0, Eq. (15)
-    grad = 2.0 * Lf.Gamma.T @ np.hstack((BQ @ Lf.Ay, M @ ones, BQ @ Lf.Bwy, BQ @ Lf.Ey))  # (19b)
+    gains = steady_state_gains(A_d, B_d, E_d) if feedforward else (0.0, 0.0, 0.0)
+    Y_ref, U_ref = _reference_maps(N_p, N_c, *gains)  # references = (Y_ref, U_ref) @ Rho
+    grad = 2.0 * Lf.Gamma.T @ np.hstack((BQ @ Lf.Ay, M @ ones, BQ @ Lf.Bwy,
+                                         BQ @ (Lf.Ey - Y_ref) - R @ U_ref))  # (19b)
     sel = np.array([i * N_X + c for i in range(N_p) for c in states], dtype=np.intp)
 
     F = np.zeros((L.tail + L.n_x_pred + N_c, L.du_max + N_c))
@@ -329,17 +336,43 @@ def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
         a.setflags(write=False)
     H_z, A_z = np.ascontiguousarray(H_z), np.ascontiguousarray(A_z)
     return CondensedQP(weights, Lf, states, scale, float(slack_linear), float(slack_quadratic),
-                       H, H_z, A_z, F, forced, K_unc, L, DAQPWorkspace(H_z, A_z))
+                       H, H_z, A_z, F, forced, K_unc, L, DAQPWorkspace(H_z, A_z), gains)
+
+
+def steady_state_gains(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray
+                       ) -> tuple[float, float, float]:
+    """(g_u [rad m], g_ephi [rad m], g_vy [m^2/s]): the steering, heading error and lateral
+    velocity that hold the nominal model in equilibrium with e_y = 0 on a constant curvature
+    rho, per unit rho: the solution of (A_d - I) x + B_d u + E_d rho = 0, x = [0, e_phi, v_y, r].
+    """
+    M = np.hstack(((A_d - np.eye(N_X))[:, 1:], B_d))  # unknowns [e_phi, v_y, r, u]
+    z = np.linalg.solve(M, -E_d[:, 0])
+    return float(z[3]), float(z[0]), float(z[1])
+
+
+def _reference_maps(N_p: int, N_c: int, g_u: float, g_ephi: float, g_vy: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Y_ref (N_p 3, N_p): [e_y, e_phi, v_y] of x_{i+1} -> [0, g_ephi, g_vy] rho_i;
+    U_ref (N_c, N_p): u_j -> g_u rho_j."""
+    Y_ref = np.zeros((N_p * N_Y, N_p))
+    steps = np.arange(N_p)
+    Y_ref[steps * N_Y + OUTPUT_STATES.index(TrackingState.E_PHI), steps] = g_ephi
+    Y_ref[steps * N_Y + OUTPUT_STATES.index(TrackingState.V_Y), steps] = g_vy
+    U_ref = np.zeros((N_c, N_p))
+    U_ref[np.arange(N_c), np.arange(N_c)] = g_u
+    return Y_ref, U_ref
 
 
 def solve_ltv(qp: CondensedQP, A_seq: np.ndarray, B_seq: np.ndarray, c_seq: np.ndarray,
               x0: np.ndarray, u_prev: float, du_max: np.ndarray, u_lo: np.ndarray,
-              u_hi: np.ndarray, y_lo: np.ndarray, y_hi: np.ndarray) -> MPCSolution:
+              u_hi: np.ndarray, y_lo: np.ndarray, y_hi: np.ndarray,
+              rho: np.ndarray | None = None) -> MPCSolution:
     """`qp`'s problem (cost, constraints, slack) with a time-varying prediction
     x_{i+1} = A_i x_i + B_i u_i + c_i, i = 0..N_p-1: A_seq (N_p, 4, 4), B_seq (N_p, 4),
     c_seq (N_p, 4) (the affine part, curvature included); other arguments as `solve` (arrays,
-    finite, no absent sides but +-inf). Condensed per call and solved by a fresh DAQP solve;
-    equals `qp.solve` when A_i = A_d, B_i = B_d, c_i = w_i + E_d rho_i (tested)."""
+    finite, no absent sides but +-inf); `rho` (N_p,) feeds `qp`'s feedforward references, if
+    any. Condensed per call and solved by a fresh DAQP solve; equals `qp.solve` when A_i = A_d,
+    B_i = B_d, c_i = w_i + E_d rho_i (tested)."""
     Lf, w = qp.lifted, qp.weights
     N_p, N_c, n_c, L = Lf.N_p, Lf.N_c, len(qp.constrained_states), qp.layout
     # Rows of x_1..x_{N_p} as maps of [x0, c_0..c_{N_p-1}]: row_i = A_i row_{i-1} + [.., I].
@@ -361,8 +394,10 @@ def solve_ltv(qp: CondensedQP, A_seq: np.ndarray, B_seq: np.ndarray, c_seq: np.n
     By = Bcal[out_rows]
     M = By.T @ (q_y[:, None] * By) + w.R_u * np.eye(N_c)
     H = 2.0 * (Lf.Gamma.T @ M @ Lf.Gamma + w.R_du * np.eye(N_c))  # Eq. (19a)
-    f_du = 2.0 * (Lf.Gamma.T @ (By.T @ (q_y * free[out_rows])
-                                + w.R_u * np.full(N_c, u_prev)))  # Eq. (19b)
+    Y_ref, U_ref = _reference_maps(N_p, N_c, *qp.feedforward)
+    rho = np.zeros(N_p) if rho is None else rho
+    f_du = 2.0 * (Lf.Gamma.T @ (By.T @ (q_y * (free[out_rows] - Y_ref @ rho))
+                                + w.R_u * (u_prev - U_ref @ rho)))  # Eq. (19b)
     sel = np.array([i * N_X + c for i in range(N_p) for c in qp.constrained_states])
     slack_cols = np.kron(np.ones((N_p, 1)), np.diag(qp.state_scale))
     A_z = np.vstack((np.hstack((Lf.Gamma, np.zeros((N_c, n_c)))),

@@ -50,6 +50,7 @@ class MPCConfig:
     slack_linear: float = 1e4  # exact-penalty weight per unit of normalised violation
     slack_quadratic: float = 1e2
     solver: str = "daqp"
+    feedforward: bool = False  # beyond the paper: steering and v_y relative to steady state
 
     def __post_init__(self) -> None:
         check_positive(self.speed_grid, "speed_grid")
@@ -127,7 +128,8 @@ class CondensedMPC:
         return build_condensed_qp(model.A_d, model.B_d, model.E_d, self.config.weights,
                                   CONSTRAINED_STATES, self.config.slack_linear,
                                   self.config.slack_quadratic,
-                                  (self.config.constraints.corridor, YAW_RATE_SCALE))
+                                  (self.config.constraints.corridor, YAW_RATE_SCALE),
+                                  self.config.feedforward)
 
     def _build_point(self, v_x: float) -> SpeedPoint:
         """The untightened point (Std MPC); the tube controllers override this."""

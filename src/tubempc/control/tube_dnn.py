@@ -40,6 +40,7 @@ DEFAULT_MODEL = "residual_model.safetensors"  # in the package data
 _NO_PLAN_X = np.zeros((0, 4))  # the kernel's "no plan" and "filter at rest"
 _NO_PLAN_U = np.zeros(0)
 _AT_REST = np.zeros((0, 4))
+_PLANNED_INPUTS = (*range(N_X), Feature.DELTA_F)  # the features the plan moves: x and u
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -143,15 +144,15 @@ class TubeDNNMPC(TubeMPC):
         features xi (only the new prediction's share (1 - alpha) of Eq. 9 depends on the plan):
         A_i = A_d + (1 - alpha) dw/dx, B_i = B_d + (1 - alpha) dw/du."""
         gain = 1.0 - self.config.alpha
-        J = self.config.model.jacobian(xi)  # (N_p, 4, 7)
-        J_x, J_u = gain * J[:, :, :N_X], gain * J[:, :, Feature.DELTA_F]
+        J = self.config.model.jacobian(xi, _PLANNED_INPUTS, float32=True)  # (N_p, 4, 5)
+        J_x, J_u = gain * J[:, :, :N_X], gain * J[:, :, N_X]
         Lf = point.qp.lifted
         A_seq = Lf.Acal[:N_X] + J_x  # Acal's first block is A_d
         B_seq = Lf.Bcal[:N_X, 0] + J_u
         c_seq = (w_f + obs.rho[:, None] * Lf.Ecal[:N_X, 0]
                  - np.einsum("ijk,ik->ij", J_x, xi[:, :N_X]) - J_u * xi[:, Feature.DELTA_F, None])
         return solve_ltv(point.qp, A_seq, B_seq, c_seq, np.asarray(obs.x, dtype=np.float64),
-                         float(obs.u_prev), du_max, u_lo, u_hi, y_lo, y_hi)
+                         float(obs.u_prev), du_max, u_lo, u_hi, y_lo, y_hi, obs.rho)
 
 
 def default_model_path() -> Path:

@@ -106,25 +106,30 @@ class ResidualModel:
         of the compiled `mlp_forward32`."""
         return tuple(W for W, _ in self._folded32), tuple(b for _, b in self._folded32)
 
-    def jacobian(self, xi: np.ndarray) -> np.ndarray:
-        """d w_hat / d xi, (n, 4, 7) for xi (n, 7) or (4, 7) for xi (7,); float64.
+    def jacobian(self, xi: np.ndarray, inputs: Sequence[int] | None = None,
+                 float32: bool = False) -> np.ndarray:
+        """d w_hat / d xi, (n, 4, k) for xi (n, 7) or (4, k) for xi (7,), k = len(inputs)
+        (default all 7 inputs); float64, or float32 arithmetic (relative error ~1e-6) if asked.
 
         Exact where no hidden pre-activation is zero: W_L D_{L-1} ... D_1 W_1 with the
         standardisation folded in and D_l = diag(a_l > 0); at a_l = 0 the slope 0 is taken.
         """
         x = _check_xi(xi)
-        h = x.reshape(-1, N_FEATURES)
-        n = h.shape[0]
-        J = np.broadcast_to(np.eye(N_FEATURES)[:, None, :], (N_FEATURES, n, N_FEATURES))
-        last = len(self._folded64) - 1
-        for i, (Wt, b) in enumerate(self._folded64):  # J: (units, n, 7), one GEMM per layer
+        layers = self._folded32 if float32 else self._folded64
+        cols = list(range(N_FEATURES)) if inputs is None else list(inputs)
+        h = x.reshape(-1, N_FEATURES).astype(layers[0][0].dtype)
+        n, k = h.shape[0], len(cols)
+        seed = np.eye(N_FEATURES, dtype=h.dtype)[:, cols]
+        J = np.broadcast_to(seed[:, None, :], (N_FEATURES, n, k))
+        last = len(layers) - 1
+        for i, (Wt, b) in enumerate(layers):  # J: (units, n, k), one GEMM per layer
             a = h @ Wt + b
-            J = (Wt.T @ J.reshape(J.shape[0], -1)).reshape(-1, n, N_FEATURES)
+            J = (Wt.T @ J.reshape(J.shape[0], -1)).reshape(-1, n, k)
             if i < last:
                 active = a > 0
-                h = np.where(active, a, 0.0)
+                h = np.where(active, a, 0.0).astype(h.dtype)
                 J = J * active.T[:, :, None]
-        J = np.ascontiguousarray(J.transpose(1, 0, 2))
+        J = np.ascontiguousarray(J.transpose(1, 0, 2), dtype=np.float64)
         return J if x.ndim == 2 else J[0]
 
     def with_w_err(self, w_err: np.ndarray) -> ResidualModel:
