@@ -15,8 +15,10 @@ from tubempc.control.std_mpc import SpeedPoint
 from tubempc.control.tube_dnn import TubeDNNMPC
 from tubempc.learning.residual import filter_horizon, horizon_features
 
-SOLVER_OPTIONS = {  # tight enough for the 1e-4 agreement the benchmark checks
-    "OSQP": {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 100_000, "polish": True},
+SOLVER_OPTIONS = {  # tight enough for the 1e-4 agreement the benchmark checks; OSQP's default
+    # scaling (10 passes) hit its iteration limit on some slack-active steps, 100 passes did not
+    "OSQP": {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 100_000, "polish": True,
+             "scaling": 100, "check_termination": 5},
     "CLARABEL": {},  # defaults: 1e-8 gaps
 }
 
