@@ -18,8 +18,6 @@ from importlib.metadata import version
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import check_output_file, json_writer, write_all_atomic
 
-PAPER_MEAN_MS = 24.02  # the paper's Tube-DNN-MPC, mean time per step (Table III)
-
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
@@ -61,6 +59,8 @@ def run(quick: bool) -> dict[str, object]:
 
 def table(r: dict) -> str:
     """The results as a markdown table."""
+    from benchmarks.latency import PAPER_MEAN_MS
+
     def row(name: str, s: dict, note: str = "") -> str:
         return (f"| {name} | {s['p50_us']:.1f} | {s['p99_us']:.1f} | {s['max_us']:.1f} | "
                 f"{s['n']} | {note} |")

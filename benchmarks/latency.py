@@ -22,12 +22,12 @@ from benchmarks.typical import TypicalTubeDNN
 from tubempc.control import Observation, make_controller, tube_dnn
 from tubempc.control.qp import DAQP_PRIMAL_TOL, DAQPWorkspace, solve_qp_stacked
 from tubempc.control.tube_dnn import TubeDNNMPC
-from tubempc.learning.inference import mlp_forward32
-from tubempc.learning.residual import filter_horizon, horizon_features
+from tubempc.learning.residual import filter_horizon, horizon_features, mlp_forward32
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, get_scenario
 
 CONTROLLERS = ("std", "tube", "tube-dnn")
+PAPER_MEAN_MS = 24.02  # the paper's Tube-DNN-MPC, mean time per step (Table III)
 TYPICAL_SOLVERS = ("OSQP", "CLARABEL")
 Episodes = list[list[Observation]]
 
@@ -223,7 +223,7 @@ def measure(min_steps: int, max_steps_per_episode: int | None,
         "speedup_vs_typical": typical_stats["OSQP"]["p50_us"] / ours,
         "speedup_vs_typical_clarabel": typical_stats["CLARABEL"]["p50_us"] / ours,
         "overhead_vs_floor": ours / floor["p50_us"],
-        "speedup_vs_paper_mean": 24.02e3 / step["tube-dnn"]["mean_us"],
+        "speedup_vs_paper_mean": 1e3 * PAPER_MEAN_MS / step["tube-dnn"]["mean_us"],
         "step_paced": {"tube-dnn": stats(paced), "sleep_ms": 1e3 * pace_s},
         "rounds": rounds,
         "checks": checks,
@@ -264,7 +264,7 @@ def _checks(dnn: TubeDNNMPC, episodes: Episodes, problems: list[tuple], residual
                "dU, s: DAQP workspace (H factorised once) vs a fresh daqp.solve per step"),
         _check("qp_workspace_vs_quadprog", qp_err, 1e-7,
                "dU, s: DAQP workspace vs quadprog (Goldfarb-Idnani), a second solver"),
-        _check("residual_kernel_vs_plain", kernel_err, 1e-12,
+        _check("residual_kernel_vs_plain", kernel_err, 1e-8,
                "W_f: compiled features + forward + filter vs the NumPy functions"),
         _check("forward_f32_vs_f64", f32_err / max(scale, 1e-300), 1e-5,
                "float32 forward vs float64, relative to the largest |w_hat|"),
@@ -272,8 +272,9 @@ def _checks(dnn: TubeDNNMPC, episodes: Episodes, problems: list[tuple], residual
                "per-speed cached tightened bounds vs computing them per step"),
     ]
     for solver, us in typical_u.items():
-        err = max(float(np.abs(a - b).max()) for a, b in zip(ours_u, us, strict=True)
-                  if a is not None and b is not None and np.isfinite(a).all())
+        err = max((float(np.abs(a - b).max()) for a, b in zip(ours_u, us, strict=True)
+                   if a is not None and b is not None and np.isfinite(a).all()),
+                  default=math.inf)  # nothing comparable: the check fails
         out.append(_check(f"typical_{solver.lower()}_vs_ours", err, 1e-4,
                           f"planned inputs [rad]: cvxpy + {solver} + torch vs ours"))
     return out

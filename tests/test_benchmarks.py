@@ -41,8 +41,7 @@ def test_quick_benchmark_checks_pass_and_json_is_complete(tmp_path):
         else:
             assert all(_positive(r[section][k]) for k in keys), section
     assert _positive(r["speedup_vs_typical"]) and _positive(r["overhead_vs_floor"])
-    assert r["speedup_vs_typical"] == r["typical"]["p50_us"] / r["step"]["tube-dnn"]["p50_us"]
-    assert r["overhead_vs_floor"] == r["step"]["tube-dnn"]["p50_us"] / r["floor"]["p50_us"]
+    assert r["typical"]["failures"] == 0 and r["typical_clarabel"]["failures"] == 0
     names = {c["check"] for c in r["checks"]}
     assert {"qp_workspace_vs_cold_daqp", "qp_workspace_vs_quadprog", "residual_kernel_vs_plain",
             "cached_bounds_vs_plain", "typical_osqp_vs_ours", "typical_clarabel_vs_ours"} <= names

@@ -9,10 +9,10 @@ from tubempc.control import Observation, make_controller
 from tubempc.control.bound import bound_from_samples
 from tubempc.control.qp import DAQP_INF, DAQPWorkspace, QPStatus, solve_qp_stacked
 from tubempc.control.tube import TubeMPC, TubeMPCConfig
-from tubempc.learning.inference import mlp_forward32
 from tubempc.learning.residual import (
     filter_horizon,
     horizon_features,
+    mlp_forward32,
     residual_sequence_kernel,
 )
 from tubempc.vehicle import VehicleParams
@@ -114,8 +114,8 @@ def test_prepare_builds_the_band_and_points_are_reused():
 
 
 def test_residual_kernel_equals_features_forward_and_filter(small_model_file):
-    """Bit-identical to filter_horizon(previous, predict32(horizon_features(...)), alpha) with
-    and without a plan, with a plan older than its length, and from a filter at rest."""
+    """Equal (to float32 rounding) to filter_horizon(previous, predict32(horizon_features(...)),
+    alpha) with and without a plan, with a plan older than its length, from a filter at rest."""
     model = small_model_file[1]
     weights, biases = model.kernel_layers
     rng = np.random.default_rng(5)
@@ -131,7 +131,8 @@ def test_residual_kernel_equals_features_forward_and_filter(small_model_file):
             x, np.zeros((0, 4)) if px is None else px, np.zeros(0) if pu is None else pu, age,
             0.02, 25.0, 0.6, np.zeros((0, 4)) if prev is None else prev, 0.9, weights, biases,
             xi32)
-        np.testing.assert_array_equal(got, expected)
+        # numba's and NumPy's BLAS may round the float32 products differently: a few ulps
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
         np.testing.assert_array_equal(xi32, horizon_features(x, px, pu, age, 0.02, 25.0, 0.6,
                                                              10).astype(np.float32))
 
@@ -139,5 +140,5 @@ def test_residual_kernel_equals_features_forward_and_filter(small_model_file):
 def test_compiled_forward_equals_predict32(small_model_file):
     model = small_model_file[1]
     xi = np.random.default_rng(2).normal(size=(50, 7)).astype(np.float32)
-    np.testing.assert_array_equal(mlp_forward32(xi, *model.kernel_layers),
-                                  model.predict32(xi.astype(np.float64)).astype(np.float32))
+    np.testing.assert_allclose(mlp_forward32(xi, *model.kernel_layers),
+                               model.predict32(xi.astype(np.float64)), rtol=1e-5, atol=1e-7)

@@ -176,3 +176,47 @@ def test_invalid_options_are_refused(small_model_file):
                           ({"linearise": "yes"}, "linearise")):
         with pytest.raises(InvalidInputError, match=name):
             make_controller("tube-dnn", model_file=small_model_file[0], **options)
+
+
+def test_linearised_plan_follows_the_network_linearised_by_finite_differences(small_model_file):
+    """With a non-constant network: the linearised step's prediction equals stepping
+    x_{i+1} = A_d x_i + B_d u_i + E_d rho_i + w_f,i + (1 - alpha) dw_i, where dw_i is the
+    network's change from the features xi_i to [x_i, u_i, v_x, mu] by central differences of
+    `predict` (not the Jacobian code), to first order (the plan moves a little from xi)."""
+    model = small_model_file[1]
+    ctrl = _controller(model, linearise=True)
+    first = _obs([0.1, 0.01, 0.0, 0.0])
+    ctrl.step(first)
+    prev_plan, previous = ctrl._plan, ctrl._w_f.copy()
+    second = _obs([0.11, 0.009, 0.02, 0.005], prev_plan.u[0])
+    ctrl.step(second)
+    plan, alpha = ctrl._plan, ctrl.config.alpha
+    xi = horizon_features(second.x, prev_plan.x_pred, prev_plan.u, 1, second.u_prev, V, 0.6, 10)
+    w_f = filter_horizon(previous, model.predict32(xi), alpha)
+    m = ctrl.nominal.model(round(V / 0.05) * 0.05, ctrl.params)
+    x = second.x.copy()
+    for i in range(10):
+        d = np.concatenate((x - xi[i, :4], [plan.u[i] - xi[i, 4]], [0.0, 0.0]))
+        h = 1e-6
+        dw = (model.predict(xi[i] + h * d) - model.predict(xi[i] - h * d)) / (2 * h)
+        x = (m.A_d @ x + m.B_d[:, 0] * plan.u[i] + m.E_d[:, 0] * second.rho[i] + w_f[i]
+             + (1 - alpha) * dw)
+        np.testing.assert_allclose(plan.x_pred[i + 1], x, atol=1e-6)
+
+
+def test_non_finite_observation_is_refused_before_the_filter_moves(small_model_file):
+    ctrl = make_controller("tube-dnn", model_file=small_model_file[0])
+    ctrl.step(_obs([0.1, 0.0, 0.0, 0.0]))
+    w_f = ctrl._w_f.copy()
+    for bad in (_obs([np.nan, 0.0, 0.0, 0.0]), Observation(np.zeros(4), V, np.nan,
+                                                            np.zeros(10), 0.0)):
+        with pytest.raises(InvalidInputError):
+            ctrl.step(bad)
+        np.testing.assert_array_equal(ctrl._w_f, w_f)
+    with pytest.raises(InvalidInputError, match="v_x"):
+        make_controller("std").step(Observation(np.zeros(4), np.nan, 0.6, np.zeros(10), 0.0))
+    with pytest.raises(InvalidInputError, match="solver"):
+        make_controller("tube-dnn", model_file=small_model_file[0], linearise=True,
+                        solver="quadprog")
+    with pytest.raises(InvalidInputError, match="feedforward"):
+        make_controller("std", feedforward="false")

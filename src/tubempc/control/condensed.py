@@ -37,7 +37,7 @@ OUTPUT_STATES = (TrackingState.E_Y, TrackingState.E_PHI, TrackingState.V_Y)  # y
 C_D = np.eye(N_X)[list(OUTPUT_STATES)]  # (3, 4) output selection, Eq. (17)
 C_D.setflags(write=False)
 N_Y = len(OUTPUT_STATES)
-_NO_BOUND = np.zeros(0)  # default of the bound arguments of _name_bad_argument
+_NO_BOUND = np.zeros(0)  # default of the bound arguments of _check_step
 _NO_BOUND.setflags(write=False)
 _F64 = np.dtype(np.float64)
 
@@ -217,8 +217,9 @@ class CondensedQP:
                 self.fused, _shaped(x0, "x0", (N_X,)), u_prev, w_flat,
                 _shaped(rho, "rho", (L.N_p,)), _shaped(u_lo, "u_lo", (L.N_c,)),
                 _shaped(y_lo, "y_lo", y_shape).ravel(), _shaped(u_hi, "u_hi", (L.N_c,)),
-                _shaped(y_hi, "y_hi", y_shape).ravel(), du, out):
-            _name_bad_argument(x0, u_prev, w, rho, u_lo, u_hi, y_lo, y_hi, du)
+                _shaped(y_hi, "y_hi", y_shape).ravel(), du, out, DAQP_INF):
+            _check_step(x0, u_prev, w, rho, u_lo, u_hi, y_lo, y_hi, du)
+            raise InvalidInputError("step: the parameter vector is not finite")  # not reached
         if solver == "daqp":
             res = self.workspace.solve(out[:L.upper], out[L.upper:L.lower], out[L.lower:L.tail])
         else:
@@ -234,7 +235,7 @@ class CondensedQP:
         """Unconstrained minimiser dU = -H^{-1} f of Eq. (18), (N_c,); arguments as `solve`."""
         p = np.concatenate(self._dynamic_parts(x0, float(u_prev), w, rho))
         if not math.isfinite(p @ p):
-            _name_bad_argument(x0, u_prev, w, rho)
+            _check_step(x0, u_prev, w, rho)
         return self.K_unc @ p
 
     def _dynamic_parts(self, x0: np.ndarray, u_prev: float, w: np.ndarray | None,
@@ -375,6 +376,10 @@ def solve_ltv(qp: CondensedQP, A_seq: np.ndarray, B_seq: np.ndarray, c_seq: np.n
     B_i = B_d, c_i = w_i + E_d rho_i (tested)."""
     Lf, w = qp.lifted, qp.weights
     N_p, N_c, n_c, L = Lf.N_p, Lf.N_c, len(qp.constrained_states), qp.layout
+    rho = np.zeros(N_p) if rho is None else rho
+    for name, value in (("A_seq", A_seq), ("B_seq", B_seq), ("c_seq", c_seq)):
+        require(bool(np.isfinite(value).all()), name, "must be finite (no NaN or inf)")
+    _check_step(x0, u_prev, None, rho, u_lo, u_hi, y_lo, y_hi, du_max)
     # Rows of x_1..x_{N_p} as maps of [x0, c_0..c_{N_p-1}]: row_i = A_i row_{i-1} + [.., I].
     rows = np.zeros((N_p * N_X, N_X * (N_p + 1)))
     prev = np.hstack((np.eye(N_X), np.zeros((N_X, N_X * N_p))))
@@ -395,7 +400,6 @@ def solve_ltv(qp: CondensedQP, A_seq: np.ndarray, B_seq: np.ndarray, c_seq: np.n
     M = By.T @ (q_y[:, None] * By) + w.R_u * np.eye(N_c)
     H = 2.0 * (Lf.Gamma.T @ M @ Lf.Gamma + w.R_du * np.eye(N_c))  # Eq. (19a)
     Y_ref, U_ref = _reference_maps(N_p, N_c, *qp.feedforward)
-    rho = np.zeros(N_p) if rho is None else rho
     f_du = 2.0 * (Lf.Gamma.T @ (By.T @ (q_y * (free[out_rows] - Y_ref @ rho))
                                 + w.R_u * (u_prev - U_ref @ rho)))  # Eq. (19b)
     sel = np.array([i * N_X + c for i in range(N_p) for c in qp.constrained_states])
@@ -451,21 +455,22 @@ def _put(q: np.ndarray, k: int, part: np.ndarray, lo: float, hi: float) -> int:
 @njit(cache=True)
 def _fused_product(F: np.ndarray, x0: np.ndarray, u_prev: float, w: np.ndarray, rho: np.ndarray,
                    u_lo: np.ndarray, y_lo: np.ndarray, u_hi: np.ndarray, y_hi: np.ndarray,
-                   du_max: np.ndarray, out: np.ndarray) -> bool:
+                   du_max: np.ndarray, out: np.ndarray, big: float) -> bool:
     """out = F q with q = [x0, u_prev, w, rho, 1, u_lo, y_lo, u_hi, y_hi, du_max] (`_Layout`),
-    absent bound sides clipped to DAQP's infinity; False (out unset) if what remains is not
-    finite (a NaN, an inf in x0, u_prev, w or rho, a wrong-signed inf bound) or du_max <= 0."""
+    absent bound sides clipped to +-big (DAQP's infinity); False (out unset) if what remains is
+    not finite (a NaN, an inf in x0, u_prev, w or rho, a wrong-signed inf bound) or
+    du_max <= 0."""
     q = np.empty(F.shape[1])
     k = _put(q, 0, x0, -np.inf, np.inf)
     q[k] = u_prev
     k = _put(q, k + 1, w, -np.inf, np.inf)
     k = _put(q, k, rho, -np.inf, np.inf)
     q[k] = 1.0
-    k = _put(q, k + 1, u_lo, -DAQP_INF, np.inf)
-    k = _put(q, k, y_lo, -DAQP_INF, np.inf)
-    k = _put(q, k, u_hi, -np.inf, DAQP_INF)
-    k = _put(q, k, y_hi, -np.inf, DAQP_INF)
-    _put(q, k, du_max, -np.inf, DAQP_INF)
+    k = _put(q, k + 1, u_lo, -big, np.inf)
+    k = _put(q, k, y_lo, -big, np.inf)
+    k = _put(q, k, u_hi, -np.inf, big)
+    k = _put(q, k, y_hi, -np.inf, big)
+    _put(q, k, du_max, -np.inf, big)
     for v in q:
         if not np.isfinite(v):
             return False
@@ -476,13 +481,12 @@ def _fused_product(F: np.ndarray, x0: np.ndarray, u_prev: float, w: np.ndarray, 
     return True
 
 
-def _name_bad_argument(x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,
-                       u_lo: np.ndarray = _NO_BOUND, u_hi: np.ndarray = _NO_BOUND,
-                       y_lo: np.ndarray = _NO_BOUND, y_hi: np.ndarray = _NO_BOUND,
-                       du_max: float | np.ndarray = 1.0) -> None:
+def _check_step(x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,
+                u_lo: np.ndarray = _NO_BOUND, u_hi: np.ndarray = _NO_BOUND,
+                y_lo: np.ndarray = _NO_BOUND, y_hi: np.ndarray = _NO_BOUND,
+                du_max: float | np.ndarray = 1.0) -> None:
     """Raise `InvalidInputError` naming the first non-finite argument, NaN or wrong-signed
-    infinite bound (slow path only; returns if all are valid, i.e. finite but |q| > 1e150).
-    """
+    infinite bound, or non-positive du_max; returns if every argument is valid."""
     for name, value in (("x0", x0), ("u_prev", u_prev), ("w", 0.0 if w is None else w),
                         ("rho", rho)):
         require(bool(np.isfinite(value).all()), name, "must be finite (no NaN or inf)")

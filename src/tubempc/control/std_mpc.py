@@ -11,7 +11,7 @@ import numpy as np
 from tubempc.control.condensed import CondensedQP, MPCSolution, MPCWeights, build_condensed_qp
 from tubempc.control.interface import Command, Diagnostics, Fallback, Observation
 from tubempc.control.qp import SOLVERS, QPStatus
-from tubempc.errors import require
+from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.nominal import NominalSettings, TrackingState
 from tubempc.vehicle.params import GRAVITY, VehicleParams, check_positive
 
@@ -50,10 +50,12 @@ class MPCConfig:
     slack_linear: float = 1e4  # exact-penalty weight per unit of normalised violation
     slack_quadratic: float = 1e2
     solver: str = "daqp"
-    feedforward: bool = False  # beyond the paper: steering and v_y relative to steady state
+    feedforward: bool = False  # beyond the paper: u, e_phi, v_y relative to the steady state
 
     def __post_init__(self) -> None:
         check_positive(self.speed_grid, "speed_grid")
+        require(isinstance(self.feedforward, bool), "feedforward",
+                f"must be true or false, got {self.feedforward!r}")
         require(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}, got {self.solver!r}")
 
     @classmethod
@@ -109,6 +111,8 @@ class CondensedMPC:
 
     def point_at(self, v_x: float) -> SpeedPoint:
         """The precomputed QP and bounds at `v_x` [m/s] rounded to the speed grid."""
+        if not (math.isfinite(v_x) and v_x > 0.0):
+            raise InvalidInputError(f"v_x: must be finite and positive, got {v_x!r}")
         key = round(v_x / self.config.speed_grid)
         point = self._points.get(key)
         return self._point(key) if point is None else point

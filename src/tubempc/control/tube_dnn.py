@@ -22,7 +22,7 @@ from tubempc.control.interface import Command, Fallback, Observation
 from tubempc.control.qp import QPStatus
 from tubempc.control.std_mpc import SpeedPoint
 from tubempc.control.tube import TubeMPC, TubeMPCConfig
-from tubempc.errors import require
+from tubempc.errors import InvalidInputError, require
 from tubempc.learning.features import N_FEATURES, Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
@@ -37,9 +37,8 @@ from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
 DEFAULT_MODEL = "residual_model.safetensors"  # in the package data
-_NO_PLAN_X = np.zeros((0, 4))  # the kernel's "no plan" and "filter at rest"
+_EMPTY_ROWS = np.zeros((0, 4))  # the kernel's "no plan" (with _NO_PLAN_U), "filter at rest"
 _NO_PLAN_U = np.zeros(0)
-_AT_REST = np.zeros((0, 4))
 _PLANNED_INPUTS = (*range(N_X), Feature.DELTA_F)  # the features the plan moves: x and u
 
 
@@ -66,6 +65,8 @@ class TubeDNNConfig(TubeMPCConfig):
                 f"must be a finite positive number, got {self.tolerance!r}")
         require(isinstance(self.linearise, bool), "linearise",
                 f"must be true or false, got {self.linearise!r}")
+        require(not (self.linearise and self.solver != "daqp"), "solver",
+                "the linearised (LTV) QP is solved with daqp only")
         check_alpha(self.alpha)
         check_compatible(self.model.info, self.nominal, self.params)
         trained_alpha = self.bound.provenance.get("alpha")
@@ -94,11 +95,15 @@ class TubeDNNMPC(TubeMPC):
     def residual_sequence(self, obs: Observation) -> np.ndarray:
         """W_f(k) (N_p, 4): the filtered network residual along the shifted previous plan."""
         plan = self._plan
-        self._w_f = residual_sequence_kernel(  # = the plain composition (tested); a non-finite
-            np.asarray(obs.x, dtype=np.float64),  # state is refused by the QP's checks
-            _NO_PLAN_X if plan is None else plan.x_pred, _NO_PLAN_U if plan is None else plan.u,
-            self._plan_age + 1, float(obs.u_prev), float(obs.v_x), float(obs.mu),
-            _AT_REST if self._w_f is None else self._w_f, self.config.alpha, *self._layers,
+        x = np.asarray(obs.x, dtype=np.float64)
+        u_prev, v_x, mu = float(obs.u_prev), float(obs.v_x), float(obs.mu)
+        if not (x.shape == (N_X,) and math.isfinite(x @ x + u_prev + v_x + mu)):
+            raise InvalidInputError(f"observation: x (4,), u_prev, v_x and mu must be finite, "
+                                    f"got x={obs.x!r}, u_prev={u_prev}, v_x={v_x}, mu={mu}")
+        self._w_f = residual_sequence_kernel(  # = the plain composition (tested)
+            x, _EMPTY_ROWS if plan is None else plan.x_pred, _NO_PLAN_U if plan is None
+            else plan.u, self._plan_age + 1, u_prev, v_x, mu,
+            _EMPTY_ROWS if self._w_f is None else self._w_f, self.config.alpha, *self._layers,
             self._xi32)
         return self._w_f
 

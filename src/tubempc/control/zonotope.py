@@ -12,7 +12,7 @@ import numpy as np
 
 from tubempc.errors import require
 
-MAX_FACET_PAIRS = 200_000  # beyond this many (n-1)-subsets of generators, `contains` uses LPs
+MAX_FACET_SUBSETS = 200_000  # beyond this many (n-1)-subsets of generators, LPs
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,13 +67,13 @@ class Zonotope:
     @functools.cached_property
     def facets(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(V (k, n), h (k,)) with Z = {x : |V (x - c)| <= h}, or None when Z is not
-        full-dimensional or has more than MAX_FACET_PAIRS candidate facets.
+        full-dimensional or has more than MAX_FACET_SUBSETS candidate facets.
 
         A facet of a full-dimensional zonotope is parallel to n - 1 independent generators:
         its unit normal is their generalised cross product (signed (n-1)-minors) and its offset
         the support ||G^T v||_1 (Althoff, Stursberg and Buss 2010)."""
         n, m = self.G.shape
-        if n < 2 or m < n or math.comb(m, n - 1) > MAX_FACET_PAIRS:
+        if n < 2 or m < n or math.comb(m, n - 1) > MAX_FACET_SUBSETS:
             return None
         if np.linalg.matrix_rank(self.G) < n:
             return None
@@ -96,6 +96,7 @@ class Zonotope:
         Exact: the facet inequalities (`facets`) when available, else an LP feasibility test
         per point (generator weights within +-(1 + tol))."""
         pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        require(bool(np.isfinite(pts).all()), "points", "must be finite")
         facets = self.facets
         if facets is not None:
             V, h = facets

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.config import TrainingConfig, TrainingHistory
@@ -103,7 +102,7 @@ class ResidualModel:
     @property
     def kernel_layers(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
         """The folded float32 layers as (W^T (in, out) per layer, b per layer), the arguments
-        of the compiled `mlp_forward32`."""
+        of the compiled `learning.residual.mlp_forward32`."""
         return tuple(W for W, _ in self._folded32), tuple(b for _, b in self._folded32)
 
     def jacobian(self, xi: np.ndarray, inputs: Sequence[int] | None = None,
@@ -191,24 +190,6 @@ def _check_xi(xi: np.ndarray) -> np.ndarray:
     if not np.isfinite(x).all():
         raise InvalidInputError("xi: must be finite")
     return x
-
-
-@njit(cache=True)
-def mlp_forward32(h: np.ndarray, weights: tuple[np.ndarray, ...], biases: tuple[np.ndarray, ...]
-                  ) -> np.ndarray:
-    """The compiled float32 forward of `kernel_layers`: h (n, 7) -> (n, 4), unchecked (the
-    callers build finite inputs); equals `predict32` (tested)."""
-    last = len(weights) - 1
-    for i in range(last):
-        h = h @ weights[i]
-        b = biases[i]
-        for r in range(h.shape[0]):
-            for c in range(h.shape[1]):
-                v = h[r, c] + b[c]
-                h[r, c] = v if v > 0.0 else 0.0
-    out = h @ weights[last]
-    out += biases[last]
-    return out
 
 
 def _forward(h: np.ndarray, layers: tuple[Layer, ...]) -> np.ndarray:

@@ -20,7 +20,7 @@ from numba import njit
 from tubempc.control.bound import DisturbanceBound, bound_from_samples
 from tubempc.learning.dataset import Dataset
 from tubempc.learning.features import N_FEATURES, Feature
-from tubempc.learning.inference import ResidualModel, mlp_forward32
+from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import check_alpha
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -28,7 +28,7 @@ from tubempc.vehicle.params import VehicleParams
 
 def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarray | None,
                      age: int, u_prev: float, v_x: float, mu: float, N_p: int) -> np.ndarray:
-    """xi (N_p, 7) along the plan made `age` >= 1 steps ago (plan_x (N_p+1, 4), plan_u (N_c,));
+    """xi (N_p, 7) along the plan made `age` >= 0 steps ago (plan_x (N_p+1, 4), plan_u (N_c,));
     without a plan (None) the measured state x (4,) and u_prev [rad] are held."""
     xi = np.empty((N_p, N_FEATURES))
     if plan_x is None or plan_u is None:
@@ -54,6 +54,25 @@ def filter_horizon(previous: np.ndarray | None, w_hat: np.ndarray, alpha: float)
         w_f[:-1] += alpha * previous[1:]
         w_f[-1] += alpha * previous[-1]
     return w_f
+
+
+@njit(cache=True)
+def mlp_forward32(h: np.ndarray, weights: tuple[np.ndarray, ...], biases: tuple[np.ndarray, ...]
+                  ) -> np.ndarray:
+    """The compiled float32 forward of `kernel_layers`: h (n, 7) -> (n, 4), unchecked (the
+    callers build finite inputs); equals `ResidualModel.predict32` (tested). In this module
+    with its one caller: numba's file-based cache only sees changes to the defining file."""
+    last = len(weights) - 1
+    for i in range(last):
+        h = h @ weights[i]
+        b = biases[i]
+        for r in range(h.shape[0]):
+            for c in range(h.shape[1]):
+                v = h[r, c] + b[c]
+                h[r, c] = v if v > 0.0 else 0.0
+    out = h @ weights[last]
+    out += biases[last]
+    return out
 
 
 @njit(cache=True)
