@@ -1,5 +1,7 @@
 """Training (Eq. 8): learns a synthetic residual, keeps the best epoch, is deterministic."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -47,6 +49,26 @@ def test_weights_of_best_validation_epoch_are_kept_when_overfitting():
     z_err = model.w_scaler.apply(model.predict(xi[200:])) - model.w_scaler.apply(w[200:])
     # Independent check: the returned weights reproduce the best, not the last, val loss.
     assert (z_err**2).sum(axis=1).mean() == pytest.approx(min(h.val_loss), rel=1e-5)
+
+
+def test_early_stopping_ends_patience_epochs_after_the_best_and_keeps_its_weights():
+    xi, w = synthetic_data(400, seed=0)
+    noisy = w + np.random.default_rng(0).normal(size=w.shape) * 2 * w.std(axis=0)
+    base = TrainingConfig(hidden=(64, 64), epochs=40, batch_size=8, lr=3e-3)
+    full = train_residual_model(xi[:40], noisy[:40], xi[200:], w[200:], base, progress=False)
+    stopped = train_residual_model(xi[:40], noisy[:40], xi[200:], w[200:],
+                                   replace(base, patience=3), progress=False)
+    h, hs = full.history, stopped.history
+    # Independent reference: the first epoch that is 3 past the running best of the full run.
+    running = np.minimum.accumulate(h.val_loss)
+    best_at = [int(np.argmax(h.val_loss[:k + 1] == running[k])) for k in range(len(running))]
+    stop = next(k for k in range(len(running)) if k - best_at[k] >= 3)
+    assert len(hs.val_loss) == stop + 1 < base.epochs
+    assert hs.val_loss == h.val_loss[:stop + 1]  # same seed: the same epochs until the stop
+    assert hs.best_epoch == best_at[stop]
+    model = stopped.residual_model(NominalSettings(), VehicleParams(), "synthetic")
+    z_err = model.w_scaler.apply(model.predict(xi[200:])) - model.w_scaler.apply(w[200:])
+    assert (z_err**2).sum(axis=1).mean() == pytest.approx(hs.val_loss[hs.best_epoch], rel=1e-5)
 
 
 def test_same_seed_gives_identical_weights_and_leaves_global_rng_alone():

@@ -21,11 +21,12 @@ from tubempc.control.interface import (
 from tubempc.control.qp import QPResult, QPStatus, solve_qp
 from tubempc.control.std_mpc import ConstraintSet, MPCConfig, StdMPC, make_std_mpc
 from tubempc.control.tube import LQRWeights, Tube, TubeMPC, TubeMPCConfig, build_tube, make_tube_mpc
-from tubempc.control.tube_dnn import TubeDNNConfig, TubeDNNMPC, make_tube_dnn
+from tubempc.control.tube_dnn import TubeDNNConfig, TubeDNNMPC, make_tube_dnn, make_tube_dnn_paper
 
 register_controller("std", make_std_mpc)
 register_controller("tube", make_tube_mpc)
 register_controller("tube-dnn", make_tube_dnn)
+register_controller("tube-dnn-paper", make_tube_dnn_paper)
 
 __all__ = [
     "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback",

@@ -169,7 +169,12 @@ def make_tube_dnn(model_file: str | Path | None = None, alpha: float | None = No
                   **options: object) -> TubeDNNMPC:
     """Factory for the registry: the model from `model_file` (default: the packaged one);
     `alpha` defaults to the one its W_err was estimated with; other options are
-    `TubeMPCConfig` fields."""
+    `TubeDNNConfig` fields."""
+    return TubeDNNMPC(_config(model_file, alpha, options))
+
+
+def _config(model_file: str | Path | None, alpha: float | None,
+            options: dict[str, object]) -> TubeDNNConfig:
     path = default_model_path() if model_file is None else Path(model_file)
     # The settings the model must match (unknown option names are refused by from_options).
     nominal = options.get("nominal", NominalSettings())
@@ -178,5 +183,23 @@ def make_tube_dnn(model_file: str | Path | None = None, alpha: float | None = No
     bound = w_err_of(model, f"model file {str(path)!r}")
     if alpha is None:
         alpha = float(bound.provenance.get("alpha", DEFAULT_ALPHA))  # type: ignore[arg-type]
-    return TubeDNNMPC(TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha,
-                                                 **options))
+    return TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha, **options)
+
+
+BEYOND_THE_PAPER = ("iterations", "tolerance", "linearise", "feedforward", "nominal")
+
+
+class PaperTubeDNNMPC(TubeDNNMPC):
+    """The paper's Tube-DNN-MPC by name, whatever `tube-dnn`'s defaults become."""
+
+    name = "tube-dnn-paper"
+
+
+def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | None = None,
+                        **options: object) -> PaperTubeDNNMPC:
+    """`make_tube_dnn` with the paper's structure: the options of `BEYOND_THE_PAPER` (and the
+    rigid-body preview kinematics they include) are refused by name."""
+    for name in BEYOND_THE_PAPER:
+        require(name not in options, name, "is not an option of the paper's Tube-DNN-MPC "
+                "(use 'tube-dnn')")
+    return PaperTubeDNNMPC(_config(model_file, alpha, options))

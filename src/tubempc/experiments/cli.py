@@ -16,7 +16,7 @@ from tubempc.sim.scenarios import scenarios
 if TYPE_CHECKING:
     from tubempc.learning.pipeline import TrainingReport
 
-CONTROLLER_CHOICES = ("std", "tube", "tube-dnn")
+CONTROLLER_CHOICES = ("std", "tube", "tube-dnn", "tube-dnn-paper")
 METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [cm]", 100),
                ("rmse_e_y_cg_m", "RMSE e_y CG [cm]", 100),
                ("max_e_y_cg_m", "max |e_y| CG [cm]", 100),
@@ -66,8 +66,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu)
     options: dict[str, object] = {}
     if args.model is not None:
-        if args.controller != "tube-dnn":
-            raise InvalidInputError("--model: only the tube-dnn controller uses a model file")
+        if args.controller not in ("tube-dnn", "tube-dnn-paper"):
+            raise InvalidInputError("--model: only the tube-dnn controllers use a model file")
         options["model_file"] = args.model
     if args.w_phys is not None:
         if args.controller != "tube":
@@ -179,15 +179,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from tubempc.experiments.config import ReproduceConfig, load_config, quick_config
     from tubempc.experiments.reproduce import reproduce
 
-    if args.ablation:
-        raise InvalidInputError("--ablation: not available yet (the ablation study is the "
-                                "next step of the project)")
     if args.quick and args.config is not None:
         raise InvalidInputError("--quick: cannot be combined with --config (edit the file)")
     config = (load_config(args.config) if args.config is not None
               else quick_config() if args.quick else ReproduceConfig())
     out = check_output_dir(args.out)
-    doc = reproduce(out, config, force=args.force)
+    doc = reproduce(out, config, force=args.force, ablation=args.ablation)
     for sid, red in doc["reduction_vs_tube_pct"].items():  # type: ignore[attr-defined]
         print(f"{sid}: lateral RMSE of Tube-DNN-MPC vs Tube-MPC {red:+.1f} % reduction")
     print(f"wrote {out / 'report.md'}, results.json, config.toml and the figures")

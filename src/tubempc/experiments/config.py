@@ -66,6 +66,35 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class AblationConfig:
+    """`reproduce --ablation` (docs/method.md): retraining, aggregation and the candidates."""
+
+    retrain_epochs: int = 300  # most epochs of a retrained variant (rigid-body, DAgger) ...
+    patience: int = 30  # ... which stops after this many without a better validation loss
+    dagger_rounds: int = 2  # aggregation rounds with the Tube-DNN-MPC in the loop
+    dagger_episodes: int = 250  # new episodes per round
+    iterations: int = 3  # solves per step of the consistent-residual ingredient
+    alphas: tuple[float, ...] = (0.0, 0.5, 0.75, 0.97)  # filter coefficients tried
+    tuning_scenarios: int = 7  # the first this many tuning scenarios score the choices
+
+    def __post_init__(self) -> None:
+        for name in ("retrain_epochs", "dagger_rounds", "dagger_episodes", "tuning_scenarios"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                    name, f"must be a positive integer, got {value!r}")
+        require(isinstance(self.patience, int) and self.patience >= 0, "patience",
+                f"must be a non-negative integer, got {self.patience!r}")
+        require(isinstance(self.iterations, int) and self.iterations >= 2, "iterations",
+                f"must be an integer >= 2, got {self.iterations!r}")
+        require(self.dagger_episodes >= 3, "dagger_episodes",
+                "needs >= 3 (train, validation, test)")
+        object.__setattr__(self, "alphas", tuple(self.alphas))
+        require(len(self.alphas) >= 1, "alphas", "needs at least one value")
+        for alpha in self.alphas:
+            check_alpha(alpha)
+
+
+@dataclass(frozen=True)
 class ReproduceConfig:
     """Everything `reproduce` depends on."""
 
@@ -73,6 +102,7 @@ class ReproduceConfig:
     train: TrainingConfig = field(default_factory=TrainingConfig)
     controllers: ControllerConfig = field(default_factory=ControllerConfig)
     scenarios: tuple[str, ...] = EVALUATION_SCENARIOS
+    ablation: AblationConfig = field(default_factory=AblationConfig)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "scenarios", tuple(self.scenarios))
@@ -88,10 +118,14 @@ class ReproduceConfig:
 def quick_config() -> ReproduceConfig:
     """The `--quick` run: small data and few epochs, same code path (< 60 s)."""
     return ReproduceConfig(DataConfig(episodes=12, w_phys_episodes=6),
-                           TrainingConfig(epochs=4))
+                           TrainingConfig(epochs=4),
+                           ablation=AblationConfig(retrain_epochs=4, patience=2, dagger_rounds=1,
+                                                   dagger_episodes=3, alphas=(0.5,),
+                                                   tuning_scenarios=1))
 
 
-_SECTIONS = {"data": DataConfig, "train": TrainingConfig, "controllers": ControllerConfig}
+_SECTIONS = {"data": DataConfig, "train": TrainingConfig, "controllers": ControllerConfig,
+             "ablation": AblationConfig}
 
 
 def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceConfig:

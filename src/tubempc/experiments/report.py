@@ -111,8 +111,12 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
         paper = PAPER_REDUCTION_PCT.get(sid)
         lines.append(f"| `{sid}` | {red:.1f} % | "
                      + ("-" if paper is None else f"{paper:.1f} %") + " |")
-    lines += [""] + _claims(doc)
+    lines += ["", "`tube-dnn` above is the paper-faithful controller (also available as "
+              "`tube-dnn-paper`)" + _default_note(doc) + ".", ""]
+    lines += _claims(doc)
     lines += _evidence(doc)
+    if "ablation" in doc:
+        lines += ablation_markdown(doc)
     lines += ["## Run", "", "| stage | seconds |", "|---|---:|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in doc["stage_seconds"].items()]
     lines += ["", f"Reused from the cache: {', '.join(doc['cached_stages']) or 'nothing'}. "
@@ -153,3 +157,77 @@ def _evidence(doc: dict) -> list[str]:
                          f"| {m['steering_tightening_iN_frac']:.2f} "
                          f"| {m['rate_tightening_iN_frac']:.2f} |")
     return lines + [""]
+
+
+ABLATION_COLUMNS = (  # key, label, scale
+    ("rmse_e_y_m", "RMSE e_y", 100.0), ("max_e_y_m", "max e_y", 100.0),
+    ("rmse_e_y_cg_m", "RMSE CG", 100.0), ("max_e_y_cg_m", "max CG", 100.0),
+    ("rmse_e_phi_rad", "RMSE e_phi", 100.0), ("steering_rate_rms_rad_s", "rate RMS", 1.0),
+    ("feasibility_rate", "feasible", 1.0), ("tube_containment", "contained", 1.0),
+    ("step_time_p50_ms", "p50 [ms]", 1.0), ("step_time_p99_ms", "p99 [ms]", 1.0),
+)
+
+
+def _default_note(doc: dict) -> str:
+    if "ablation" not in doc:
+        return " (run `reproduce --ablation` for the variants beyond the paper)"
+    v = doc["ablation_notes"]["verdict"]
+    best = doc["ablation_notes"]["best"]
+    if v["becomes_default"]:
+        return f"; the ablation's best variant `{best}` wins across its table"
+    return (f"; the ablation's best variant `{best}` does not win across its table, so the "
+            "default stays the paper's")
+
+
+def ablation_markdown(doc: dict) -> list[str]:
+    """The ablation section: choices on the tuning scenarios, one table per condition."""
+    table, notes = doc["ablation"], doc["ablation_notes"]
+    tuning = notes["tuning_scores"]
+    lines = ["## Ablation: what each ingredient beyond the paper earns", "",
+             f"Choices on the tuning scenarios only ({', '.join(notes['tuning_scenarios'])}): "
+             "mean RMSE e_y at the preview point and at the CG, median step p99. Rule fixed "
+             "before any result: the lowest tuning RMSE e_y among variants whose CG RMSE is no "
+             "worse than the Tube-MPC's with the same kinematics and whose p99 is under 2 ms; "
+             "alpha takes the best of its candidates, then the combination grows greedily.", "",
+             "| variant (tuning) | RMSE e_y [cm] | RMSE CG [cm] | p99 [ms] |",
+             "|---|---:|---:|---:|"]
+    lines += [f"| `{k}` | {100 * s['rmse_e_y_m']:.2f} | {100 * s['rmse_e_y_cg_m']:.2f} "
+              f"| {s['step_p99_ms']:.2f} |" for k, s in tuning.items()]
+    lines += ["", f"Chosen alpha: {notes['chosen_alpha']}. Greedy path: "
+              + " -> ".join(f"`{p['variant']}`" for p in notes["greedy_path"])
+              + f". Best: **`{notes['best']}`**.", ""]
+    for sid in next(iter(table.values())):
+        sc = get_scenario(sid)
+        lines += [f"### `{sid}` ({sc.speed_kmh:.0f} km/h, mu {sc.mu}; cm, 1e-2 rad, rad/s)", "",
+                  "| variant | " + " | ".join(c[1] for c in ABLATION_COLUMNS)
+                  + " | vs Tube |", "|---|" + "---:|" * (len(ABLATION_COLUMNS) + 1)]
+        for row, by in table.items():
+            m = by[sid]
+            ref = table[notes["tube_reference"][row]][sid]["rmse_e_y_m"]
+            red = "-" if row.startswith("tube+") or row == "tube" else \
+                f"{100 * (1 - m['rmse_e_y_m'] / ref):+.1f} %"
+            cells = [_cell(m.get(k), scale, None) for k, _, scale in ABLATION_COLUMNS]
+            lines.append(f"| `{row}` | " + " | ".join(cells) + f" | {red} |")
+        lines.append("")
+    v = notes["verdict"]
+    lines += ["The bar (best variant against the Tube-MPC with the same kinematics):", ""]
+    for sid, r in v["bar"].items():
+        lines.append(f"- `{sid}`: reduction {r['reduction_pct']:.1f} % (paper "
+                     f"{r['paper_pct']:.1f} %), CG no worse: {'yes' if r['cg_not_worse'] else 'no'}"
+                     f", step p99 {r['step_p99_ms']:.2f} ms")
+    lines += [f"- bar met: **{'yes' if v['bar_met'] else 'no'}**; wins against "
+              "`tube-dnn-paper` on every condition (RMSE e_y and CG, p99 < 2 ms): "
+              + ", ".join(f"`{k}` {'yes' if w else 'no'}" for k, w in v["wins_vs_paper"].items())
+              + f"; becomes the default: **{'yes' if v['becomes_default'] else 'no'}**", ""]
+    de = notes["dagger_errors"]
+    lines += ["Data aggregation: one-step residual RMSE on the states the controllers visit "
+              f"({de['rows']['round1']} rows of round 1, {de['rows']['fresh']} fresh rows with "
+              "the final DAgger model in the loop):", "",
+              "| predictor, states | " + " | ".join(COMPONENTS) + " |", "|---|---|---|---|---|"]
+    for key in ("zero_on_final_states", "paper_model_on_its_own_states",
+                "paper_model_on_final_states", "dagger_model_on_its_own_states"):
+        lines.append(f"| {key.replace('_', ' ')} | "
+                     + " | ".join(f"{x:.3g}" for x in de[key]) + " |")
+    lines += ["", "Ablation stage seconds: " + ", ".join(
+        f"{k} {s:.0f}" for k, s in notes["stage_seconds"].items()) + ".", ""]
+    return lines

@@ -104,9 +104,10 @@ def versions() -> dict[str, str]:
 
 
 def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
-              progress: bool = True) -> dict[str, object]:
+              progress: bool = True, ablation: bool = False) -> dict[str, object]:
     """Run (or reuse) every stage and write report.md, fig2.png, fig3.png, results.json and
-    config.toml into `out`; returns the results document."""
+    config.toml into `out` (with `ablation`, the ablation study too); returns the results
+    document."""
     from tubempc.control import make_controller
     from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
     from tubempc.learning.model_file import load_model, save_model
@@ -200,6 +201,14 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                            (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024,
         "training": model.info.provenance,
     }
+    if ablation:
+        from tubempc.experiments.ablation import Inputs, run_ablation
+
+        log.info("stage 6/6: ablation")
+        doc.update(run_ablation(Inputs(stages, code, config, data_path, model_path, w_phys_path,
+                                       force)))
+        for stage, s in doc["ablation_notes"]["stage_seconds"].items():  # type: ignore[index]
+            seconds[f"ablation-{stage}"] = s
     files: dict[Path, Callable[[str], None]] = {
         out / "results.json": json_writer({k: v for k, v in doc.items() if k != "training"}),
         out / "report.md": _text_writer(report_markdown(doc, config)),

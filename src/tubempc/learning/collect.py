@@ -1,9 +1,10 @@
 """Plant data over an operating envelope, and the one-step mismatch of the nominal model (Eq. 6).
 
-An episode is one closed-loop run of the nonlinear plant with the Std MPC plus a random
-piecewise-constant steering excitation, on a tuning-style path (lane change, steady circle or
-S-bend) at a speed, friction and share of the friction limit drawn from the envelope. The
-episodes of a seed are drawn up front, so the data do not depend on the number of workers.
+An episode is one closed-loop run of the nonlinear plant with the Std MPC (or, for data
+aggregation, another registered controller) plus a random piecewise-constant steering
+excitation, on a tuning-style path (lane change, steady circle or S-bend) at a speed, friction
+and share of the friction limit drawn from the envelope. The episodes of a seed are drawn up
+front, so the data do not depend on the number of workers.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import concurrent.futures
 import logging
 import math
 import multiprocessing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +25,7 @@ from tubempc.errors import InvalidInputError, require
 from tubempc.sim.scenarios import (
     EVALUATION_SCENARIOS,
     MAX_LIMIT_FRACTION,
+    OFF_CENTRE_SCENARIOS,
     Scenario,
     get_scenario,
     max_lateral_acceleration,
@@ -34,6 +36,7 @@ from tubempc.vehicle.params import MU_MAX, VehicleParams
 PATH_KINDS = ("dlc", "circle", "s-curve")
 EXCLUSION_SPEED_KMH = 3.0  # a lane change this close to an evaluation speed ...
 EXCLUSION_MU = 0.05  # ... and friction is redrawn: no episode drives an evaluation task
+# (the paper's two or the ablation's two off-centre ones)
 LOSS_OF_CONTROL_E_Y = 2.0  # [m] an episode is cut where |e_y| first exceeds this ...
 LOSS_OF_CONTROL_E_PHI = 0.6  # [rad] ... or |e_phi| this (the car has left the task)
 
@@ -86,7 +89,7 @@ class EpisodeSpec:
 
 
 def _near_evaluation(kind: str, speed_kmh: float, mu: float) -> bool:
-    for sid in EVALUATION_SCENARIOS:
+    for sid in (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS):
         ev = get_scenario(sid)
         if (kind == ev.kind and abs(speed_kmh - ev.speed_kmh) < EXCLUSION_SPEED_KMH
                 and abs(mu - ev.mu) < EXCLUSION_MU):
@@ -172,21 +175,23 @@ class EpisodeData:
 
 def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0),
                 nominal: NominalSettings = NominalSettings(),
-                params: VehicleParams = VehicleParams()) -> EpisodeData:
-    """Simulate one episode with the Std MPC (of `nominal`, `params`) plus excitation."""
+                params: VehicleParams = VehicleParams(), controller: str = "std",
+                options: Mapping[str, object] | None = None) -> EpisodeData:
+    """Simulate one episode with `controller` (a registry name, its `options`; of `nominal`,
+    `params`) plus excitation."""
     from tubempc.control import make_controller
     from tubempc.sim.closed_loop import simulate
 
-    controller = ExcitedController(make_controller("std", nominal=nominal, params=params),
-                                   spec.excitation_rad, hold_s, spec.seed)
-    result = simulate(controller, spec.scenario)
+    inner = make_controller(controller, nominal=nominal, params=params, **(options or {}))
+    excited = ExcitedController(inner, spec.excitation_rad, hold_s, spec.seed)
+    result = simulate(excited, spec.scenario)
     log_ = result.log
     x = log_[["e_y", "e_phi", "v_y", "r"]].to_numpy()
     lost = (np.abs(x[:, 0]) > LOSS_OF_CONTROL_E_Y) | (np.abs(x[:, 1]) > LOSS_OF_CONTROL_E_PHI)
     end = int(np.argmax(lost)) if lost.any() else len(x)
     if lost.any():
         log.info("episode %d lost control at t = %.2f s; record cut there", spec.index,
-                 end * controller.nominal.Ts)
+                 end * nominal.Ts)
     return EpisodeData(spec, x[:end], log_["delta_cmd"].to_numpy()[:end],
                        log_["delta"].to_numpy()[:end], log_["v_x"].to_numpy()[:end],
                        log_["rho"].to_numpy()[:end], result.plans[:end],
@@ -196,9 +201,11 @@ def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0),
 def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
                  hold_s: tuple[float, float] = (0.2, 1.0),
                  nominal: NominalSettings = NominalSettings(),
-                 params: VehicleParams = VehicleParams(), progress: bool = True
+                 params: VehicleParams = VehicleParams(), controller: str = "std",
+                 options: Mapping[str, object] | None = None, progress: bool = True
                  ) -> list[EpisodeData]:
-    """All episodes, in the order of `specs`, on `workers` processes (1: in this process)."""
+    """All episodes, in the order of `specs`, on `workers` processes (1: in this process), with
+    `controller` and its `options` in the loop (`run_episode`)."""
     require(isinstance(workers, int) and workers >= 1, "workers",
             f"must be a positive integer, got {workers!r}")
     bar = tqdm(total=len(specs), desc="episodes", unit="ep", disable=not progress)
@@ -206,14 +213,14 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
         if workers == 1:
             out = []
             for spec in specs:
-                out.append(run_episode(spec, hold_s, nominal, params))
+                out.append(run_episode(spec, hold_s, nominal, params, controller, options))
                 bar.update()
             return out
         # fork: works from scripts without a __main__ guard; the workers never use torch
         ctx = multiprocessing.get_context("fork")
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = [pool.submit(run_episode, spec, hold_s, nominal, params)
-                       for spec in specs]
+            futures = [pool.submit(run_episode, spec, hold_s, nominal, params, controller,
+                                   options) for spec in specs]
             for _ in concurrent.futures.as_completed(futures):
                 bar.update()
             return [f.result() for f in futures]

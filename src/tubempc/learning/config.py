@@ -26,6 +26,7 @@ class TrainingConfig:
     batch_size: int = 256  # B of Eq. (8)
     epochs: int = 1000  # N_epoch
     seed: int = 0  # seeds weight initialisation and shuffling
+    patience: int = 0  # stop after this many epochs without a new best validation loss (0: off)
 
     def __post_init__(self) -> None:
         require(isinstance(self.hidden, tuple | list) and len(self.hidden) >= 1
@@ -39,6 +40,8 @@ class TrainingConfig:
                 f"must be a positive integer, got {self.batch_size!r}")
         require(_is_int(self.epochs) and self.epochs >= 1, "epochs",
                 f"must be a positive integer, got {self.epochs!r}")
+        require(_is_int(self.patience) and self.patience >= 0, "patience",
+                f"must be a non-negative integer, got {self.patience!r}")
         require(_is_int(self.seed) and 0 <= self.seed <= SEED_MAX, "seed",
                 f"must be an integer in [0, 2**63 - 1], got {self.seed!r}")
 

@@ -9,6 +9,7 @@ import hashlib
 import json
 import os
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,13 +95,17 @@ def episode_rows(data: EpisodeData, nominal: NominalSettings, params: VehiclePar
 
 def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed: int = 0,
                     workers: int = 1, *, nominal: NominalSettings = NominalSettings(),
-                    params: VehicleParams = VehicleParams(), progress: bool = True) -> Dataset:
-    """Run `n_episodes` episodes of `envelope` (Std MPC plus excitation) and tabulate them."""
+                    params: VehicleParams = VehicleParams(), controller: str = "std",
+                    options: Mapping[str, object] | None = None,
+                    progress: bool = True) -> Dataset:
+    """Run `n_episodes` episodes of `envelope` (`controller` with `options` plus excitation;
+    default the Std MPC) and tabulate them."""
     from tubempc import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
     data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,
-                        params=params, progress=progress)
+                        params=params, controller=controller, options=options,
+                        progress=progress)
     parts = [episode_rows(d, nominal, params) for d in data]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in ARRAYS}
     meta: dict[str, object] = {
@@ -111,7 +116,49 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
         "params_fingerprint": params.fingerprint(), "splits": split_episodes(n_episodes, seed),
         "tubempc_version": __version__, "content_hash": _hash_arrays(arrays),
     }
+    meta["rounds"] = [{"seed": seed, "episodes": n_episodes, "controller": controller,
+                       "options": {k: str(v) for k, v in (options or {}).items()},
+                       "content_hash": meta["content_hash"]}]
     return Dataset(**arrays, meta=meta)
+
+
+def merge_datasets(base: Dataset, extra: Dataset) -> Dataset:
+    """The union of two datasets of the same envelope, nominal model and vehicle: `extra`'s
+    episodes are renumbered after `base`'s and keep their own train / val / test split."""
+    for key in ("envelope", "nominal", "params_fingerprint"):
+        require(base.meta[key] == extra.meta[key], "datasets",
+                f"cannot merge data of different {key}")
+    offset = int(base.meta["episodes"])  # type: ignore[call-overload]
+    arrays = {k: np.concatenate([getattr(base, k), getattr(extra, k)
+                                 + (offset if k == "episode" else 0)]) for k in ARRAYS}
+    splits = {s: [*base.meta["splits"][s],  # type: ignore[index]
+                  *(i + offset for i in extra.meta["splits"][s])]  # type: ignore[index]
+              for s in SPLITS}
+    meta = dict(base.meta, episodes=offset + int(extra.meta["episodes"]),  # type: ignore[call-overload]
+                lost_control_episodes=int(base.meta["lost_control_episodes"])  # type: ignore[call-overload]
+                + int(extra.meta["lost_control_episodes"]),  # type: ignore[call-overload]
+                splits=splits, rounds=[*base.meta["rounds"], *extra.meta["rounds"]],  # type: ignore[misc]
+                content_hash=_hash_arrays(arrays))
+    return Dataset(**arrays, meta=meta)
+
+
+def aggregate(ds: Dataset, model_file: str | os.PathLike[str], n_episodes: int, seed: int,
+              workers: int = 1, *, envelope: Envelope = Envelope(),
+              nominal: NominalSettings = NominalSettings(),
+              params: VehicleParams = VehicleParams(), options: Mapping[str, object] | None = None,
+              progress: bool = True) -> Dataset:
+    """One data-aggregation (DAgger) round: `n_episodes` new episodes of `envelope` drawn from
+    `seed` with the Tube-DNN-MPC of `model_file` (and `options`) in the loop, merged into `ds`.
+    The evaluation tasks stay out, as in every collection (`sample_episodes`)."""
+    require(envelope.as_dict() == ds.meta["envelope"], "envelope",
+            "must be the one the data were collected over")
+    require(all(r["seed"] != seed for r in ds.meta["rounds"]), "seed",  # type: ignore[attr-defined]
+            f"{seed} was already used by a round of these data")
+    new = collect_dataset(envelope, n_episodes, seed, workers, nominal=nominal, params=params,
+                          controller="tube-dnn",
+                          options={**(options or {}), "model_file": str(model_file)},
+                          progress=progress)
+    return merge_datasets(ds, new)
 
 
 def save_dataset(ds: Dataset, path: str | os.PathLike[str]) -> None:
@@ -144,4 +191,7 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
                                     f"not {getattr(nominal, key)!r}")
     if meta["params_fingerprint"] != params.fingerprint():
         raise InvalidInputError(f"{source}: collected for other vehicle parameters")
+    meta.setdefault("rounds", [{"seed": meta["seed"], "episodes": meta["episodes"],  # 0.x files
+                                "controller": "std", "options": {},
+                                "content_hash": meta["content_hash"]}])
     return Dataset(**arrays, meta=meta)

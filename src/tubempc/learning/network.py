@@ -66,7 +66,8 @@ def residual_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.ndarray,
                          w_val: np.ndarray, config: TrainingConfig, progress: bool = True
                          ) -> TrainedModel:
-    """Fit the residual MLP with Adam on standardised targets and keep the best-validation epoch.
+    """Fit the residual MLP with Adam on standardised targets and keep the best-validation epoch
+    (stopping early once `config.patience` epochs bring no new best, if it is > 0).
 
     xi_* (n, 7) features (Eq. 7), w_* (n, 4) residual targets (Eq. 6); the standardisation is
     fitted on the training rows only. The run is a function of the data and `config.seed`
@@ -90,7 +91,7 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
         train_loss: list[float] = []
         val_loss: list[float] = []
         best: list[torch.Tensor] = []  # parameters of the best-validation epoch
-        best_val = math.inf
+        best_val, best_epoch = math.inf, 0
         for epoch in bar:
             model.train()
             total = 0.0
@@ -112,11 +113,14 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
                                      f"(train {train_loss[-1]}, val {val}); lower lr")
             if val < best_val:
                 best_val, best = val, [p.detach().clone() for p in model.parameters()]
+                best_epoch = epoch
             bar.set_postfix(train=f"{train_loss[-1]:.4g}", val=f"{val:.4g}")
+            if config.patience and epoch - best_epoch >= config.patience:
+                break  # early stopping on the validation loss
 
     history = TrainingHistory(tuple(train_loss), tuple(val_loss))
-    logger.info("residual MLP: best validation loss %.4g at epoch %d of %d",
-                val_loss[history.best_epoch], history.best_epoch, config.epochs)
+    logger.info("residual MLP: best validation loss %.4g at epoch %d of %d run (of %d)",
+                val_loss[history.best_epoch], history.best_epoch, len(val_loss), config.epochs)
     params = [p.numpy() for p in best]
     layers = tuple(_frozen_layer(W, b) for W, b in zip(params[::2], params[1::2], strict=True))
     return TrainedModel(layers, xi_scaler, w_scaler, config, history)

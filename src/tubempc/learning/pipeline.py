@@ -3,7 +3,7 @@ on test data, and label the model with what it was trained for."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -49,16 +49,25 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
                 statistic: str = DEFAULT_STATISTIC, N_p: int = MPCWeights().N_p,
                 progress: bool = True
                 ) -> tuple[ResidualModel, TrainingReport]:
-    """Train on the training episodes, keep the best-validation epoch, estimate W_err per
-    horizon step from the validation episodes with the closed loop's filtering (alpha), and
-    measure the test episodes. The model's `w_err` is W_err at `statistic`; every statistic is
-    in its provenance under `W_ERR_KEY`."""
+    """Train on the training episodes, keep the best-validation epoch, then `assess_model`."""
     from tubempc.learning.network import train_residual_model
 
-    rows = {s: ds.rows(s) for s in ("train", "val", "test")}
+    rows = {s: ds.rows(s) for s in ("train", "val")}
     trained = train_residual_model(ds.xi[rows["train"]], ds.w[rows["train"]],
                                    ds.xi[rows["val"]], ds.w[rows["val"]], config, progress)
-    model = trained.residual_model(nominal, params, ds.content_hash)
+    return assess_model(trained.residual_model(nominal, params, ds.content_hash), ds, nominal,
+                        params, alpha=alpha, statistic=statistic, N_p=N_p)
+
+
+def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = NominalSettings(),
+                 params: VehicleParams = VehicleParams(), *, alpha: float = DEFAULT_ALPHA,
+                 statistic: str = DEFAULT_STATISTIC, N_p: int = MPCWeights().N_p
+                 ) -> tuple[ResidualModel, TrainingReport]:
+    """Estimate W_err per horizon step from the validation episodes of `ds` with the closed
+    loop's filtering (alpha), measure the test episodes, and return the model labelled with
+    them: its `w_err` is W_err at `statistic`, every statistic is in its provenance under
+    `W_ERR_KEY`. Re-labelling a trained model for another alpha is this call alone."""
+    rows = {s: ds.rows(s) for s in ("train", "val", "test")}
     errors_val = residual_errors(model, ds, rows["val"], alpha, N_p)
     w_err = estimate_w_err(errors_val, nominal, params, {
         "what": "statistics of |w_{k+i} - W_f(k)[i]| per horizon step i on validation "
@@ -80,9 +89,11 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
                   "statistic": statistic, "alpha": alpha, "rmse": rmse,
                   "open_loop_rmse": open_loop, "coverage_test": cov,
                   "samples": report.samples, W_ERR_KEY: bound_to_doc(w_err)}
-    model = trained.residual_model(nominal, params, ds.content_hash, w_err.w_bar[statistic],
-                                   provenance)
-    return model, report
+    info = model.info
+    labelled = ResidualModel(model.layers, model.xi_scaler, model.w_scaler,
+                             replace(info, w_err=w_err.w_bar[statistic].copy(),
+                                     provenance=provenance))
+    return labelled, report
 
 
 def w_err_of(model: ResidualModel, source: str) -> DisturbanceBound:

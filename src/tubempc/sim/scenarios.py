@@ -139,6 +139,14 @@ register(Scenario("dlc-80-0.85", "dlc", 80.0, 0.85, 0.7, False,
                   "paper's conventional condition (Table III)"))
 register(Scenario("dlc-100-0.3", "dlc", 100.0, 0.3, 0.8, False,
                   "paper's extreme condition (Table IV)"))
+# Two conditions away from the collection envelope's centre (90 km/h, mu 0.6), for the ablation
+# (docs/method.md); fixed before any ablation result was seen. Held out of the data like the
+# paper's two.
+OFF_CENTRE_SCENARIOS = ("dlc-65-1.0", "dlc-115-0.2")
+register(Scenario("dlc-65-1.0", "dlc", 65.0, 1.0, 0.7, False,
+                  "off-centre: slow lane change on dry asphalt (ablation)"))
+register(Scenario("dlc-115-0.2", "dlc", 115.0, 0.2, 0.8, False,
+                  "off-centre: fast lane change on ice-like friction (ablation)"))
 for _id, _kind, _v, _mu, _frac, _summary in [
     ("tune-dlc-60-0.5", "dlc", 60.0, 0.5, 0.7, "slow lane change, medium friction"),
     ("tune-dlc-90-0.6", "dlc", 90.0, 0.6, 0.75, "lane change between the evaluation speeds"),

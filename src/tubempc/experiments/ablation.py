@@ -1,0 +1,463 @@
+"""`tubempc reproduce --ablation`: which ingredient beyond the paper earns what (docs/method.md).
+
+Ingredients of the Tube-DNN-MPC, each alone on top of the paper's controller: the consistent
+residual (`iterations`), the learned linearisation (`linearise`), data aggregation (`dagger`:
+rounds of collection with the Tube-DNN-MPC in the loop, retrained on the union), the rigid-body
+preview kinematics (`rigid-body`: data, model and W_err of that nominal model), the steady-state
+feedforward (`feedforward`) and the filter coefficient (`alpha`, W_err re-estimated). Every
+choice is made on the tuning scenarios with rules fixed in this file before any result was seen:
+the alpha ingredient takes the alpha with the best tuning score, and the best combination grows
+greedily from the paper's controller. The table is then run on the two evaluation scenarios and
+the two off-centre ones. Every artefact is a cached stage of `reproduce`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from tubempc.control.bound import save_bound
+from tubempc.experiments.config import ReproduceConfig
+from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, scenarios
+from tubempc.vehicle.nominal import NominalSettings
+from tubempc.vehicle.params import VehicleParams
+
+log = logging.getLogger(__name__)
+
+TABLE_SCENARIOS = (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS)
+INGREDIENTS = ("iterations", "linearise", "dagger", "rigid-body", "feedforward", "alpha")
+STEP_P99_LIMIT_MS = 2.0  # the issue's real-time bar
+BASELINES = ("std", "tube")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the ablation: a controller and the ingredients it uses."""
+
+    controller: str  # "std", "tube" or "tube-dnn"
+    rigid_body: bool = False
+    feedforward: bool = False
+    dagger: bool = False
+    iterations: int = 1
+    linearise: bool = False
+    alpha: float | None = None  # None: the reproduction's alpha
+
+    @property
+    def name(self) -> str:
+        """"tube-dnn-paper", or the controller followed by "+ingredient" per ingredient."""
+        parts = [p for p, on in (("iterations", self.iterations > 1),
+                                 ("linearise", self.linearise), ("dagger", self.dagger),
+                                 ("rigid-body", self.rigid_body),
+                                 ("feedforward", self.feedforward)) if on]
+        if self.alpha is not None:
+            parts.append(f"alpha={self.alpha:g}")
+        if not parts:
+            return "tube-dnn-paper" if self.controller == "tube-dnn" else self.controller
+        return "+".join([self.controller, *parts])
+
+    def with_ingredient(self, ingredient: str, iterations: int, alpha: float) -> Variant:
+        """This variant plus `ingredient` (one of `INGREDIENTS`)."""
+        return {"iterations": lambda: replace(self, iterations=iterations),
+                "linearise": lambda: replace(self, linearise=True),
+                "dagger": lambda: replace(self, dagger=True),
+                "rigid-body": lambda: replace(self, rigid_body=True),
+                "feedforward": lambda: replace(self, feedforward=True),
+                "alpha": lambda: replace(self, alpha=alpha)}[ingredient]()
+
+
+@dataclass(frozen=True)
+class Score:
+    """A variant on the tuning scenarios: the means the choices use."""
+
+    rmse_e_y_m: float  # mean over the scenarios of RMSE e_y at the preview point
+    rmse_e_y_cg_m: float  # mean RMSE e_y at the CG
+    step_p99_ms: float  # median over the runs of the step-time p99
+
+    @staticmethod
+    def of(metrics: Iterable[dict[str, object]]) -> Score:
+        m = list(metrics)
+        return Score(float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[arg-type]
+                     float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[arg-type]
+                     float(np.median([r["step_time_p99_ms"] for r in m])))  # type: ignore[arg-type]
+
+
+def admissible(score: Score, tube_cg_m: float) -> bool:
+    """The selection rule's side conditions: a CG error no worse than the Tube-MPC's with the
+    same nominal model, and a step p99 under the real-time bar."""
+    return score.rmse_e_y_cg_m <= tube_cg_m and score.step_p99_ms < STEP_P99_LIMIT_MS
+
+
+def greedy_combination(start: Variant, ingredients: Iterable[str],
+                       add: Callable[[Variant, str], Variant],
+                       score: Callable[[Variant], Score],
+                       tube_cg_m: Callable[[Variant], float]
+                       ) -> tuple[Variant, list[dict[str, object]]]:
+    """Forward selection: from `start`, add the ingredient whose variant has the lowest tuning
+    RMSE e_y among the admissible ones, while that lowers the RMSE; (best, steps taken)."""
+    best, best_score = start, score(start)
+    left = list(ingredients)
+    path: list[dict[str, object]] = [{"variant": start.name, **asdict(best_score)}]
+    while left:
+        tried = {i: add(best, i) for i in left}
+        scores = {i: score(v) for i, v in tried.items()}
+        ok = [i for i in left if admissible(scores[i], tube_cg_m(tried[i]))]
+        if not ok:
+            break
+        pick = min(ok, key=lambda i: scores[i].rmse_e_y_m)
+        if scores[pick].rmse_e_y_m >= best_score.rmse_e_y_m:
+            break
+        best, best_score = tried[pick], scores[pick]
+        left.remove(pick)
+        path.append({"variant": best.name, **asdict(best_score)})
+    return best, path
+
+
+@dataclass(frozen=True)
+class Inputs:
+    """What the ablation starts from: the reproduction's artefacts and settings."""
+
+    stages: Path
+    code: str
+    config: ReproduceConfig
+    dataset_path: Path  # the main collection
+    model_path: Path  # the main (paper) model
+    w_phys_path: Path
+    force: bool = False  # redo every stage
+    cache: dict[str, object] = field(default_factory=dict, compare=False)  # memo of this run
+
+
+def _nominal(rigid_body: bool) -> NominalSettings:
+    return NominalSettings(preview_kinematics="rigid-body") if rigid_body else NominalSettings()
+
+
+def _retrain_config(inputs: Inputs):  # noqa: ANN202 - a TrainingConfig
+    a = inputs.config.ablation
+    return replace(inputs.config.train, epochs=a.retrain_epochs, patience=a.patience)
+
+
+def _train_stage(inputs: Inputs, name: str, data_path: Path, rigid_body: bool,
+                 alpha: float) -> Path:
+    from tubempc.experiments.reproduce import _file_hash, _key, _stage
+    from tubempc.learning.dataset import load_dataset
+    from tubempc.learning.model_file import save_model
+    from tubempc.learning.pipeline import train_model
+
+    nominal, cfg = _nominal(rigid_body), _retrain_config(inputs)
+    ctrl = inputs.config.controllers
+
+    def train(tmp: str) -> None:
+        ds = load_dataset(data_path, nominal, VehicleParams())
+        model, _ = train_model(ds, cfg, nominal, alpha=alpha, statistic=ctrl.statistic,
+                               progress=False)
+        save_model(tmp, model)
+
+    path, seconds, _ = _stage(inputs.stages, name, _key(name, asdict(cfg), alpha,
+                                                        ctrl.statistic, _file_hash(data_path),
+                                                        inputs.code),
+                              ".safetensors", train, inputs.force)
+    _note(inputs, "train", seconds)
+    return path
+
+
+def _once(inputs: Inputs, key: tuple[object, ...], compute: Callable[[], Path]) -> Path:
+    """`compute()` the first time `key` is asked for in this run (so `force` redoes a stage
+    once, not at every use)."""
+    memo = inputs.cache.setdefault("paths", {})
+    if key not in memo:  # type: ignore[operator]
+        memo[key] = compute()  # type: ignore[index]
+    return memo[key]  # type: ignore[index]
+
+
+def _note(inputs: Inputs, stage: str, seconds: float) -> None:
+    spent = inputs.cache.setdefault("seconds", {})
+    spent[stage] = spent.get(stage, 0.0) + seconds  # type: ignore[union-attr]
+
+
+def base_data(inputs: Inputs, rigid_body: bool) -> Path:
+    """The collection a model variant starts from: the main one, or the same episodes with
+    the rigid-body Std MPC in the loop (its nominal model defines the residual targets)."""
+    if not rigid_body:
+        return inputs.dataset_path
+    return _once(inputs, ("data-rb",), lambda: _collect_rb(inputs))
+
+
+def _collect_rb(inputs: Inputs) -> Path:
+    from tubempc.experiments.reproduce import _key, _stage
+    from tubempc.learning.dataset import collect_dataset, save_dataset
+
+    d = inputs.config.data
+    path, seconds, _ = _stage(
+        inputs.stages, "ablation-collect-rb", _key("ablation-collect-rb", d.episodes, d.seed,
+                                                   inputs.code), ".npz",
+        lambda tmp: save_dataset(collect_dataset(n_episodes=d.episodes, seed=d.seed,
+                                                 workers=d.workers, nominal=_nominal(True),
+                                                 progress=False), tmp), inputs.force)
+    _note(inputs, "collect", seconds)
+    return path
+
+
+def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path, Path]:
+    """(model file, its training data) of a model variant; DAgger rounds chain on the model
+    of the previous round (round r draws its episodes from the data seed + r)."""
+    from tubempc.experiments.reproduce import _file_hash, _key, _stage
+    from tubempc.learning.dataset import aggregate, load_dataset, save_dataset
+
+    memo = inputs.cache.setdefault("models", {})
+    if (rigid_body, dagger) in memo:  # type: ignore[operator]
+        return memo[(rigid_body, dagger)]  # type: ignore[index]
+    alpha = inputs.config.controllers.alpha
+    data = base_data(inputs, rigid_body)
+    if not dagger:
+        model = (inputs.model_path if not rigid_body else
+                 _train_stage(inputs, "ablation-train-rb", data, True, alpha))
+    else:
+        a, d = inputs.config.ablation, inputs.config.data
+        model, _ = model_and_data(inputs, rigid_body, False)
+        nominal = _nominal(rigid_body)
+        tag = "rb" if rigid_body else "paper"
+        for r in range(1, a.dagger_rounds + 1):
+            def collect(tmp: str, data: Path = data, model: Path = model, r: int = r) -> None:
+                ds = load_dataset(data, nominal, VehicleParams())
+                save_dataset(aggregate(ds, model, a.dagger_episodes, d.seed + r, d.workers,
+                                       nominal=nominal, options=_tube_options(inputs),
+                                       progress=False), tmp)
+
+            name = f"ablation-dagger-{tag}-{r}"
+            data, seconds, _ = _stage(inputs.stages, name,
+                                      _key(name, a.dagger_episodes, d.seed + r,
+                                           _file_hash(data), _file_hash(model), inputs.code),
+                                      ".npz", collect, inputs.force)
+            _note(inputs, "collect", seconds)
+            model = _train_stage(inputs, f"ablation-train-dagger-{tag}-{r}", data, rigid_body,
+                                 alpha)
+            inputs.cache.setdefault("rounds", {}).setdefault(tag, []).append(data)  # type: ignore[union-attr]
+    memo[(rigid_body, dagger)] = (model, data)  # type: ignore[index]
+    return model, data
+
+
+def _tube_options(inputs: Inputs) -> dict[str, object]:
+    ctrl = inputs.config.controllers
+    return {"statistic": ctrl.statistic, "lqr": ctrl.lqr}
+
+
+def relabelled_model(inputs: Inputs, rigid_body: bool, dagger: bool, alpha: float) -> Path:
+    """The model variant's file with W_err re-estimated for `alpha` (same weights)."""
+    model_path, data_path = model_and_data(inputs, rigid_body, dagger)
+    if math.isclose(alpha, inputs.config.controllers.alpha):
+        return model_path
+    return _once(inputs, ("alpha", rigid_body, dagger, alpha),
+                 lambda: _relabel(inputs, model_path, data_path, rigid_body, alpha))
+
+
+def _relabel(inputs: Inputs, model_path: Path, data_path: Path, rigid_body: bool,
+             alpha: float) -> Path:
+    from tubempc.experiments.reproduce import _file_hash, _key, _stage
+    from tubempc.learning.dataset import load_dataset
+    from tubempc.learning.model_file import load_model, save_model
+    from tubempc.learning.pipeline import assess_model
+
+    nominal, params = _nominal(rigid_body), VehicleParams()
+
+    def relabel(tmp: str) -> None:
+        model, _ = assess_model(load_model(model_path, nominal, params),
+                                load_dataset(data_path, nominal, params), nominal, params,
+                                alpha=alpha, statistic=inputs.config.controllers.statistic)
+        save_model(tmp, model)
+
+    path, seconds, _ = _stage(inputs.stages, "ablation-alpha",
+                              _key("ablation-alpha", alpha, _file_hash(model_path),
+                                   _file_hash(data_path), inputs.config.controllers.statistic,
+                                   inputs.code), ".safetensors", relabel, inputs.force)
+    _note(inputs, "relabel", seconds)
+    return path
+
+
+def w_phys_file(inputs: Inputs, rigid_body: bool) -> Path:
+    """W_phys of the nominal model: the main one, or measured again under the rigid-body
+    kinematics (same episodes and seed)."""
+    if not rigid_body:
+        return inputs.w_phys_path
+    return _once(inputs, ("w_phys-rb",), lambda: _w_phys_rb(inputs))
+
+
+def _w_phys_rb(inputs: Inputs) -> Path:
+    from tubempc.experiments.reproduce import _key, _stage
+    from tubempc.learning.collect import Envelope, measure_w_phys
+
+    d = inputs.config.data
+    path, seconds, _ = _stage(
+        inputs.stages, "ablation-bound-rb",
+        _key("ablation-bound-rb", d.w_phys_episodes, d.w_phys_seed, inputs.code), ".json",
+        lambda tmp: save_bound(measure_w_phys(Envelope(), d.w_phys_episodes, d.w_phys_seed,
+                                              d.workers, nominal=_nominal(True),
+                                              progress=False), tmp), inputs.force)
+    _note(inputs, "bound", seconds)
+    return path
+
+
+def controller_for(inputs: Inputs, v: Variant):  # noqa: ANN201 - a Controller
+    """A fresh controller of variant `v`."""
+    from tubempc.control import make_controller
+
+    nominal = _nominal(v.rigid_body)
+    if v.controller == "std":
+        return make_controller("std", nominal=nominal, feedforward=v.feedforward)
+    options = {**_tube_options(inputs), "nominal": nominal, "feedforward": v.feedforward}
+    if v.controller == "tube":
+        return make_controller("tube", w_phys_file=w_phys_file(inputs, v.rigid_body), **options)
+    alpha = inputs.config.controllers.alpha if v.alpha is None else v.alpha
+    model = relabelled_model(inputs, v.rigid_body, v.dagger, alpha)
+    return make_controller("tube-dnn", model_file=model, alpha=alpha, iterations=v.iterations,
+                           linearise=v.linearise, **options)
+
+
+def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]
+               ) -> dict[str, dict[str, object]]:
+    """Closed-loop metrics of `v` per scenario (one cached stage per variant and scenario; the
+    runs are sequential in this process, so their step times are comparable)."""
+    from tubempc.experiments.reproduce import _file_hash, _key, _stage
+    from tubempc.sim.closed_loop import simulate
+    from tubempc.sim.scenarios import get_scenario
+
+    out: dict[str, dict[str, object]] = {}
+    for sid in scenario_ids:
+        def run(tmp: str, sid: str = sid) -> None:
+            result = simulate(controller_for(inputs, v), get_scenario(sid))
+            Path(tmp).write_text(json.dumps(dict(result.metrics, variant=v.name)))
+
+        files = [] if v.controller == "std" else [
+            _file_hash(w_phys_file(inputs, v.rigid_body)) if v.controller == "tube" else
+            _file_hash(relabelled_model(inputs, v.rigid_body, v.dagger,
+                                        inputs.config.controllers.alpha if v.alpha is None
+                                        else v.alpha))]
+        name = f"ablation-sim-{v.name}-{sid}"
+        path, seconds, _ = _stage(inputs.stages, name,
+                                  _key(name, asdict(v), asdict(inputs.config.controllers), files,
+                                       inputs.code), ".json", run, inputs.force)
+        _note(inputs, "simulate", seconds)
+        out[sid] = json.loads(path.read_text())
+    return out
+
+
+def dagger_errors(inputs: Inputs) -> dict[str, object]:
+    """One-step residual RMSE per component on the states the controllers visit: the paper
+    model on the first round's data (its own states), and the paper model and the final
+    DAgger model on a fresh collection with the final DAgger model in the loop."""
+    from tubempc.experiments.reproduce import _file_hash, _key, _stage
+    from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
+    from tubempc.learning.model_file import load_model
+
+    a, d = inputs.config.ablation, inputs.config.data
+    nominal, params = NominalSettings(), VehicleParams()
+    final, _ = model_and_data(inputs, False, True)
+    seed = d.seed + a.dagger_rounds + 1
+    name = "ablation-dagger-measure"
+    path, seconds, _ = _stage(
+        inputs.stages, name, _key(name, a.dagger_episodes, seed, _file_hash(final), inputs.code),
+        ".npz", lambda tmp: save_dataset(collect_dataset(
+            n_episodes=a.dagger_episodes, seed=seed, workers=d.workers, controller="tube-dnn",
+            options={**_tube_options(inputs), "model_file": str(final)},
+            progress=False), tmp), inputs.force)
+    _note(inputs, "collect", seconds)
+    first_round = inputs.cache["rounds"]["paper"][0]  # type: ignore[index]
+    paper = load_model(inputs.model_path, nominal, params)
+    dagger = load_model(final, nominal, params)
+    round1 = load_dataset(first_round, nominal, params)
+    fresh = load_dataset(path, nominal, params)
+    main = load_dataset(inputs.dataset_path, nominal, params)
+    round1_rows = round1.episode >= int(main.meta["episodes"])  # type: ignore[call-overload]
+
+    def rmse(model, ds, rows=slice(None)) -> list[float]:  # noqa: ANN001
+        return np.sqrt(np.mean((ds.w[rows] - model.predict(ds.xi[rows])) ** 2, axis=0)).tolist()
+
+    return {"paper_model_on_its_own_states": rmse(paper, round1, round1_rows),
+            "paper_model_on_final_states": rmse(paper, fresh),
+            "dagger_model_on_its_own_states": rmse(dagger, fresh),
+            "zero_on_final_states": np.sqrt(np.mean(fresh.w ** 2, axis=0)).tolist(),
+            "rows": {"round1": int(round1_rows.sum()), "fresh": len(fresh.w)}}
+
+
+def run_ablation(inputs: Inputs) -> dict[str, object]:
+    """Choose on the tuning scenarios, then measure the table; the `ablation` entry of
+    results.json and what the report needs (`notes`)."""
+    a = inputs.config.ablation
+    tuning = [s.id for s in scenarios(tuning=True)][:a.tuning_scenarios]
+    scores: dict[str, Score] = {}
+
+    def score(v: Variant) -> Score:
+        if v.name not in scores:
+            log.info("ablation: tuning %s", v.name)
+            scores[v.name] = Score.of(metrics_of(inputs, v, tuning).values())
+        return scores[v.name]
+
+    def tube_cg(v: Variant) -> float:
+        return score(Variant("tube", rigid_body=v.rigid_body)).rmse_e_y_cg_m
+
+    paper = Variant("tube-dnn")
+    alpha_rows = [paper.with_ingredient("alpha", a.iterations, x) for x in a.alphas]
+    ok_alphas = [v for v in alpha_rows if admissible(score(v), tube_cg(v))]
+    chosen_alpha = (min(ok_alphas, key=lambda v: score(v).rmse_e_y_m).alpha if ok_alphas
+                    else a.alphas[0])
+
+    def add(v: Variant, ingredient: str) -> Variant:
+        return v.with_ingredient(ingredient, a.iterations, chosen_alpha)  # type: ignore[arg-type]
+
+    best, path = greedy_combination(paper, INGREDIENTS, add, score, tube_cg)
+    alone = [add(paper, i) for i in INGREDIENTS if i != "alpha"]
+    rows = [paper, *alone, *alpha_rows]
+    if best not in rows:
+        rows.append(best)
+    rows += [Variant(c, **kw) for kw in ({}, {"rigid_body": True}, {"feedforward": True})
+             for c in BASELINES]
+    table = {}
+    for v in rows:
+        log.info("ablation: table %s", v.name)
+        table[v.name] = metrics_of(inputs, v, TABLE_SCENARIOS)
+    notes: dict[str, object] = {
+        "tuning_scenarios": tuning,
+        "tuning_scores": {k: asdict(s) for k, s in scores.items()},
+        "chosen_alpha": chosen_alpha, "greedy_path": path, "best": best.name,
+        "rows": [v.name for v in rows],
+        "tube_reference": {v.name: Variant("tube", rigid_body=v.rigid_body).name for v in rows},
+        "dagger_errors": dagger_errors(inputs),
+        "stage_seconds": dict(inputs.cache.get("seconds", {})),  # type: ignore[call-overload]
+    }
+    notes["verdict"] = verdict(table, best.name, notes["tube_reference"])  # type: ignore[arg-type]
+    return {"ablation": table, "ablation_notes": notes}
+
+
+def reduction_pct(table: dict[str, dict[str, dict[str, object]]], row: str, tube: str,
+                  sid: str) -> float:
+    """Lateral-RMSE reduction of `row` against the Tube-MPC row `tube` on `sid` [%]."""
+    return 100.0 * (1.0 - float(table[row][sid]["rmse_e_y_m"])  # type: ignore[arg-type]
+                    / float(table[tube][sid]["rmse_e_y_m"]))  # type: ignore[arg-type]
+
+
+def verdict(table: dict[str, dict[str, dict[str, object]]], best: str,
+            tube_reference: dict[str, str]) -> dict[str, object]:
+    """The issue's bar for the best variant, and whether it wins across the table against the
+    paper's controller (lower RMSE e_y at the preview point and at the CG on every condition,
+    step p99 under the bar everywhere), which alone would make it the default."""
+    from tubempc.experiments.report import PAPER_REDUCTION_PCT
+
+    tube = tube_reference[best]
+    b, p, t = table[best], table["tube-dnn-paper"], table[tube]
+    bar = {sid: {"reduction_pct": reduction_pct(table, best, tube, sid),
+                 "paper_pct": PAPER_REDUCTION_PCT[sid],
+                 "cg_not_worse": b[sid]["rmse_e_y_cg_m"] <= t[sid]["rmse_e_y_cg_m"],  # type: ignore[operator]
+                 "step_p99_ms": b[sid]["step_time_p99_ms"]}
+           for sid in EVALUATION_SCENARIOS}
+    bar_met = all(r["reduction_pct"] >= r["paper_pct"] and r["cg_not_worse"]  # type: ignore[operator]
+                  and r["step_p99_ms"] < STEP_P99_LIMIT_MS for r in bar.values())  # type: ignore[operator]
+    wins = {sid: bool(b[sid]["rmse_e_y_m"] < p[sid]["rmse_e_y_m"]  # type: ignore[operator]
+                      and b[sid]["rmse_e_y_cg_m"] < p[sid]["rmse_e_y_cg_m"]  # type: ignore[operator]
+                      and b[sid]["step_time_p99_ms"] < STEP_P99_LIMIT_MS)  # type: ignore[operator]
+            for sid in TABLE_SCENARIOS}
+    return {"bar": bar, "bar_met": bar_met, "wins_vs_paper": wins,
+            "becomes_default": best != "tube-dnn-paper" and all(wins.values())}

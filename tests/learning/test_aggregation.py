@@ -1,0 +1,74 @@
+"""Data aggregation (DAgger rounds), merging datasets, re-labelling a model for another alpha."""
+
+import numpy as np
+import pytest
+
+from tubempc.errors import InvalidInputError
+from tubempc.learning.collect import Envelope, _near_evaluation, sample_episodes
+from tubempc.learning.dataset import aggregate, collect_dataset, merge_datasets
+from tubempc.learning.pipeline import assess_model, w_err_of
+from tubempc.learning.residual import estimate_w_err, residual_errors
+from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, get_scenario
+from tubempc.vehicle import NominalSettings, VehicleParams
+
+
+def test_an_aggregation_round_grows_the_data_deterministically(small_dataset, small_model_file):
+    path, model, _ = small_model_file
+    base = small_dataset
+    a = aggregate(base, path, n_episodes=3, seed=12, workers=1, progress=False)
+    b = aggregate(base, path, n_episodes=3, seed=12, workers=2, progress=False)
+    assert a.content_hash == b.content_hash  # same seed, same data, any worker count
+    new = a.episode >= base.meta["episodes"]
+    # The old rows are kept bit for bit, the new ones follow with renumbered episodes.
+    np.testing.assert_array_equal(a.xi[~new], base.xi)
+    assert sorted(set(a.episode[new])) == [base.meta["episodes"] + i for i in range(3)]
+    assert a.meta["episodes"] == base.meta["episodes"] + 3
+    # Each split grows by the new episodes' own split, and the splits stay disjoint.
+    for s in ("train", "val", "test"):
+        assert set(base.meta["splits"][s]) <= set(a.meta["splits"][s])
+    assert len(a.xi) == (a.rows("train") | a.rows("val") | a.rows("test")).sum()
+    assert [r["controller"] for r in a.meta["rounds"]] == ["std", "tube-dnn"]
+    # The new rows come from the Tube-DNN-MPC of the model: they are that controller's plans,
+    # which differ from what the Std MPC plans for the same episodes.
+    std = collect_dataset(n_episodes=3, seed=12, progress=False)
+    assert std.xi.shape[1] == a.xi.shape[1]
+    assert not np.array_equal(std.plan_u[:50], a.plan_u[new][:50])
+    with pytest.raises(InvalidInputError, match="seed"):
+        aggregate(a, path, n_episodes=3, seed=12, progress=False)
+
+
+def test_aggregation_rounds_keep_the_evaluation_tasks_out():
+    held_out = [get_scenario(s) for s in (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS)]
+    for seed in range(1, 4):  # the seeds the ablation's rounds use
+        for spec in sample_episodes(Envelope(), 400, seed):
+            sc = spec.scenario
+            assert not _near_evaluation(sc.kind, sc.speed_kmh, sc.mu)
+            assert not any(sc.kind == ev.kind and abs(sc.speed_kmh - ev.speed_kmh) < 3
+                           and abs(sc.mu - ev.mu) < 0.05 for ev in held_out)
+    env = Envelope()  # the off-centre conditions lie inside the envelope, at its edges
+    assert all(env.mu[0] <= ev.mu <= env.mu[1] and env.speed_kmh[0] <= ev.speed_kmh
+               <= env.speed_kmh[1] for ev in held_out)
+
+
+def test_merging_refuses_other_kinematics(small_dataset):
+    rb = collect_dataset(n_episodes=3, seed=2, progress=False,
+                         nominal=NominalSettings(preview_kinematics="rigid-body"))
+    with pytest.raises(InvalidInputError, match="nominal"):
+        merge_datasets(small_dataset, rb)
+
+
+def test_relabelling_for_another_alpha_keeps_the_weights_and_matches_the_estimator(
+        small_dataset, small_model_file):
+    _, model, _ = small_model_file
+    relabelled, report = assess_model(model, small_dataset, alpha=0.5)
+    xi = small_dataset.xi[:20]
+    np.testing.assert_array_equal(relabelled.predict(xi), model.predict(xi))
+    bound = w_err_of(relabelled, "relabelled")
+    assert bound.provenance["alpha"] == 0.5
+    # Independent: the estimator applied by hand to the validation errors at alpha 0.5.
+    errors = residual_errors(model, small_dataset, small_dataset.rows("val"), 0.5, 10)
+    by_hand = estimate_w_err(errors, NominalSettings(), VehicleParams(), {})
+    np.testing.assert_allclose(bound.w_bar["q90"], by_hand.w_bar["q90"], rtol=1e-12)
+    np.testing.assert_allclose(relabelled.info.w_err, by_hand.w_bar["q90"], rtol=1e-12)
+    # The filter changes the error the tube must cover: not the same bound as at alpha 0.9.
+    assert not np.allclose(bound.w_bar["q90"], w_err_of(model, "model").w_bar["q90"])
