@@ -220,3 +220,19 @@ def test_non_finite_observation_is_refused_before_the_filter_moves(small_model_f
                         solver="quadprog")
     with pytest.raises(InvalidInputError, match="feedforward"):
         make_controller("std", feedforward="false")
+
+
+def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions(
+        small_model_file):
+    path, _, _ = small_model_file
+    paper = make_controller("tube-dnn-paper", model_file=path)
+    dnn = make_controller("tube-dnn", model_file=path)
+    assert paper.name == "tube-dnn-paper"
+    obs = Observation(np.array([0.1, 0.01, 0.05, 0.02]), 22.0, 0.85, np.full(10, 0.002), 0.0)
+    for _ in range(3):  # the same commands and plans, step after step
+        a, b = paper.step(obs), dnn.step(obs)
+        assert a.steering == b.steering
+        np.testing.assert_array_equal(a.diagnostics.x_pred, b.diagnostics.x_pred)
+    for option in ({"feedforward": True}, {"iterations": 2}, {"linearise": True}):
+        with pytest.raises(InvalidInputError, match="not an option of the paper"):
+            make_controller("tube-dnn-paper", model_file=path, **option)

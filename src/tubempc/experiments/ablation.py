@@ -426,6 +426,7 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         "rows": [v.name for v in rows],
         "tube_reference": {v.name: Variant("tube", rigid_body=v.rigid_body).name for v in rows},
         "dagger_errors": dagger_errors(inputs),
+        "jacobian_check": plant_jacobian_check(inputs.model_path, inputs.dataset_path),
         "stage_seconds": dict(inputs.cache.get("seconds", {})),  # type: ignore[call-overload]
     }
     notes["verdict"] = verdict(table, best.name, notes["tube_reference"])  # type: ignore[arg-type]
@@ -461,3 +462,77 @@ def verdict(table: dict[str, dict[str, dict[str, object]]], best: str,
             for sid in TABLE_SCENARIOS}
     return {"bar": bar, "bar_met": bar_met, "wins_vs_paper": wins,
             "becomes_default": best != "tube-dnn-paper" and all(wins.values())}
+
+
+JACOBIAN_STEPS = (1e-3, 1e-4, 1e-3, 1e-4, 1e-4)  # central differences [m, rad, m/s, rad/s, rad]
+
+
+def plant_residual_jacobian(xi: np.ndarray, nominal: NominalSettings = NominalSettings(),
+                            params: VehicleParams = VehicleParams()) -> np.ndarray:
+    """d w / d (x, u) (4, 5) of the plant's one-step residual map w(x, u) = x+ - A_d x - B_d u
+    at the feature row `xi` (7,), by central differences (`JACOBIAN_STEPS`). The plant starts on
+    a straight road from a pose with those tracking errors, its hidden states at their steady
+    values for (x, u) (actual steering = command, no wheel slip, load transfer at
+    a_y = v_x r), and coasts for one step."""
+    from tubempc.learning.features import Feature
+    from tubempc.reference.paths import path_from_curvature
+    from tubempc.reference.preview import tracking_errors
+    from tubempc.vehicle.nominal import N_X
+    from tubempc.vehicle.plant import Plant, PlantState, initial_plant_state
+
+    road = path_from_curvature(np.array([0.0, 4000.0]), np.zeros(2))
+    plant, Ts, t_pre = Plant(params), nominal.Ts, nominal.t_pre
+    v_x, mu = float(xi[Feature.V_X]), float(xi[Feature.MU])
+    m = nominal.model(round(v_x / 0.05) * 0.05, params)
+
+    def residual(z: np.ndarray) -> np.ndarray:
+        e_y, e_phi, v_y, r, u = z
+        s = initial_plant_state(100.0, e_y - t_pre * v_x * np.sin(e_phi), e_phi, v_x, params)
+        s[PlantState.V_Y], s[PlantState.R], s[PlantState.DELTA] = v_y, r, u
+        s[PlantState.A_Y_LT] = v_x * r
+        new = plant.step(s, float(u), 0.0, mu, Ts).state
+        err = tracking_errors(new[PlantState.X], new[PlantState.Y], new[PlantState.PSI],
+                              new[PlantState.V_X], road, t_pre, 100.0)
+        return (np.array([err.e_y, err.e_phi, new[PlantState.V_Y], new[PlantState.R]])
+                - m.A_d @ z[:N_X] - m.B_d[:, 0] * u)
+
+    z = np.asarray(xi, dtype=float)[[*range(N_X), Feature.DELTA_F]]
+    J = np.empty((N_X, len(z)))
+    for j, h in enumerate(JACOBIAN_STEPS):
+        dz = np.zeros(len(z))
+        dz[j] = h
+        J[:, j] = (residual(z + dz) - residual(z - dz)) / (2 * h)
+    return J
+
+
+def plant_jacobian_check(model_path: Path, dataset_path: Path, n_samples: int = 200,
+                         seed: int = 0) -> dict[str, object]:
+    """The network's Jacobian d w_hat / d (x, u) against `plant_residual_jacobian` at
+    `n_samples` feature rows drawn from the test episodes: medians over the rows of
+    |J_net - J_plant| (the learned slopes' error) and of |J_plant| (what planning with A_d,
+    B_d alone misses), and per input both as a share of the column norm of [A_d, B_d]."""
+    from tubempc.learning.dataset import load_dataset
+    from tubempc.learning.features import Feature
+    from tubempc.learning.model_file import load_model
+    from tubempc.vehicle.nominal import N_X
+
+    nominal, params = NominalSettings(), VehicleParams()
+    model = load_model(model_path, nominal, params)
+    ds = load_dataset(dataset_path, nominal, params)
+    test = np.flatnonzero(ds.rows("test"))
+    rows = np.random.default_rng(seed).choice(test, size=min(n_samples, len(test)),
+                                              replace=False)
+    cols = [*range(N_X), int(Feature.DELTA_F)]
+    gap, size, scale = [], [], []
+    for i in rows:
+        J_plant = plant_residual_jacobian(ds.xi[i], nominal, params)
+        gap.append(np.abs(model.jacobian(ds.xi[i], cols) - J_plant))
+        size.append(np.abs(J_plant))
+        m = nominal.model(round(float(ds.xi[i, Feature.V_X]) / 0.05) * 0.05, params)
+        scale.append(np.linalg.norm(np.hstack([m.A_d, m.B_d]), axis=0))
+    g, p = np.median(gap, axis=0), np.median(size, axis=0)
+    ref = np.median(scale, axis=0)
+    return {"rows": len(rows), "inputs": ["e_y", "e_phi", "v_y", "r", "delta_f"],
+            "median_abs_gap": g.tolist(), "median_abs_plant": p.tolist(),
+            "gap_share_by_input": (np.linalg.norm(g, axis=0) / ref).tolist(),
+            "plant_share_by_input": (np.linalg.norm(p, axis=0) / ref).tolist()}

@@ -228,6 +228,15 @@ def ablation_markdown(doc: dict) -> list[str]:
                 "paper_model_on_final_states", "dagger_model_on_its_own_states"):
         lines.append(f"| {key.replace('_', ' ')} | "
                      + " | ".join(f"{x:.3g}" for x in de[key]) + " |")
+    jc = notes["jacobian_check"]
+    lines += ["", f"Learned linearisation against the plant ({jc['rows']} test rows; "
+              "ablation.py: plant_jacobian_check): per input, the column norm of the median "
+              "|J_net - J_plant| and of the median |J_plant| as a share of [A_d, B_d]'s:", "",
+              "| | " + " | ".join(jc["inputs"]) + " |", "|---|" + "---:|" * len(jc["inputs"]),
+              "| network's slope error | " + " | ".join(f"{x:.3f}" for x in
+                                                      jc["gap_share_by_input"]) + " |",
+              "| plant's correction to A_d, B_d | " + " | ".join(
+                  f"{x:.3f}" for x in jc["plant_share_by_input"]) + " |"]
     lines += ["", "Ablation stage seconds: " + ", ".join(
         f"{k} {s:.0f}" for k, s in notes["stage_seconds"].items()) + ".", ""]
     return lines

@@ -1,0 +1,159 @@
+"""The ablation: its selection rules on synthetic scores, the verdict, and `--quick --ablation`."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from tubempc.experiments.ablation import (
+    INGREDIENTS,
+    STEP_P99_LIMIT_MS,
+    TABLE_SCENARIOS,
+    Score,
+    Variant,
+    admissible,
+    greedy_combination,
+    verdict,
+)
+from tubempc.experiments.cli import main
+from tubempc.experiments.config import AblationConfig, config_from_dict
+
+PAPER = Variant("tube-dnn")
+GAIN = {"iterations": 0.4, "linearise": 2.0, "dagger": -1.0, "rigid-body": 3.0,
+        "feedforward": 2.5, "alpha": 0.2}  # synthetic RMSE reductions [cm]
+
+
+def _on(v: Variant) -> set[str]:
+    return {i for i in INGREDIENTS if _has(v, i)}
+
+
+def _has(v: Variant, ingredient: str) -> bool:
+    return {"iterations": v.iterations > 1, "linearise": v.linearise, "dagger": v.dagger,
+            "rigid-body": v.rigid_body, "feedforward": v.feedforward,
+            "alpha": v.alpha is not None}[ingredient]
+
+
+def _score(v: Variant) -> Score:
+    on = _on(v)
+    rmse = 10.0 - sum(GAIN[i] for i in on)
+    if {"rigid-body", "feedforward"} <= on:
+        rmse += 2.0  # they overlap: together they earn less than the sum
+    p99 = 5.0 if "linearise" in on else 0.5  # linearisation is too slow
+    return Score(rmse / 100, 0.10, p99)
+
+
+def _add(v: Variant, i: str) -> Variant:
+    return v.with_ingredient(i, 3, 0.5)
+
+
+def test_greedy_takes_the_best_admissible_ingredient_until_none_helps():
+    best, path = greedy_combination(PAPER, INGREDIENTS, _add, _score, lambda v: 0.2)
+    # Brute force over every subset without the (inadmissible) linearisation, for reference.
+    subsets = [set(c) for n in range(len(INGREDIENTS) + 1)
+               for c in itertools.combinations([i for i in INGREDIENTS if i != "linearise"], n)]
+
+    def rmse(s: set[str]) -> float:
+        v = PAPER
+        for i in s:
+            v = _add(v, i)
+        return _score(v).rmse_e_y_m
+
+    # Greedy: rigid-body (3.0) first, then feedforward (0.5 net), iterations (0.4), alpha; dagger
+    # hurts and linearise is too slow, so both stay out; here greedy finds the optimum.
+    assert _on(best) == {"rigid-body", "feedforward", "iterations", "alpha"}
+    assert _score(best).rmse_e_y_m == pytest.approx(min(rmse(s) for s in subsets))
+    assert [p["variant"] for p in path] == ["tube-dnn-paper", "tube-dnn+rigid-body",
+                                            "tube-dnn+rigid-body+feedforward",
+                                            "tube-dnn+iterations+rigid-body+feedforward",
+                                            "tube-dnn+iterations+rigid-body+feedforward"
+                                            "+alpha=0.5"]
+
+
+def test_greedy_refuses_a_worse_cg_than_the_tube():
+    best, path = greedy_combination(PAPER, INGREDIENTS, _add, _score, lambda v: 0.05)
+    assert best == PAPER and len(path) == 1  # every candidate's CG (0.10) exceeds 0.05
+    assert not admissible(Score(0.01, 0.05, STEP_P99_LIMIT_MS), 0.05)  # p99 bar is strict
+    assert admissible(Score(0.01, 0.05, 1.9), 0.05)
+
+
+def test_variant_names():
+    assert PAPER.name == "tube-dnn-paper"
+    assert Variant("tube", rigid_body=True).name == "tube+rigid-body"
+    v = _add(_add(PAPER, "alpha"), "dagger")
+    assert v.name == "tube-dnn+dagger+alpha=0.5"
+
+
+def _metrics(rmse: float, cg: float, p99: float = 0.5) -> dict[str, float]:
+    return {"rmse_e_y_m": rmse, "rmse_e_y_cg_m": cg, "step_time_p99_ms": p99}
+
+
+def test_verdict_needs_the_paper_reduction_and_a_win_everywhere():
+    table = {"tube": {s: _metrics(0.20, 0.15) for s in TABLE_SCENARIOS},
+             "tube-dnn-paper": {s: _metrics(0.14, 0.10) for s in TABLE_SCENARIOS},
+             "tube-dnn+x": {s: _metrics(0.05, 0.09) for s in TABLE_SCENARIOS}}
+    ref = {k: "tube" for k in table}
+    v = verdict(table, "tube-dnn+x", ref)
+    assert v["bar"]["dlc-80-0.85"]["reduction_pct"] == pytest.approx(75.0)
+    assert v["bar_met"] and v["becomes_default"]
+    table["tube-dnn+x"]["dlc-115-0.2"] = _metrics(0.05, 0.11)  # worse CG than the paper's
+    v = verdict(table, "tube-dnn+x", ref)
+    assert v["bar_met"] and not v["wins_vs_paper"]["dlc-115-0.2"] and not v["becomes_default"]
+    table["tube-dnn+x"]["dlc-100-0.3"] = _metrics(0.12, 0.09)  # 40 % < 51.7 %
+    assert not verdict(table, "tube-dnn+x", ref)["bar_met"]
+
+
+def test_ablation_config_is_checked_by_name():
+    with pytest.raises(Exception, match="iterations"):
+        AblationConfig(iterations=1)
+    with pytest.raises(Exception, match=r"\[ablation\] unknown key 'rounds'"):
+        config_from_dict({"ablation": {"rounds": 2}})
+    with pytest.raises(Exception, match="alpha"):
+        AblationConfig(alphas=(1.0,))
+
+
+def test_quick_ablation_end_to_end(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["reproduce", "--quick", "--ablation", "--out", str(out)]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    table, notes = doc["ablation"], doc["ablation_notes"]
+    assert set(notes["rows"]) == set(table)
+    for row in ("tube-dnn-paper", "tube-dnn+iterations", "tube-dnn+linearise",
+                "tube-dnn+dagger", "tube-dnn+rigid-body", "tube-dnn+feedforward",
+                "tube-dnn+alpha=0.5", "std+rigid-body", "tube+rigid-body", "std+feedforward",
+                "tube+feedforward", notes["best"]):
+        assert set(table[row]) == set(TABLE_SCENARIOS)
+        for sid, m in table[row].items():
+            assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
+    # The paper row is the main run's Tube-DNN-MPC: same model, same options, same metrics.
+    for sid in doc["scenarios"]:
+        assert table["tube-dnn-paper"][sid]["rmse_e_y_m"] == \
+            doc["scenarios"][sid]["tube-dnn"]["rmse_e_y_m"]
+    assert notes["greedy_path"][0]["variant"] == "tube-dnn-paper"
+    assert notes["chosen_alpha"] == 0.5
+    de = notes["dagger_errors"]
+    assert de["rows"]["round1"] > 0 and len(de["dagger_model_on_its_own_states"]) == 4
+    report = (out / "report.md").read_text()
+    assert "## Ablation" in report and "### `dlc-115-0.2`" in report
+    capsys.readouterr()
+    # A second run reuses every ablation stage: no new artefact, the same table.
+    stages = sorted((out / "stages").iterdir())
+    assert main(["reproduce", "--quick", "--ablation", "--out", str(out)]) == 0
+    assert sorted((out / "stages").iterdir()) == stages
+    assert json.loads((out / "results.json").read_text())["ablation"] == table
+
+
+def test_plant_jacobian_finds_the_term_eq_2a_omits():
+    from tubempc.experiments.ablation import plant_residual_jacobian
+    from tubempc.vehicle import NominalSettings, VehicleParams
+
+    params = VehicleParams()
+    xi = np.array([0.0, 0.0, 0.0, 0.01, 0.005, 25.0, 1.0])  # gentle, linear tyre range
+    J = plant_residual_jacobian(xi)
+    # Independent closed form: the rigid-body kinematics' A_d minus the paper's, whose e_y row
+    # carries L_pre r (and L_pre v_y Ts-scaled) terms; the plant shows the same slopes.
+    diff = (NominalSettings(preview_kinematics="rigid-body").model(25.0, params).A_d
+            - NominalSettings().model(25.0, params).A_d)
+    np.testing.assert_allclose(J[0, 2:4], diff[0, 2:4], rtol=0.1)
+    # A shift along e_y changes nothing on a straight road: no residual slope at all.
+    np.testing.assert_allclose(J[:, 0], 0.0, atol=1e-8)
