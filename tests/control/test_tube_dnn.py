@@ -7,6 +7,7 @@ from tubempc.control import Fallback, Observation, make_controller
 from tubempc.errors import InvalidInputError
 from tubempc.learning.pipeline import w_err_of
 from tubempc.learning.residual import filter_horizon, horizon_features
+from tubempc.vehicle import NominalSettings
 
 V = 90 / 3.6
 
@@ -236,3 +237,12 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
     for option in ({"feedforward": True}, {"iterations": 2}, {"linearise": True}):
         with pytest.raises(InvalidInputError, match="not an option of the paper"):
             make_controller("tube-dnn-paper", model_file=path, **option)
+    # Pinned, not inherited from tube-dnn's defaults.
+    cfg = paper.config
+    assert (cfg.iterations, cfg.linearise, cfg.feedforward) == (1, False, False)
+    assert cfg.nominal.preview_kinematics == "paper"
+    with pytest.raises(InvalidInputError, match="paper's preview kinematics"):
+        make_controller("tube-dnn-paper", model_file=path,
+                        nominal=NominalSettings(preview_kinematics="rigid-body"))
+    assert make_controller("tube-dnn-paper", model_file=path,
+                           nominal=NominalSettings()).name == "tube-dnn-paper"

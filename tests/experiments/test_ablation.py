@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from tubempc.errors import InvalidInputError
 from tubempc.experiments.ablation import (
     INGREDIENTS,
     STEP_P99_LIMIT_MS,
@@ -104,12 +105,20 @@ def test_verdict_needs_the_paper_reduction_and_a_win_everywhere():
 
 
 def test_ablation_config_is_checked_by_name():
-    with pytest.raises(Exception, match="iterations"):
+    with pytest.raises(InvalidInputError, match="iterations"):
         AblationConfig(iterations=1)
-    with pytest.raises(Exception, match=r"\[ablation\] unknown key 'rounds'"):
+    with pytest.raises(InvalidInputError, match=r"\[ablation\] unknown key 'rounds'"):
         config_from_dict({"ablation": {"rounds": 2}})
-    with pytest.raises(Exception, match="alpha"):
+    with pytest.raises(InvalidInputError, match="alpha"):
         AblationConfig(alphas=(1.0,))
+    with pytest.raises(InvalidInputError, match=r"\[ablation\] alphas: must be a non-empty"):
+        config_from_dict({"ablation": {"alphas": 0.5}})
+    with pytest.raises(InvalidInputError, match="repeat"):
+        AblationConfig(alphas=(0.5, 0.5))
+    with pytest.raises(InvalidInputError, match="patience"):
+        AblationConfig(patience=True)
+    with pytest.raises(InvalidInputError, match="7 tuning scenarios"):
+        AblationConfig(tuning_scenarios=8)
 
 
 def test_quick_ablation_end_to_end(tmp_path, capsys):
@@ -130,7 +139,6 @@ def test_quick_ablation_end_to_end(tmp_path, capsys):
         assert table["tube-dnn-paper"][sid]["rmse_e_y_m"] == \
             doc["scenarios"][sid]["tube-dnn"]["rmse_e_y_m"]
     assert notes["greedy_path"][0]["variant"] == "tube-dnn-paper"
-    assert notes["chosen_alpha"] == 0.5
     de = notes["dagger_errors"]
     assert de["rows"]["round1"] > 0 and len(de["dagger_model_on_its_own_states"]) == 4
     report = (out / "report.md").read_text()

@@ -1,5 +1,7 @@
 """Data aggregation (DAgger rounds), merging datasets, re-labelling a model for another alpha."""
 
+import hashlib
+
 import numpy as np
 import pytest
 
@@ -24,10 +26,23 @@ def test_an_aggregation_round_grows_the_data_deterministically(small_dataset, sm
     assert sorted(set(a.episode[new])) == [base.meta["episodes"] + i for i in range(3)]
     assert a.meta["episodes"] == base.meta["episodes"] + 3
     # Each split grows by the new episodes' own split, and the splits stay disjoint.
-    for s in ("train", "val", "test"):
-        assert set(base.meta["splits"][s]) <= set(a.meta["splits"][s])
-    assert len(a.xi) == (a.rows("train") | a.rows("val") | a.rows("test")).sum()
+    splits = {s: set(a.meta["splits"][s]) for s in ("train", "val", "test")}
+    for s in splits:
+        assert set(base.meta["splits"][s]) <= splits[s]
+    assert not (splits["train"] & splits["val"] or splits["train"] & splits["test"]
+                or splits["val"] & splits["test"])
+    assert sum(len(v) for v in splits.values()) == a.meta["episodes"]
+    assert (a.rows("train").astype(int) + a.rows("val") + a.rows("test") == 1).all()
     assert [r["controller"] for r in a.meta["rounds"]] == ["std", "tube-dnn"]
+    # The model is recorded by its content, so the data do not depend on where it lies.
+
+    assert a.meta["rounds"][1]["options"]["model_file"] == \
+        "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+    # A second round on merged data renumbers after all earlier episodes.
+    a2 = aggregate(a, path, n_episodes=3, seed=13, workers=1, progress=False)
+    assert sorted(set(a2.episode[a2.episode >= a.meta["episodes"]])) == \
+        [a.meta["episodes"] + i for i in range(3)]
+    np.testing.assert_array_equal(a2.xi[:len(a.xi)], a.xi)
     # The new rows come from the Tube-DNN-MPC of the model: they are that controller's plans,
     # which differ from what the Std MPC plans for the same episodes.
     std = collect_dataset(n_episodes=3, seed=12, progress=False)
@@ -39,10 +54,15 @@ def test_an_aggregation_round_grows_the_data_deterministically(small_dataset, sm
 
 def test_aggregation_rounds_keep_the_evaluation_tasks_out():
     held_out = [get_scenario(s) for s in (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS)]
-    for seed in range(1, 4):  # the seeds the ablation's rounds use
+    # The exclusion covers the off-centre conditions as well as the paper's two ...
+    for ev in held_out:
+        assert _near_evaluation(ev.kind, ev.speed_kmh, ev.mu)
+        assert _near_evaluation(ev.kind, ev.speed_kmh + 2.9, ev.mu - 0.049)
+        assert not _near_evaluation(ev.kind, ev.speed_kmh + 3.1, ev.mu)
+    # ... and no round's episodes (the seeds the ablation uses) come near any of them.
+    for seed in range(1, 4):
         for spec in sample_episodes(Envelope(), 400, seed):
             sc = spec.scenario
-            assert not _near_evaluation(sc.kind, sc.speed_kmh, sc.mu)
             assert not any(sc.kind == ev.kind and abs(sc.speed_kmh - ev.speed_kmh) < 3
                            and abs(sc.mu - ev.mu) < 0.05 for ev in held_out)
     env = Envelope()  # the off-centre conditions lie inside the envelope, at its edges

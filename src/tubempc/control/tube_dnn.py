@@ -186,7 +186,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
     return TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha, **options)
 
 
-BEYOND_THE_PAPER = ("iterations", "tolerance", "linearise", "feedforward", "nominal")
+BEYOND_THE_PAPER = ("iterations", "tolerance", "linearise", "feedforward")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):
@@ -197,9 +197,15 @@ class PaperTubeDNNMPC(TubeDNNMPC):
 
 def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | None = None,
                         **options: object) -> PaperTubeDNNMPC:
-    """`make_tube_dnn` with the paper's structure: the options of `BEYOND_THE_PAPER` (and the
-    rigid-body preview kinematics they include) are refused by name."""
+    """`make_tube_dnn` with the paper's structure pinned: one solve with the residual fixed,
+    no linearisation, no feedforward, the paper's preview kinematics; the options of
+    `BEYOND_THE_PAPER` and other kinematics are refused by name."""
     for name in BEYOND_THE_PAPER:
         require(name not in options, name, "is not an option of the paper's Tube-DNN-MPC "
                 "(use 'tube-dnn')")
-    return PaperTubeDNNMPC(_config(model_file, alpha, options))
+    nominal = options.get("nominal", NominalSettings())
+    require(isinstance(nominal, NominalSettings) and nominal.preview_kinematics == "paper",
+            "nominal", "the paper's Tube-DNN-MPC uses the paper's preview kinematics")
+    return PaperTubeDNNMPC(_config(model_file, alpha, {**options, "iterations": 1,
+                                                       "linearise": False,
+                                                       "feedforward": False}))

@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from tubempc.control.bound import save_bound
+from tubempc.control.interface import Controller
 from tubempc.experiments.config import ReproduceConfig
+from tubempc.learning.config import TrainingConfig
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, scenarios
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -81,6 +83,7 @@ class Score:
 
     @staticmethod
     def of(metrics: Iterable[dict[str, object]]) -> Score:
+        """The score of a variant's metrics on the tuning scenarios."""
         m = list(metrics)
         return Score(float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[arg-type]
                      float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[arg-type]
@@ -136,7 +139,7 @@ def _nominal(rigid_body: bool) -> NominalSettings:
     return NominalSettings(preview_kinematics="rigid-body") if rigid_body else NominalSettings()
 
 
-def _retrain_config(inputs: Inputs):  # noqa: ANN202 - a TrainingConfig
+def _retrain_config(inputs: Inputs) -> TrainingConfig:
     a = inputs.config.ablation
     return replace(inputs.config.train, epochs=a.retrain_epochs, patience=a.patience)
 
@@ -157,11 +160,11 @@ def _train_stage(inputs: Inputs, name: str, data_path: Path, rigid_body: bool,
                                progress=False)
         save_model(tmp, model)
 
-    path, seconds, _ = _stage(inputs.stages, name, _key(name, asdict(cfg), alpha,
+    path, seconds, cached = _stage(inputs.stages, name, _key(name, asdict(cfg), alpha,
                                                         ctrl.statistic, _file_hash(data_path),
                                                         inputs.code),
                               ".safetensors", train, inputs.force)
-    _note(inputs, "train", seconds)
+    _note(inputs, "train", seconds, cached)
     return path
 
 
@@ -174,9 +177,11 @@ def _once(inputs: Inputs, key: tuple[object, ...], compute: Callable[[], Path]) 
     return memo[key]  # type: ignore[index]
 
 
-def _note(inputs: Inputs, stage: str, seconds: float) -> None:
+def _note(inputs: Inputs, stage: str, seconds: float, cached: bool) -> None:
     spent = inputs.cache.setdefault("seconds", {})
     spent[stage] = spent.get(stage, 0.0) + seconds  # type: ignore[union-attr]
+    if cached:
+        inputs.cache.setdefault("cached", set()).add(f"ablation-{stage}")  # type: ignore[union-attr]
 
 
 def base_data(inputs: Inputs, rigid_body: bool) -> Path:
@@ -192,13 +197,13 @@ def _collect_rb(inputs: Inputs) -> Path:
     from tubempc.learning.dataset import collect_dataset, save_dataset
 
     d = inputs.config.data
-    path, seconds, _ = _stage(
+    path, seconds, cached = _stage(
         inputs.stages, "ablation-collect-rb", _key("ablation-collect-rb", d.episodes, d.seed,
                                                    inputs.code), ".npz",
         lambda tmp: save_dataset(collect_dataset(n_episodes=d.episodes, seed=d.seed,
                                                  workers=d.workers, nominal=_nominal(True),
                                                  progress=False), tmp), inputs.force)
-    _note(inputs, "collect", seconds)
+    _note(inputs, "collect", seconds, cached)
     return path
 
 
@@ -229,11 +234,12 @@ def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path
                                        progress=False), tmp)
 
             name = f"ablation-dagger-{tag}-{r}"
-            data, seconds, _ = _stage(inputs.stages, name,
+            data, seconds, cached = _stage(inputs.stages, name,
                                       _key(name, a.dagger_episodes, d.seed + r,
-                                           _file_hash(data), _file_hash(model), inputs.code),
+                                           asdict(inputs.config.controllers), _file_hash(data),
+                                           _file_hash(model), inputs.code),
                                       ".npz", collect, inputs.force)
-            _note(inputs, "collect", seconds)
+            _note(inputs, "collect", seconds, cached)
             model = _train_stage(inputs, f"ablation-train-dagger-{tag}-{r}", data, rigid_body,
                                  alpha)
             inputs.cache.setdefault("rounds", {}).setdefault(tag, []).append(data)  # type: ignore[union-attr]
@@ -270,11 +276,11 @@ def _relabel(inputs: Inputs, model_path: Path, data_path: Path, rigid_body: bool
                                 alpha=alpha, statistic=inputs.config.controllers.statistic)
         save_model(tmp, model)
 
-    path, seconds, _ = _stage(inputs.stages, "ablation-alpha",
+    path, seconds, cached = _stage(inputs.stages, "ablation-alpha",
                               _key("ablation-alpha", alpha, _file_hash(model_path),
                                    _file_hash(data_path), inputs.config.controllers.statistic,
                                    inputs.code), ".safetensors", relabel, inputs.force)
-    _note(inputs, "relabel", seconds)
+    _note(inputs, "relabel", seconds, cached)
     return path
 
 
@@ -291,18 +297,18 @@ def _w_phys_rb(inputs: Inputs) -> Path:
     from tubempc.learning.collect import Envelope, measure_w_phys
 
     d = inputs.config.data
-    path, seconds, _ = _stage(
+    path, seconds, cached = _stage(
         inputs.stages, "ablation-bound-rb",
         _key("ablation-bound-rb", d.w_phys_episodes, d.w_phys_seed, inputs.code), ".json",
         lambda tmp: save_bound(measure_w_phys(Envelope(), d.w_phys_episodes, d.w_phys_seed,
                                               d.workers, nominal=_nominal(True),
                                               progress=False), tmp), inputs.force)
-    _note(inputs, "bound", seconds)
+    _note(inputs, "bound", seconds, cached)
     return path
 
 
-def controller_for(inputs: Inputs, v: Variant):  # noqa: ANN201 - a Controller
-    """A fresh controller of variant `v`."""
+def controller_for(inputs: Inputs, v: Variant) -> Controller:
+    """A fresh controller of variant `v` (the paper's by its own name)."""
     from tubempc.control import make_controller
 
     nominal = _nominal(v.rigid_body)
@@ -313,6 +319,9 @@ def controller_for(inputs: Inputs, v: Variant):  # noqa: ANN201 - a Controller
         return make_controller("tube", w_phys_file=w_phys_file(inputs, v.rigid_body), **options)
     alpha = inputs.config.controllers.alpha if v.alpha is None else v.alpha
     model = relabelled_model(inputs, v.rigid_body, v.dagger, alpha)
+    if v.name == "tube-dnn-paper":
+        return make_controller("tube-dnn-paper", model_file=model, alpha=alpha,
+                               **_tube_options(inputs))
     return make_controller("tube-dnn", model_file=model, alpha=alpha, iterations=v.iterations,
                            linearise=v.linearise, **options)
 
@@ -337,10 +346,10 @@ def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]
                                         inputs.config.controllers.alpha if v.alpha is None
                                         else v.alpha))]
         name = f"ablation-sim-{v.name}-{sid}"
-        path, seconds, _ = _stage(inputs.stages, name,
+        path, seconds, cached = _stage(inputs.stages, name,
                                   _key(name, asdict(v), asdict(inputs.config.controllers), files,
                                        inputs.code), ".json", run, inputs.force)
-        _note(inputs, "simulate", seconds)
+        _note(inputs, "simulate", seconds, cached)
         out[sid] = json.loads(path.read_text())
     return out
 
@@ -358,13 +367,15 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
     final, _ = model_and_data(inputs, False, True)
     seed = d.seed + a.dagger_rounds + 1
     name = "ablation-dagger-measure"
-    path, seconds, _ = _stage(
-        inputs.stages, name, _key(name, a.dagger_episodes, seed, _file_hash(final), inputs.code),
+    path, seconds, cached = _stage(
+        inputs.stages, name, _key(name, a.dagger_episodes, seed,
+                                  asdict(inputs.config.controllers), _file_hash(final),
+                                  inputs.code),
         ".npz", lambda tmp: save_dataset(collect_dataset(
             n_episodes=a.dagger_episodes, seed=seed, workers=d.workers, controller="tube-dnn",
             options={**_tube_options(inputs), "model_file": str(final)},
             progress=False), tmp), inputs.force)
-    _note(inputs, "collect", seconds)
+    _note(inputs, "collect", seconds, cached)
     first_round = inputs.cache["rounds"]["paper"][0]  # type: ignore[index]
     paper = load_model(inputs.model_path, nominal, params)
     dagger = load_model(final, nominal, params)
@@ -428,6 +439,7 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         "dagger_errors": dagger_errors(inputs),
         "jacobian_check": plant_jacobian_check(inputs.model_path, inputs.dataset_path),
         "stage_seconds": dict(inputs.cache.get("seconds", {})),  # type: ignore[call-overload]
+        "cached_stages": sorted(inputs.cache.get("cached", set())),  # type: ignore[call-overload]
     }
     notes["verdict"] = verdict(table, best.name, notes["tube_reference"])  # type: ignore[arg-type]
     return {"ablation": table, "ablation_notes": notes}

@@ -18,7 +18,7 @@ from tubempc.control.tube import DEFAULT_STATISTIC, LQRWeights
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
-from tubempc.sim.scenarios import EVALUATION_SCENARIOS, get_scenario
+from tubempc.sim.scenarios import EVALUATION_SCENARIOS, get_scenario, scenarios
 
 
 @dataclass(frozen=True)
@@ -82,16 +82,20 @@ class AblationConfig:
             value = getattr(self, name)
             require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
                     name, f"must be a positive integer, got {value!r}")
-        require(isinstance(self.patience, int) and self.patience >= 0, "patience",
-                f"must be a non-negative integer, got {self.patience!r}")
-        require(isinstance(self.iterations, int) and self.iterations >= 2, "iterations",
-                f"must be an integer >= 2, got {self.iterations!r}")
+        for name, low in (("patience", 0), ("iterations", 2)):
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= low,
+                    name, f"must be an integer >= {low}, got {value!r}")
         require(self.dagger_episodes >= 3, "dagger_episodes",
                 "needs >= 3 (train, validation, test)")
-        object.__setattr__(self, "alphas", tuple(self.alphas))
-        require(len(self.alphas) >= 1, "alphas", "needs at least one value")
-        for alpha in self.alphas:
-            check_alpha(alpha)
+        n_tuning = len(scenarios(tuning=True))
+        require(self.tuning_scenarios <= n_tuning, "tuning_scenarios",
+                f"there are {n_tuning} tuning scenarios, got {self.tuning_scenarios}")
+        require(isinstance(self.alphas, tuple | list) and len(self.alphas) >= 1, "alphas",
+                f"must be a non-empty list of numbers, got {self.alphas!r}")
+        object.__setattr__(self, "alphas", tuple(check_alpha(a) for a in self.alphas))
+        require(len(set(self.alphas)) == len(self.alphas), "alphas",
+                f"must not repeat a value, got {self.alphas!r}")
 
 
 @dataclass(frozen=True)

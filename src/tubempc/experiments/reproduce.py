@@ -10,6 +10,7 @@ them; an interrupted run leaves only complete artefacts and the next run resumes
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import logging
 import platform
@@ -205,10 +206,14 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         from tubempc.experiments.ablation import Inputs, run_ablation
 
         log.info("stage 6/6: ablation")
-        doc.update(run_ablation(Inputs(stages, code, config, data_path, model_path, w_phys_path,
-                                       force)))
-        for stage, s in doc["ablation_notes"]["stage_seconds"].items():  # type: ignore[index]
+        # ablation.py defines its artefacts, so its source joins the code in their keys
+        ablation_code = _key(code, _file_hash(Path(inspect.getfile(run_ablation))))
+        doc.update(run_ablation(Inputs(stages, ablation_code, config, data_path, model_path,
+                                       w_phys_path, force)))
+        notes = doc["ablation_notes"]
+        for stage, s in notes["stage_seconds"].items():  # type: ignore[index]
             seconds[f"ablation-{stage}"] = s
+        doc["cached_stages"] = [*doc["cached_stages"], *notes["cached_stages"]]  # type: ignore[index]
     files: dict[Path, Callable[[str], None]] = {
         out / "results.json": json_writer({k: v for k, v in doc.items() if k != "training"}),
         out / "report.md": _text_writer(report_markdown(doc, config)),

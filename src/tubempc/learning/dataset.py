@@ -117,9 +117,17 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
         "tubempc_version": __version__, "content_hash": _hash_arrays(arrays),
     }
     meta["rounds"] = [{"seed": seed, "episodes": n_episodes, "controller": controller,
-                       "options": {k: str(v) for k, v in (options or {}).items()},
+                       "options": {k: _describe_option(k, v) for k, v in (options or {}).items()},
                        "content_hash": meta["content_hash"]}]
     return Dataset(**arrays, meta=meta)
+
+
+def _describe_option(name: str, value: object) -> str:
+    """Provenance of a controller option; a model file by its content (SHA-256), not its path,
+    so that the data do not depend on where the model was written."""
+    if name == "model_file":
+        return "sha256:" + hashlib.sha256(Path(value).read_bytes()).hexdigest()  # type: ignore[arg-type]
+    return str(value)
 
 
 def merge_datasets(base: Dataset, extra: Dataset) -> Dataset:
