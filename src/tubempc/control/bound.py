@@ -6,7 +6,10 @@ raw plant-model mismatch, Tube-MPC) and to the learned W_err (Tube-DNN-MPC). A b
 row (the same box at every horizon step) or one row per horizon step i = 0..N_p-1.
 
 The file is JSON (no code is executed on loading); it records the nominal-model settings and
-the vehicle-parameter fingerprint it was measured for, and loading it under others is an error.
+the vehicle-parameter fingerprint it was measured for, and loading it under others is an error;
+it records the plant it was measured on (`plant`; files written before plants were named hold
+none and were all measured on the built-in `two-track` plant), which a controller reports
+(`MeasuredOn`) so that the loop refuses it on another plant.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from tubempc.vehicle.params import VehicleParams
 STATISTICS = ("max", "q99.9", "q99.5", "q99", "q98", "q95", "q90")
 FORMAT = "tubempc-bound-1"
 DEFAULT_W_PHYS = "w_phys.json"  # in the package data
+LEGACY_PLANT = "two-track"  # the plant of files that name none (the only plant before names)
 
 
 def bound_statistic(abs_w: np.ndarray, statistic: str) -> np.ndarray:
@@ -51,6 +55,7 @@ class DisturbanceBound:
     params_fingerprint: str
     provenance: dict[str, object] = field(default_factory=dict)
     source: str = "in-memory bound"  # where it was read from, for messages
+    plant: str = LEGACY_PLANT  # the plant the samples came from (`sim.plants` registry name)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "w_bar", dict(self.w_bar))  # never alter the caller's dict
@@ -95,9 +100,9 @@ class DisturbanceBound:
 
 
 def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
-                       params: VehicleParams, provenance: dict[str, object]
-                       ) -> DisturbanceBound:
-    """Every statistic of |w|, w (n, 4) (one row) or (n, n_rows, 4)."""
+                       params: VehicleParams, provenance: dict[str, object],
+                       plant: str = LEGACY_PLANT) -> DisturbanceBound:
+    """Every statistic of |w|, w (n, 4) (one row) or (n, n_rows, 4), measured on `plant`."""
     a = np.abs(np.asarray(w, dtype=np.float64))
     if a.ndim == 2:
         a = a[:, None, :]
@@ -105,7 +110,7 @@ def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
             f"got {np.shape(w)}")
     stats = {s: bound_statistic(a, s) for s in STATISTICS}
     return DisturbanceBound(name, stats, int(a.shape[0]), nominal, params.fingerprint(),
-                            dict(provenance))
+                            dict(provenance), plant=plant)
 
 
 def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
@@ -117,6 +122,7 @@ def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
         "nominal": {"Ts": bound.nominal.Ts, "t_pre": bound.nominal.t_pre,
                     "preview_kinematics": bound.nominal.preview_kinematics},
         "params_fingerprint": bound.params_fingerprint,
+        "plant": bound.plant,
         "w_bar": {k: v.tolist() for k, v in bound.w_bar.items()},
         "provenance": bound.provenance,
     }
@@ -129,9 +135,12 @@ def bound_from_doc(doc: object, source: str) -> DisturbanceBound:
     try:
         settings = NominalSettings(**doc["nominal"])
         w_bar = {k: np.asarray(v, dtype=np.float64) for k, v in doc["w_bar"].items()}
+        plant = doc.get("plant", LEGACY_PLANT)
+        if not isinstance(plant, str) or not plant:
+            raise InvalidInputError(f"{source}: plant must be a non-empty string, got {plant!r}")
         return DisturbanceBound(str(doc["name"]), w_bar, int(doc["samples"]), settings,
                                 str(doc["params_fingerprint"]), dict(doc["provenance"]),
-                                source)
+                                source, plant)
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise InvalidInputError(f"{source}: malformed ({type(exc).__name__}: {exc})") from None
 

@@ -2,14 +2,22 @@
 
 A controller is stateful over an episode (previous plan, filter states, nominal state), owns
 that state itself, and clears it with `reset()`. Per step: `step(Observation) -> Command`.
+`Controller` is the loop's whole contract: a class with `name`, `nominal`, `horizon`, `reset`
+and `step` runs in `simulate`, the metrics, `reproduce` and the sweeps (see
+`examples/own_controller.py`). Two optional capabilities, found by `isinstance`:
+`Preparable.prepare(v_lo, v_hi)` builds per-speed data before the first step, and
+`HasTube.tube_at(v_x)` exposes a tube controller's reachable sets (containment metrics, plots).
 """
 
 from __future__ import annotations
 
 import enum
+import importlib
+import os
+import sys
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -17,6 +25,9 @@ from tubempc.control.qp import QPStatus
 from tubempc.errors import InvalidInputError
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
+
+if TYPE_CHECKING:
+    from tubempc.control.tube import Tube
 
 
 @dataclass(frozen=True)
@@ -28,6 +39,7 @@ class Observation:
     mu: float  # [-] road friction (known to the controller, as in the paper)
     rho: np.ndarray  # (N_p,) [1/m] path curvature previewed over the horizon
     u_prev: float  # [rad] steering command applied at the previous step
+    delta: float  # [rad] actual road-wheel angle the plant reports (lags u_prev: actuator)
 
 
 class Fallback(enum.IntEnum):
@@ -41,15 +53,17 @@ class Fallback(enum.IntEnum):
 
 @dataclass(frozen=True)
 class Diagnostics:
-    """Per-step record of how the command was obtained."""
+    """Per-step record of how the command was obtained; the defaults describe a controller
+    without an optimiser (a feedback law) that always produces its command."""
 
-    solve_time_s: float  # [s] solver call alone
-    status: QPStatus
-    iterations: int
-    n_active: int  # active general constraint rows at the solution
-    slack: float  # largest state-constraint slack (0 when the state constraints hold)
-    fallback: Fallback
-    x_pred: np.ndarray  # (N_p+1, 4) predicted nominal states of the plan used (NaN past its end)
+    solve_time_s: float = 0.0  # [s] solver call alone
+    status: QPStatus = QPStatus.SOLVED
+    iterations: int = 0
+    n_active: int = 0  # active general constraint rows at the solution
+    slack: float = 0.0  # largest state-constraint slack (0 when the state constraints hold)
+    fallback: Fallback = Fallback.NONE
+    x_pred: np.ndarray | None = None  # (N_p+1, 4) predicted nominal states of the plan used
+    # (NaN past its end); None: the controller has no prediction
     tightening_floored: bool = False  # a tightened input bound was held at its floor
     u_plan: np.ndarray | None = None  # (N_c,) [rad] planned inputs from now on (NaN past the end)
 
@@ -59,15 +73,20 @@ class Command:
     """A steering command [rad] and how it was obtained."""
 
     steering: float
-    diagnostics: Diagnostics
+    diagnostics: Diagnostics = Diagnostics()
 
 
 class Controller(Protocol):
-    """The shared interface; `nominal` and `params` tell the simulator what the model assumes."""
+    """The loop's whole contract with a controller.
+
+    `nominal.Ts` is the control period [s] and `nominal.t_pre` the preview time [s] at which
+    the loop measures e_y and e_phi; `horizon` is how many samples of previewed curvature each
+    `Observation.rho` carries (one per control period from the preview point on).
+    """
 
     name: str
     nominal: NominalSettings
-    params: VehicleParams
+    horizon: int
 
     def reset(self) -> None:
         """Forget everything from the previous episode."""
@@ -76,25 +95,119 @@ class Controller(Protocol):
         """One control step."""
 
 
+@runtime_checkable
+class Preparable(Protocol):
+    """Optional: build what depends on the speed before the loop starts."""
+
+    def prepare(self, v_lo: float, v_hi: float) -> None:
+        """Build per-speed data for speeds `v_lo`..`v_hi` [m/s]."""
+
+
+@runtime_checkable
+class HasTube(Protocol):
+    """Optional: a tube controller's reachable sets X~_i at a speed (`control.tube.Tube`), and
+    the vehicle parameters whose steering limits the tube tightens."""
+
+    params: VehicleParams
+
+    def tube_at(self, v_x: float) -> Tube:
+        """The tube used at `v_x` [m/s]."""
+
+
 ControllerFactory = Callable[..., Controller]
-_REGISTRY: dict[str, ControllerFactory] = {}
 
 
-def register_controller(name: str, factory: ControllerFactory) -> None:
+@dataclass(frozen=True)
+class ControllerEntry:
+    """A registered controller: its factory, one line about it, and for a preset the base
+    controller and options it fixes (a variant is a preset, not a flag inside `step`)."""
+
+    factory: ControllerFactory
+    summary: str = ""
+    base: str | None = None  # a preset: the registered controller it configures
+    options: tuple[tuple[str, object], ...] = ()  # ... and the options it fixes
+
+
+_REGISTRY: dict[str, ControllerEntry] = {}
+
+
+def register_controller(name: str, factory: ControllerFactory, summary: str = "") -> None:
     """Make `make_controller(name, **options)` call `factory(**options)`."""
+    if not isinstance(name, str) or not name or ":" in name:
+        raise InvalidInputError(f"controller: name must be a non-empty string without ':', "
+                                f"got {name!r}")
+    if not callable(factory):
+        raise InvalidInputError(f"controller: factory for {name!r} must be callable, "
+                                f"got {factory!r}")
     if name in _REGISTRY:
         raise InvalidInputError(f"controller: {name!r} is already registered")
-    _REGISTRY[name] = factory
+    _REGISTRY[name] = ControllerEntry(factory, summary)
+
+
+def register_preset(name: str, base: str, summary: str, **options: object) -> None:
+    """Register `name` as the registered controller `base` with `options` fixed; options given
+    to `make_controller(name, ...)` are added (a fixed one may not be given again)."""
+    if base not in _REGISTRY or _REGISTRY[base].base is not None:
+        raise InvalidInputError(f"controller: preset {name!r} needs a registered base "
+                                f"controller, got {base!r}")
+
+    def factory(**more: object) -> Controller:
+        clash = sorted(set(more) & set(options))
+        if clash:
+            raise InvalidInputError(f"{clash[0]}: fixed by the preset {name!r} "
+                                    f"(use {base!r} to set it)")
+        return _named(_REGISTRY[base].factory(**options, **more), name)
+
+    register_controller(name, factory, summary)
+    _REGISTRY[name] = replace(_REGISTRY[name], base=base, options=tuple(options.items()))
+
+
+def _named(controller: Controller, name: str) -> Controller:
+    """`controller` reporting `name` in logs and metrics."""
+    controller.name = name
+    return controller
 
 
 def make_controller(name: str, **options: object) -> Controller:
-    """A new controller registered as `name`, built with `options`."""
+    """A new controller registered as `name`, or made by the factory `module:function` (a
+    user's controller, imported on demand), built with `options`."""
+    if ":" in name:
+        return load_factory(name, "controller")(**options)
     if name not in _REGISTRY:
         raise InvalidInputError(f"controller: unknown {name!r}; known: "
-                                f"{', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name](**options)
+                                f"{', '.join(sorted(_REGISTRY))} (or module:factory)")
+    return _REGISTRY[name].factory(**options)
+
+
+def load_factory(spec: str, what: str) -> Callable[..., Any]:
+    """The callable `function` of `module` named by "module:function" (a user's controller or
+    plant), the current directory first on the import path (as uvicorn and gunicorn do); an
+    unimportable module or a missing or non-callable attribute is refused by name."""
+    module, _, attribute = spec.partition(":")
+    if not module or not attribute:
+        raise InvalidInputError(f"{what}: {spec!r} is not of the form module:factory")
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    try:
+        factory = getattr(importlib.import_module(module), attribute)
+    except ImportError as exc:
+        raise InvalidInputError(f"{what}: cannot import {module!r} ({exc})") from None
+    except AttributeError:
+        raise InvalidInputError(f"{what}: module {module!r} has no {attribute!r}") from None
+    if not callable(factory):
+        raise InvalidInputError(f"{what}: {spec!r} is not callable")
+    return factory
 
 
 def controller_names() -> list[str]:
-    """Names of the registered controllers."""
+    """Names of the registered controllers and presets."""
     return sorted(_REGISTRY)
+
+
+def controller_summary(name: str) -> str:
+    """One line about a registered controller; a preset says what it fixes."""
+    entry = _REGISTRY[name]
+    if entry.base is None:
+        return entry.summary
+    fixed = ", ".join(f"{k}={v!r}" for k, v in entry.options)
+    return f"{entry.summary} (preset: {entry.base} with {fixed})"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import replace
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -11,12 +12,14 @@ from typing import TYPE_CHECKING
 
 import tubempc
 from tubempc.errors import InvalidInputError
+from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import scenarios
 
 if TYPE_CHECKING:
+    from tubempc.learning.collect import PlantSpec
     from tubempc.learning.pipeline import TrainingReport
+    from tubempc.vehicle.params import VehicleParams
 
-CONTROLLER_CHOICES = ("std", "tube", "tube-dnn", "tube-dnn-paper")
 METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [cm]", 100),
                ("rmse_e_y_cg_m", "RMSE e_y CG [cm]", 100),
                ("max_e_y_cg_m", "max |e_y| CG [cm]", 100),
@@ -43,6 +46,37 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plants(args: argparse.Namespace) -> int:
+    from tubempc.sim.plants import plant_names, plant_summary
+
+    for name in plant_names():
+        print(f"{name:<16} {plant_summary(name)}")
+    return 0
+
+
+def _cmd_controllers(args: argparse.Namespace) -> int:
+    from tubempc.control import controller_names, controller_summary
+
+    for name in controller_names():
+        print(f"{name:<24} {controller_summary(name)}")
+    return 0
+
+
+def _plant_params(pairs: Sequence[str] | None) -> VehicleParams | None:
+    """`--plant-param KEY=VALUE` pairs as the plant's vehicle parameters (None: none given)."""
+    from tubempc.vehicle.params import VehicleParams
+
+    if not pairs:
+        return None
+    overrides: dict[str, float] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise InvalidInputError(f"--plant-param: {pair!r} is not KEY=VALUE")
+        overrides[key] = _float_arg(f"--plant-param {key}")(text)
+    return VehicleParams().with_overrides(overrides)
+
+
 def _metrics_table(m: dict[str, object]) -> str:
     lines = [f"| {m['controller']} on {m['scenario']} ({m['speed_kmh']:.0f} km/h, mu {m['mu']}) "
              "| value |", "|---|---:|"]
@@ -61,22 +95,20 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     )
     from tubempc.experiments.plots import tracking_figure, tube_figure
     from tubempc.sim.closed_loop import simulate
+    from tubempc.sim.plants import make_plant
     from tubempc.sim.scenarios import get_scenario
 
     task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu)
-    options: dict[str, object] = {}
+    options: dict[str, object] = {}  # the factory refuses an option it does not take, by name
     if args.model is not None:
-        if args.controller not in ("tube-dnn", "tube-dnn-paper"):
-            raise InvalidInputError("--model: only the tube-dnn controllers use a model file")
         options["model_file"] = args.model
     if args.w_phys is not None:
-        if args.controller != "tube":
-            raise InvalidInputError("--w-phys: only the tube controller uses a W_phys file")
         options["w_phys_file"] = args.w_phys
+    plant = make_plant(args.plant, _plant_params(args.plant_param))
     controller = make_controller(args.controller, **options)
     out = check_output_dir(args.out) if args.out is not None else None
     json_path = check_output_file(args.json, "--json") if args.json is not None else None
-    result = simulate(controller, task)
+    result = simulate(controller, task, plant=plant)
     metrics = dict(result.metrics, seed=args.seed)
     print(_metrics_table(metrics))
     files: dict[Path, object] = {}
@@ -87,7 +119,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         files[out / f"{stem}-metrics.json"] = json_writer(metrics)
         files[out / f"{stem}.png"] = lambda tmp: fig.savefig(tmp, dpi=110, format="png")
         if result.tube_half_width is not None:
-            tube_fig = tube_figure(result, controller.config.constraints.corridor)
+            tube_fig = tube_figure(result, float(metrics["corridor_m"]))  # type: ignore[arg-type]
             files[out / f"{stem}-tube.png"] = lambda tmp: tube_fig.savefig(tmp, dpi=110,
                                                                            format="png")
     if json_path is not None:
@@ -104,9 +136,11 @@ def _cmd_bound(args: argparse.Namespace) -> int:
     from tubempc.learning.collect import Envelope, measure_w_phys
 
     out = check_output_file(args.out, "--out")
-    bound = measure_w_phys(Envelope(), args.episodes, args.seed, args.workers)
+    bound = measure_w_phys(Envelope(), args.episodes, args.seed, args.workers,
+                           plant=_plant_spec(args.plant))
     write_all_atomic({out: lambda tmp: save_bound(bound, tmp)})
-    lines = [f"W_phys: {bound.samples} steps, {args.episodes} episodes, seed {args.seed}",
+    lines = [f"W_phys on {bound.plant}: {bound.samples} steps, {args.episodes} episodes, "
+             f"seed {args.seed}",
              "| statistic | e_y [m] | e_phi [rad] | v_y [m/s] | r [rad/s] |",
              "|---|---|---|---|---|"]
     lines += [f"| {k} | " + " | ".join(f"{x:.4g}" for x in v[0]) + " |"
@@ -122,7 +156,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from tubempc.learning.dataset import collect_dataset, save_dataset
 
     out = check_output_file(args.out, "--out")
-    ds = collect_dataset(Envelope(), args.episodes, args.seed, args.workers)
+    ds = collect_dataset(Envelope(), args.episodes, args.seed, args.workers,
+                         plant=_plant_spec(args.plant))
     write_all_atomic({out: lambda tmp: save_dataset(ds, tmp)})
     splits = ds.meta["splits"]
     print(f"{len(ds.xi)} steps from {args.episodes} episodes (seed {args.seed}); episodes "
@@ -144,6 +179,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     out = check_output_file(args.out, "--out")
     nominal, params = NominalSettings(), VehicleParams()
     ds = load_dataset(args.data, nominal, params)
+    recorded = ds.meta["plant"]["name"]  # type: ignore[index]
+    if recorded != args.plant:
+        raise InvalidInputError(f"--data: {args.data!r} was collected on plant {recorded!r}, "
+                                f"not {args.plant!r} (--plant)")
     config = TrainingConfig(epochs=args.epochs, seed=args.seed)
     model, report = train_model(ds, config, nominal, params)
     write_all_atomic({out: lambda tmp: save_model(tmp, model)})
@@ -183,12 +222,23 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         raise InvalidInputError("--quick: cannot be combined with --config (edit the file)")
     config = (load_config(args.config) if args.config is not None
               else quick_config() if args.quick else ReproduceConfig())
+    if args.plant is not None:
+        config = replace(config, plant=args.plant)
     out = check_output_dir(args.out)
     doc = reproduce(out, config, force=args.force, ablation=args.ablation)
     for sid, red in doc["reduction_vs_tube_pct"].items():  # type: ignore[attr-defined]
         print(f"{sid}: lateral RMSE of Tube-DNN-MPC vs Tube-MPC {red:+.1f} % reduction")
     print(f"wrote {out / 'report.md'}, results.json, config.toml and the figures")
     return 0
+
+
+def _plant_spec(name: str) -> PlantSpec:
+    """The plant `--plant` names, checked now (a typo fails before any work)."""
+    from tubempc.learning.collect import PlantSpec
+    from tubempc.sim.plants import make_plant
+
+    make_plant(name)
+    return PlantSpec(name)
 
 
 def _int_arg(name: str, minimum: int):  # noqa: ANN202 - argparse type converter
@@ -219,14 +269,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     sub.add_parser("scenarios", help="list the registered scenarios").set_defaults(
         func=_cmd_scenarios)
+    sub.add_parser("plants", help="list the registered plants").set_defaults(func=_cmd_plants)
+    sub.add_parser("controllers", help="list the registered controllers and presets"
+                   ).set_defaults(func=_cmd_controllers)
     sim = sub.add_parser("simulate", help="run one controller on one scenario")
-    sim.add_argument("--controller", required=True, choices=CONTROLLER_CHOICES)
+    sim.add_argument("--controller", required=True,
+                     help="registered name (see 'tubempc controllers') or module:factory")
     sim.add_argument("--scenario", required=True, help="scenario id (see 'tubempc scenarios')")
     sim.add_argument("--speed-kmh", type=_float_arg("--speed-kmh"), default=None)
     sim.add_argument("--mu", type=_float_arg("--mu"), default=None)
     sim.add_argument("--model", default=None, help="model file (tube-dnn)")
     sim.add_argument("--w-phys", default=None, help="W_phys file (tube)")
     sim.add_argument("--seed", type=int, default=0, help="recorded; the loop is deterministic")
+    sim.add_argument("--plant-param", action="append", metavar="KEY=VALUE",
+                     help="override a vehicle parameter of the plant only (repeatable), e.g. "
+                          "mass=1836: the controller's model keeps Table I")
     sim.add_argument("--out", default=None, help="folder for the log CSV, metrics JSON, figure")
     sim.add_argument("--json", default=None, help="write the metrics JSON here")
     sim.set_defaults(func=_cmd_simulate)
@@ -255,6 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--config", default=None, help="TOML configuration (see config.toml)")
     rep.add_argument("--ablation", action="store_true", help="add the ablation study")
     rep.set_defaults(func=_cmd_reproduce)
+    for command in (sim, bnd, col, trn, rep):  # reproduce: the config's plant unless given
+        command.add_argument("--plant", default=None if command is rep else DEFAULT_PLANT,
+                             help="plant name (see 'tubempc plants') or module:factory "
+                                  f"(default: {DEFAULT_PLANT})")
     return parser
 
 

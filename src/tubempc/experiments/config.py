@@ -18,6 +18,7 @@ from tubempc.control.tube import DEFAULT_STATISTIC, LQRWeights
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
+from tubempc.sim.plants import DEFAULT_PLANT, plant_names
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, get_scenario, scenarios
 
 
@@ -51,8 +52,18 @@ class ControllerConfig:
     lqr_Q: tuple[float, float, float, float] = LQRWeights().Q
     lqr_R: float = LQRWeights().R
     alpha: float = DEFAULT_ALPHA  # Eq. (9), Table II
+    # more controllers simulated beside the three (registered names or module:factory), in
+    # results.json under scenarios.<id>.<name>
+    extra: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        require(isinstance(self.extra, tuple | list)
+                and all(isinstance(e, str) and e for e in self.extra), "extra",
+                f"must be a list of controller names, got {self.extra!r}")
+        object.__setattr__(self, "extra", tuple(self.extra))
+        require(len(set(self.extra)) == len(self.extra) and not set(self.extra)
+                & {"std", "tube", "tube-dnn"}, "extra",
+                f"must not repeat a name or name the three of the paper, got {self.extra!r}")
         require(self.statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
         object.__setattr__(self, "lqr_Q", tuple(self.lqr_Q))
@@ -107,8 +118,14 @@ class ReproduceConfig:
     controllers: ControllerConfig = field(default_factory=ControllerConfig)
     scenarios: tuple[str, ...] = EVALUATION_SCENARIOS
     ablation: AblationConfig = field(default_factory=AblationConfig)
+    plant: str = DEFAULT_PLANT  # where data, W_phys and the closed loops run (`tubempc plants`)
 
     def __post_init__(self) -> None:
+        require(isinstance(self.plant, str) and self.plant != "", "plant",
+                f"must be a plant name, got {self.plant!r}")
+        if ":" not in self.plant:  # a module:factory is imported when it is used
+            require(self.plant in plant_names(), "plant",
+                    f"unknown {self.plant!r}; known: {', '.join(plant_names())}")
         object.__setattr__(self, "scenarios", tuple(self.scenarios))
         require(len(self.scenarios) >= 1, "scenarios", "needs at least one scenario")
         for sid in self.scenarios:
@@ -136,12 +153,12 @@ def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceCo
     """Map a parsed TOML document onto `ReproduceConfig`; unknown keys are refused by name."""
     parts: dict[str, Any] = {}
     for key, value in doc.items():
-        if key == "scenarios":
-            parts["scenarios"] = value
+        if key in ("scenarios", "plant"):
+            parts[key] = value
             continue
         if key not in _SECTIONS:
             raise InvalidInputError(f"{source}: unknown section or key {key!r}; known: "
-                                    f"{', '.join([*_SECTIONS, 'scenarios'])}")
+                                    f"{', '.join([*_SECTIONS, 'scenarios', 'plant'])}")
         cls = _SECTIONS[key]
         if not isinstance(value, dict):
             raise InvalidInputError(f"{source}: [{key}] must be a table")
@@ -190,7 +207,8 @@ def config_to_toml(config: ReproduceConfig) -> str:
     """The TOML text that `load_config` reads back to an equal config."""
     doc = config.as_dict()
     lines = ["# tubempc reproduce configuration (all keys; edit and pass with --config)",
-             f"scenarios = {_toml_value(doc.pop('scenarios'))}", ""]
+             f"scenarios = {_toml_value(doc.pop('scenarios'))}",
+             f"plant = {_toml_value(doc.pop('plant'))}", ""]
     for section, values in doc.items():
         lines.append(f"[{section}]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]

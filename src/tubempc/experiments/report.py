@@ -43,7 +43,7 @@ TABLE_ROWS = (  # key, label, scale; the first four are the paper's rows
     ("step_time_p99_ms", "time p99 (ms)", 1.0),
     ("steering_rate_rms_rad_s", "steering rate RMS (rad/s)", 1.0),
 )
-COUNT_ROWS = ("feasibility_rate", "tube_containment", "slack_steps", "violation_steps",
+COUNT_ROWS = ("diverged", "feasibility_rate", "tube_containment", "slack_steps", "violation_steps",
               "fallback_steps", "infeasible_steps", "clipped_steps", "floored_steps")
 TABLE_NAMES = {"dlc-80-0.85": "Table III", "dlc-100-0.3": "Table IV"}
 COMPONENTS = ("e_y [m]", "e_phi [rad]", "v_y [m/s]", "r [rad/s]")
@@ -67,16 +67,17 @@ def _cell(value: object, scale: float, paper: float | None) -> str:
 def _scenario_table(sid: str, ours: dict, paper: dict) -> list[str]:
     sc = get_scenario(sid)
     title = TABLE_NAMES.get(sid, sid)
+    columns = [*CONTROLLERS, *(c for c in ours if c not in CONTROLLERS)]  # extra ones last
     lines = [f"## {title}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu} (`{sid}`)", "",
              "Ours (paper's value in brackets; rows without brackets are ours only).", "",
-             "| Metric | " + " | ".join(TITLES[c] for c in CONTROLLERS) + " |",
-             "|---|" + "---:|" * len(CONTROLLERS)]
+             "| Metric | " + " | ".join(TITLES.get(c, f"`{c}`") for c in columns) + " |",
+             "|---|" + "---:|" * len(columns)]
     for key, label, scale in TABLE_ROWS:
-        cells = [_cell(ours[c].get(key), scale, paper.get(c, {}).get(key)) for c in CONTROLLERS]
+        cells = [_cell(ours[c].get(key), scale, paper.get(c, {}).get(key)) for c in columns]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     for key in COUNT_ROWS:
         cells = []
-        for c in CONTROLLERS:
+        for c in columns:
             v = ours[c].get(key)
             cells.append("-" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v)))
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
@@ -100,7 +101,8 @@ def _claims(doc: dict) -> list[str]:
 def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     """The whole report.md."""
     lines = ["# Reproduction of Tables III-IV (He and Zheng, Learning-Augmented Tube MPC)", "",
-             f"Plant: our two-track model (docs/method.md); training {config.train.epochs} "
+             f"Plant: `{config.plant}` (`tubempc plants`; docs/method.md); training "
+             f"{config.train.epochs} "
              f"epochs on {config.data.episodes} episodes (seed {config.data.seed}); tube "
              f"statistic `{doc['statistic']}`; code `{doc['hashes']['code'][:12]}`.", ""]
     for sid in doc["scenarios"]:

@@ -110,11 +110,13 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     config.toml into `out` (with `ablation`, the ablation study too); returns the results
     document."""
     from tubempc.control import make_controller
+    from tubempc.learning.collect import PlantSpec, plant_record
     from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
     from tubempc.learning.model_file import load_model, save_model
     from tubempc.learning.pipeline import train_model, w_err_of
 
     nominal, params = NominalSettings(), VehicleParams()
+    plant = PlantSpec(config.plant)
     stages = out / "stages"
     code = code_fingerprint()
     seconds: dict[str, float] = {}
@@ -127,20 +129,23 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
             cached.append(name)
         log.info("stage %s: %s (%.1f s)", name, "up to date" if was_cached else "done", s)
 
-    log.info("stage 1/5: collect %d episodes", data_cfg.episodes)
+    log.info("stage 1/5: collect %d episodes on %s", data_cfg.episodes, plant.name)
     data_path, s, c = _stage(stages, "collect", _key("collect", data_cfg.episodes, data_cfg.seed,
-                                                     code), ".npz",
+                                                     plant.name, code), ".npz",
                              lambda tmp: save_dataset(collect_dataset(
                                  n_episodes=data_cfg.episodes, seed=data_cfg.seed,
-                                 workers=data_cfg.workers, progress=progress), tmp), force)
+                                 workers=data_cfg.workers, progress=progress, plant=plant),
+                                 tmp), force)
     note("collect", s, c)
     log.info("stage 2/5: W_phys from %d episodes", data_cfg.w_phys_episodes)
     from tubempc.learning.collect import Envelope, measure_w_phys
     w_phys_path, s, c = _stage(stages, "bound", _key("bound", data_cfg.w_phys_episodes,
-                                                     data_cfg.w_phys_seed, code), ".json",
+                                                     data_cfg.w_phys_seed, plant.name, code),
+                               ".json",
                                lambda tmp: save_bound(measure_w_phys(
                                    Envelope(), data_cfg.w_phys_episodes, data_cfg.w_phys_seed,
-                                   data_cfg.workers, progress=progress), tmp), force)
+                                   data_cfg.workers, progress=progress, plant=plant), tmp),
+                               force)
     note("bound", s, c)
     dataset = load_dataset(data_path, nominal, params)
     log.info("stage 3/5: train (%d epochs)", config.train.epochs)
@@ -159,24 +164,26 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     w_phys = load_bound(w_phys_path)
     upstream = {"std": (), "tube": (_file_hash(w_phys_path),),
                 "tube-dnn": (_file_hash(model_path),)}
-    options = {"std": {},
-               "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
-                        "lqr": ctrl_cfg.lqr},
-               "tube-dnn": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
-                            "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha}}
+    options: dict[str, dict[str, object]] = {
+        "std": {},
+        "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
+                 "lqr": ctrl_cfg.lqr},
+        "tube-dnn": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
+                     "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha}}
+    controllers = (*CONTROLLERS, *ctrl_cfg.extra)  # the extra ones with their own defaults
     results: dict[str, dict[str, SimResult]] = {}
     for n, (scenario, ctrl) in enumerate((s_, c_) for s_ in config.scenarios
-                                         for c_ in CONTROLLERS):
+                                         for c_ in controllers):
         log.info("stage 4/5: simulate %s on %s (%d/%d)", ctrl, scenario, n + 1,
-                 len(config.scenarios) * len(CONTROLLERS))
+                 len(config.scenarios) * len(controllers))
 
         def run(tmp: str, ctrl: str = ctrl, scenario: str = scenario) -> None:
-            _save_result(simulate(make_controller(ctrl, **options[ctrl]),
-                                  get_scenario(scenario)), tmp)
+            _save_result(simulate(make_controller(ctrl, **options.get(ctrl, {})),
+                                  get_scenario(scenario), plant=plant.make()), tmp)
 
-        path, s, c = _stage(stages, f"simulate-{ctrl}-{scenario}",
-                            _key("simulate", ctrl, scenario, asdict(ctrl_cfg), upstream[ctrl],
-                                 code),
+        path, s, c = _stage(stages, f"simulate-{ctrl.replace(':', '.')}-{scenario}",
+                            _key("simulate", ctrl, scenario, asdict(ctrl_cfg),
+                                 upstream.get(ctrl, ()), plant.name, code),
                             ".npz", run, force)
         note("simulate", s, c)
         results.setdefault(scenario, {})[ctrl] = _load_result(path, ctrl, scenario)
@@ -193,6 +200,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         "w_phys": w_phys.w_bar[ctrl_cfg.statistic][0].tolist(),
         "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
         "statistic": ctrl_cfg.statistic,
+        "plant": plant_record(plant),
         "hashes": {"code": code, "dataset": dataset.content_hash,
                    "w_phys": upstream["tube"][0], "model": upstream["tube-dnn"][0]},
         "versions": versions(),

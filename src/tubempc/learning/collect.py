@@ -20,8 +20,11 @@ import numpy as np
 from tqdm import tqdm
 
 from tubempc.control.bound import DisturbanceBound, bound_from_samples
-from tubempc.control.interface import Command, Controller, Observation
+from tubempc.control.interface import Command, Controller, Observation, Preparable
+from tubempc.control import make_controller
 from tubempc.errors import InvalidInputError, require
+from tubempc.sim.closed_loop import simulate
+from tubempc.sim.plants import DEFAULT_PLANT, Plant, make_plant, plant_identity
 from tubempc.sim.scenarios import (
     EVALUATION_SCENARIOS,
     MAX_LIMIT_FRACTION,
@@ -37,8 +40,6 @@ PATH_KINDS = ("dlc", "circle", "s-curve")
 EXCLUSION_SPEED_KMH = 3.0  # a lane change this close to an evaluation speed ...
 EXCLUSION_MU = 0.05  # ... and friction is redrawn: no episode drives an evaluation task
 # (the paper's two or the ablation's two off-centre ones)
-LOSS_OF_CONTROL_E_Y = 2.0  # [m] an episode is cut where |e_y| first exceeds this ...
-LOSS_OF_CONTROL_E_PHI = 0.6  # [rad] ... or |e_phi| this (the car has left the task)
 
 log = logging.getLogger(__name__)
 
@@ -138,9 +139,13 @@ class ExcitedController:
     def __init__(self, inner: Controller, amplitude: float, hold_s: tuple[float, float],
                  seed: int) -> None:
         self.inner, self.amplitude, self.hold_s, self.seed = inner, amplitude, hold_s, seed
-        self.name, self.nominal, self.params = inner.name, inner.nominal, inner.params
-        self.config = inner.config  # type: ignore[attr-defined]
+        self.name, self.nominal, self.horizon = inner.name, inner.nominal, inner.horizon
         self.reset()
+
+    def prepare(self, v_lo: float, v_hi: float) -> None:
+        """The inner controller's `prepare`, if it has one."""
+        if isinstance(self.inner, Preparable):
+            self.inner.prepare(v_lo, v_hi)
 
     def reset(self) -> None:
         """Restart the inner controller and the excitation sequence."""
@@ -173,37 +178,47 @@ class EpisodeData:
     lost_control: bool  # the car left the task; the record ends where it did
 
 
+@dataclass(frozen=True)
+class PlantSpec:
+    """Which plant the episodes run on: a registry name (or module:factory) and its vehicle
+    parameters (None: the plant's default); picklable, so it travels to the workers."""
+
+    name: str = DEFAULT_PLANT
+    params: VehicleParams | None = None
+
+    def make(self) -> Plant:
+        """A new plant."""
+        return make_plant(self.name, self.params)
+
+
 def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0),
                 nominal: NominalSettings = NominalSettings(),
                 params: VehicleParams = VehicleParams(), controller: str = "std",
-                options: Mapping[str, object] | None = None) -> EpisodeData:
-    """Simulate one episode with `controller` (a registry name, its `options`; of `nominal`,
-    `params`) plus excitation."""
-    from tubempc.control import make_controller
-    from tubempc.sim.closed_loop import simulate
-
+                options: Mapping[str, object] | None = None,
+                plant: PlantSpec = PlantSpec()) -> EpisodeData:
+    """Simulate one episode on `plant` with `controller` (a registry name, its `options`; of
+    `nominal`, `params`) plus excitation. The loop stops where the car leaves the task
+    (`sim.closed_loop.LOSS_OF_CONTROL_E_Y`, `_E_PHI`) or the plant diverges; the record ends
+    at the last step before."""
     inner = make_controller(controller, nominal=nominal, params=params, **(options or {}))
     excited = ExcitedController(inner, spec.excitation_rad, hold_s, spec.seed)
-    result = simulate(excited, spec.scenario)
-    log_ = result.log
-    x = log_[["e_y", "e_phi", "v_y", "r"]].to_numpy()
-    lost = (np.abs(x[:, 0]) > LOSS_OF_CONTROL_E_Y) | (np.abs(x[:, 1]) > LOSS_OF_CONTROL_E_PHI)
-    end = int(np.argmax(lost)) if lost.any() else len(x)
-    if lost.any():
-        log.info("episode %d lost control at t = %.2f s; record cut there", spec.index,
-                 end * nominal.Ts)
-    return EpisodeData(spec, x[:end], log_["delta_cmd"].to_numpy()[:end],
-                       log_["delta"].to_numpy()[:end], log_["v_x"].to_numpy()[:end],
-                       log_["rho"].to_numpy()[:end], result.plans[:end],
-                       result.input_plans[:end], bool(lost.any()))
+    result = simulate(excited, spec.scenario, plant=plant.make())
+    log_, lost = result.log, bool(result.metrics["diverged"])
+    if lost:
+        log.info("episode %d lost control at t = %.2f s (%s); record cut there", spec.index,
+                 len(log_) * nominal.Ts, result.metrics["diverged_reason"])
+    return EpisodeData(spec, log_[["e_y", "e_phi", "v_y", "r"]].to_numpy(),
+                       log_["delta_cmd"].to_numpy(), log_["delta"].to_numpy(),
+                       log_["v_x"].to_numpy(), log_["rho"].to_numpy(), result.plans,
+                       result.input_plans, lost)
 
 
 def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
                  hold_s: tuple[float, float] = (0.2, 1.0),
                  nominal: NominalSettings = NominalSettings(),
                  params: VehicleParams = VehicleParams(), controller: str = "std",
-                 options: Mapping[str, object] | None = None, progress: bool = True
-                 ) -> list[EpisodeData]:
+                 options: Mapping[str, object] | None = None, progress: bool = True,
+                 plant: PlantSpec = PlantSpec()) -> list[EpisodeData]:
     """All episodes, in the order of `specs`, on `workers` processes (1: in this process), with
     `controller` and its `options` in the loop (`run_episode`)."""
     require(isinstance(workers, int) and workers >= 1, "workers",
@@ -213,14 +228,15 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
         if workers == 1:
             out = []
             for spec in specs:
-                out.append(run_episode(spec, hold_s, nominal, params, controller, options))
+                out.append(run_episode(spec, hold_s, nominal, params, controller, options,
+                                       plant))
                 bar.update()
             return out
         # fork: works from scripts without a __main__ guard; the workers never use torch
         ctx = multiprocessing.get_context("fork")
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             futures = [pool.submit(run_episode, spec, hold_s, nominal, params, controller,
-                                   options) for spec in specs]
+                                   options, plant) for spec in specs]
             for _ in concurrent.futures.as_completed(futures):
                 bar.update()
             return [f.result() for f in futures]
@@ -245,21 +261,26 @@ def one_step_mismatch(data: EpisodeData, nominal: NominalSettings, params: Vehic
 
 def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: int = 0,
                    workers: int = 1, *, nominal: NominalSettings = NominalSettings(),
-                   params: VehicleParams = VehicleParams(), progress: bool = True
-                   ) -> DisturbanceBound:
+                   params: VehicleParams = VehicleParams(), progress: bool = True,
+                   plant: PlantSpec = PlantSpec()) -> DisturbanceBound:
     """W_phys: every statistic of the raw one-step mismatch |w_k| (Eq. 6, no learning) over
-    `n_episodes` episodes of `envelope`, with its provenance."""
+    `n_episodes` episodes of `envelope` on `plant`, with its provenance."""
     from tubempc import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
     data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,
-                        params=params, progress=progress)
+                        params=params, progress=progress, plant=plant)
     w = np.vstack([one_step_mismatch(d, nominal, params) for d in data])
     provenance = {
         "what": "componentwise statistics of |x_{k+1} - A_d x_k - B_d u_k - E_d rho_k| "
                 "(u_k commanded), Std MPC plus steering excitation in the loop",
         "envelope": envelope.as_dict(), "episodes": n_episodes, "seed": seed,
         "lost_control_episodes": int(sum(d.lost_control for d in data)),
-        "tubempc_version": __version__,
+        "tubempc_version": __version__, "plant": plant_record(plant),
     }
-    return bound_from_samples("W_phys", w, nominal, params, provenance)
+    return bound_from_samples("W_phys", w, nominal, params, provenance, plant.name)
+
+
+def plant_record(plant: PlantSpec) -> dict[str, str]:
+    """Provenance of the plant: name and the fingerprint of its vehicle parameters."""
+    return plant_identity(plant.make())

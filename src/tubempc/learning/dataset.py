@@ -1,6 +1,8 @@
 """The training data of the residual network: features xi (Eq. 7), targets w (Eq. 6) and the
 controller's plans, per step of every episode, in one compressed `.npz` (read with
-`allow_pickle=False`) with a JSON metadata string and a content hash that loading checks.
+`allow_pickle=False`) with a JSON metadata string and a content hash that loading checks. The
+metadata name the plant (`plant`: name and parameter fingerprint); files written before plants
+were named hold none and come from the two-track plant.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ from tubempc.errors import InvalidInputError, require
 from tubempc.learning.collect import (
     Envelope,
     EpisodeData,
+    PlantSpec,
     one_step_mismatch,
+    plant_record,
     run_episodes,
     sample_episodes,
 )
@@ -31,6 +35,7 @@ FORMAT = "tubempc-dataset-1"
 ARRAYS = ("xi", "w", "rho", "episode", "plan_x", "plan_u")
 SPLIT_SHARES = (0.8, 0.1, 0.1)  # train, validation, test (by episode)
 SPLITS = ("train", "val", "test")
+LEGACY_PLANT = "two-track"  # the plant of files that name none (the only one before names)
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,15 +102,15 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
                     workers: int = 1, *, nominal: NominalSettings = NominalSettings(),
                     params: VehicleParams = VehicleParams(), controller: str = "std",
                     options: Mapping[str, object] | None = None,
-                    progress: bool = True) -> Dataset:
-    """Run `n_episodes` episodes of `envelope` (`controller` with `options` plus excitation;
-    default the Std MPC) and tabulate them."""
+                    progress: bool = True, plant: PlantSpec = PlantSpec()) -> Dataset:
+    """Run `n_episodes` episodes of `envelope` on `plant` (`controller` with `options` plus
+    excitation; default the Std MPC) and tabulate them."""
     from tubempc import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
     data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,
                         params=params, controller=controller, options=options,
-                        progress=progress)
+                        progress=progress, plant=plant)
     parts = [episode_rows(d, nominal, params) for d in data]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in ARRAYS}
     meta: dict[str, object] = {
@@ -113,7 +118,8 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
         "lost_control_episodes": int(sum(d.lost_control for d in data)),
         "nominal": {"Ts": nominal.Ts, "t_pre": nominal.t_pre,
                     "preview_kinematics": nominal.preview_kinematics},
-        "params_fingerprint": params.fingerprint(), "splits": split_episodes(n_episodes, seed),
+        "params_fingerprint": params.fingerprint(), "plant": plant_record(plant),
+        "splits": split_episodes(n_episodes, seed),
         "tubempc_version": __version__, "content_hash": _hash_arrays(arrays),
     }
     meta["rounds"] = [{"seed": seed, "episodes": n_episodes, "controller": controller,
@@ -133,7 +139,7 @@ def _describe_option(name: str, value: object) -> str:
 def merge_datasets(base: Dataset, extra: Dataset) -> Dataset:
     """The union of two datasets of the same envelope, nominal model and vehicle: `extra`'s
     episodes are renumbered after `base`'s and keep their own train / val / test split."""
-    for key in ("envelope", "nominal", "params_fingerprint"):
+    for key in ("envelope", "nominal", "params_fingerprint", "plant"):
         require(base.meta[key] == extra.meta[key], "datasets",
                 f"cannot merge data of different {key}")
     offset = int(base.meta["episodes"])  # type: ignore[call-overload]
@@ -154,7 +160,7 @@ def aggregate(ds: Dataset, model_file: str | os.PathLike[str], n_episodes: int, 
               workers: int = 1, *, envelope: Envelope = Envelope(),
               nominal: NominalSettings = NominalSettings(),
               params: VehicleParams = VehicleParams(), options: Mapping[str, object] | None = None,
-              progress: bool = True) -> Dataset:
+              progress: bool = True, plant: PlantSpec = PlantSpec()) -> Dataset:
     """One data-aggregation (DAgger) round: `n_episodes` new episodes of `envelope` drawn from
     `seed` with the Tube-DNN-MPC of `model_file` (and `options`) in the loop, merged into `ds`.
     The evaluation tasks stay out, as in every collection (`sample_episodes`)."""
@@ -165,7 +171,7 @@ def aggregate(ds: Dataset, model_file: str | os.PathLike[str], n_episodes: int, 
     new = collect_dataset(envelope, n_episodes, seed, workers, nominal=nominal, params=params,
                           controller="tube-dnn",
                           options={**(options or {}), "model_file": str(model_file)},
-                          progress=progress)
+                          progress=progress, plant=plant)
     return merge_datasets(ds, new)
 
 
@@ -199,6 +205,8 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
                                     f"not {getattr(nominal, key)!r}")
     if meta["params_fingerprint"] != params.fingerprint():
         raise InvalidInputError(f"{source}: collected for other vehicle parameters")
+    meta.setdefault("plant", {"name": LEGACY_PLANT,  # files from before plants were named
+                              "params_fingerprint": meta["params_fingerprint"]})
     meta.setdefault("rounds", [{"seed": meta["seed"], "episodes": meta["episodes"],  # 0.x files
                                 "controller": "std", "options": {},
                                 "content_hash": meta["content_hash"]}])

@@ -35,6 +35,7 @@ class ModelInfo:
     # i = 0..k-1 (Sec. IV-B, W_err); k = 0 until it has been estimated
     w_err: np.ndarray = field(default_factory=lambda: np.zeros((0, N_RESIDUAL)))
     provenance: dict[str, Any] = field(default_factory=dict)  # free-form, JSON-serialisable
+    plant: str = "two-track"  # the plant the training data came from (`sim.plants` name)
 
     def __post_init__(self) -> None:
         require(isinstance(self.config, TrainingConfig), "config", "must be a TrainingConfig")
@@ -45,6 +46,8 @@ class ModelInfo:
         require(isinstance(self.params_hash, str) and len(self.params_hash) > 0, "params_hash",
                 "must be a non-empty string")
         require(isinstance(self.data_hash, str), "data_hash", "must be a string")
+        require(isinstance(self.plant, str) and len(self.plant) > 0, "plant",
+                "must be a non-empty string")
         w_err = _w_err_array(self.w_err)
         w_err.setflags(write=False)
         object.__setattr__(self, "w_err", w_err)

@@ -13,6 +13,8 @@ key, `tubempc`, whose value is a JSON object with exactly these keys:
     data_hash         str identifying the training data
     w_err             [[4 floats] per horizon step], possibly empty
     provenance        free-form JSON object
+and optionally (absent in files written before plants were named, all of the two-track plant):
+    plant             registry name of the plant the training data came from
 Loading under other nominal settings or vehicle parameters is an error (CONTRACT, "Files").
 """
 
@@ -41,6 +43,8 @@ METADATA_KEY = "tubempc"
 METADATA_FIELDS = ("format_version", "feature_names", "residual_names", "hyperparameters",
                    "training", "nominal_settings", "params_hash", "data_hash", "w_err",
                    "provenance")
+OPTIONAL_FIELDS = ("plant",)
+LEGACY_PLANT = "two-track"  # the plant of files that name none
 SCALER_TENSORS = ("xi_mean", "xi_std", "w_mean", "w_std")
 
 
@@ -65,6 +69,7 @@ def save_model(path: str | os.PathLike[str], model: ResidualModel) -> None:
         "data_hash": info.data_hash,
         "w_err": info.w_err.tolist(),
         "provenance": info.provenance,
+        "plant": info.plant,
     }
     metadata = {METADATA_KEY: json.dumps(header, allow_nan=False)}
     partial = path.with_name(path.name + ".partial")
@@ -109,7 +114,7 @@ def _parse_metadata(metadata: dict[str, str] | None) -> ModelInfo:
         raise InvalidInputError(f"metadata: not valid JSON ({exc})") from None
     require(isinstance(header, dict), "metadata", "must be a JSON object")
     missing = [k for k in METADATA_FIELDS if k not in header]
-    unknown = sorted(set(header) - set(METADATA_FIELDS))
+    unknown = sorted(set(header) - set(METADATA_FIELDS) - set(OPTIONAL_FIELDS))
     require(not missing, "metadata", f"missing keys {missing}")
     require(not unknown, "metadata", f"unknown keys {unknown}")
     require(header["format_version"] == FORMAT_VERSION, "metadata",
@@ -127,6 +132,7 @@ def _parse_metadata(metadata: dict[str, str] | None) -> ModelInfo:
             data_hash=header["data_hash"],
             w_err=header["w_err"],
             provenance=header["provenance"],
+            plant=header.get("plant", LEGACY_PLANT),
         )
     except (TypeError, ValueError) as exc:  # InvalidInputError is a ValueError
         raise InvalidInputError(f"metadata: {exc}") from None

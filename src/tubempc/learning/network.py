@@ -39,12 +39,12 @@ class TrainedModel:
     history: TrainingHistory  # best epoch: history.best_epoch
 
     def residual_model(self, settings: NominalSettings, params: VehicleParams, data_hash: str,
-                       w_err: ArrayLike = (), provenance: dict[str, Any] | None = None
-                       ) -> ResidualModel:
-        """The NumPy model for inference and saving, labelled with what it was trained for;
-        `w_err` (k, 4) as in `ModelInfo` (empty until estimated)."""
+                       w_err: ArrayLike = (), provenance: dict[str, Any] | None = None,
+                       plant: str = "two-track") -> ResidualModel:
+        """The NumPy model for inference and saving, labelled with what it was trained for
+        (and on which `plant`); `w_err` (k, 4) as in `ModelInfo` (empty until estimated)."""
         info = ModelInfo(self.config, self.history, settings, params.fingerprint(), data_hash,
-                         w_err, {} if provenance is None else provenance)
+                         w_err, {} if provenance is None else provenance, plant)
         return ResidualModel(self.layers, self.xi_scaler, self.w_scaler, info)
 
 

@@ -55,8 +55,10 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
     rows = {s: ds.rows(s) for s in ("train", "val")}
     trained = train_residual_model(ds.xi[rows["train"]], ds.w[rows["train"]],
                                    ds.xi[rows["val"]], ds.w[rows["val"]], config, progress)
-    return assess_model(trained.residual_model(nominal, params, ds.content_hash), ds, nominal,
-                        params, alpha=alpha, statistic=statistic, N_p=N_p)
+    labelled = trained.residual_model(nominal, params, ds.content_hash,
+                                      plant=str(ds.meta["plant"]["name"]))  # type: ignore[index]
+    return assess_model(labelled, ds, nominal, params, alpha=alpha, statistic=statistic,
+                        N_p=N_p)
 
 
 def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = NominalSettings(),
@@ -72,7 +74,7 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
     w_err = estimate_w_err(errors_val, nominal, params, {
         "what": "statistics of |w_{k+i} - W_f(k)[i]| per horizon step i on validation "
                 "episodes, features along the recorded plans, filtered as in the loop",
-        "alpha": alpha, "data_hash": ds.content_hash})
+        "alpha": alpha, "data_hash": ds.content_hash}, model.info.plant)
     errors_test = residual_errors(model, ds, rows["test"], alpha, N_p)
     beta = least_squares_fit(ds.xi[rows["train"]], ds.w[rows["train"]])
     rmse = {split: {"zero": _rmse(ds.w[m]),
@@ -85,7 +87,7 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
     cov = coverage(errors_test, w_err.w_bar[statistic]).tolist()
     report = TrainingReport(rmse, open_loop, cov, w_err,
                             {s: int(m.sum()) for s, m in rows.items()})
-    provenance = {"dataset": {k: ds.meta[k] for k in ("seed", "episodes", "envelope")},
+    provenance = {"dataset": {k: ds.meta[k] for k in ("seed", "episodes", "envelope", "plant")},
                   "statistic": statistic, "alpha": alpha, "rmse": rmse,
                   "open_loop_rmse": open_loop, "coverage_test": cov,
                   "samples": report.samples, W_ERR_KEY: bound_to_doc(w_err)}

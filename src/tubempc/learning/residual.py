@@ -142,9 +142,10 @@ def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, 
 
 
 def estimate_w_err(errors_val: np.ndarray, nominal: NominalSettings, params: VehicleParams,
-                   provenance: dict[str, object]) -> DisturbanceBound:
-    """W_err per horizon step, every statistic of |errors| (m, N_p, 4) from validation data."""
-    return bound_from_samples("W_err", errors_val, nominal, params, provenance)
+                   provenance: dict[str, object], plant: str) -> DisturbanceBound:
+    """W_err per horizon step, every statistic of |errors| (m, N_p, 4) from validation data
+    collected on `plant`."""
+    return bound_from_samples("W_err", errors_val, nominal, params, provenance, plant)
 
 
 def coverage(errors: np.ndarray, w_bar: np.ndarray) -> np.ndarray:

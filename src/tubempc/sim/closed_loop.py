@@ -1,4 +1,11 @@
-"""The closed loop: a controller steering the nonlinear plant along a scenario, logged at 20 Hz."""
+"""The closed loop: a controller steering a plant along a scenario, logged at 20 Hz.
+
+The loop talks to the controller only through `control.interface.Controller` and to the plant
+only through `sim.plants.Plant`. It stops early, and says why in the metrics (`diverged`,
+`diverged_reason`), when the plant reports a divergence (spin-out, non-finite state) or the car
+leaves the task: |e_y| > LOSS_OF_CONTROL_E_Y or |e_phi| > LOSS_OF_CONTROL_E_PHI at the preview
+point.
+"""
 
 from __future__ import annotations
 
@@ -8,22 +15,24 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from tubempc.control.interface import Controller, Observation
+from tubempc.control import ConstraintSet
+from tubempc.control.interface import Controller, HasTube, Observation, Preparable
 from tubempc.errors import NumericalError
 from tubempc.reference.paths import Path
 from tubempc.reference.preview import curvature_preview, tracking_errors
 from tubempc.sim.metrics import compute_metrics, tube_metrics
+from tubempc.sim.plants import Plant, make_plant
 from tubempc.sim.scenarios import Scenario, scenario_duration
-from tubempc.vehicle.plant import Plant, PlantState, initial_plant_state
-from tubempc.vehicle.speed_pid import SpeedPID, SpeedPIDState, speed_pid_step
 
 LOG_COLUMNS = (
     "t", "X", "Y", "psi", "s_cg", "e_y", "e_phi", "v_y", "r", "e_y_cg", "e_phi_cg", "rho",
-    "delta_cmd", "delta", "v_x", "a_y", "torque", "qp_status", "iterations", "n_active",
-    "slack", "fallback", "tightening_floored", "actuator_limited", "step_time_ms",
+    "delta_cmd", "delta", "v_x", "a_y", "longitudinal_input", "qp_status", "iterations",
+    "n_active", "slack", "fallback", "tightening_floored", "actuator_limited", "step_time_ms",
     "solve_time_ms",
 )
 PREPARED_SPEED_BAND = 0.5  # [m/s] around the reference speed, built before the first step
+LOSS_OF_CONTROL_E_Y = 2.0  # [m] the run stops where |e_y| first exceeds this ...
+LOSS_OF_CONTROL_E_PHI = 0.6  # [rad] ... or |e_phi| this (the car has left the task)
 
 
 @dataclass(frozen=True)
@@ -34,70 +43,88 @@ class SimResult:
     controller: str
     log: pd.DataFrame  # one row per control step, columns LOG_COLUMNS
     metrics: dict[str, object]
-    plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (NaN past a plan)
-    input_plans: np.ndarray  # (T, N_c) [rad] planned inputs of that prediction
+    plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (NaN: none)
+    input_plans: np.ndarray  # (T, N_c) [rad] planned inputs of that prediction (NaN: none)
     tube_half_width: np.ndarray | None  # (T, N_p+1, 4) interval hull of X~_i (tube controllers)
 
 
-def simulate(controller: Controller, scenario: Scenario, *, path: Path | None = None,
-             pid: SpeedPID = SpeedPID(), plant_dt: float = 1e-3,
-             duration: float | None = None) -> SimResult:
-    """Run `controller` on `scenario` from rest on the path at the reference speed.
+def _loss_of_control(e_y: float, e_phi: float) -> str:
+    if abs(e_y) > LOSS_OF_CONTROL_E_Y:
+        return f"left the task (|e_y| {abs(e_y):.2f} m > {LOSS_OF_CONTROL_E_Y} m)"
+    if abs(e_phi) > LOSS_OF_CONTROL_E_PHI:
+        return f"left the task (|e_phi| {abs(e_phi):.2f} rad > {LOSS_OF_CONTROL_E_PHI} rad)"
+    return ""
 
-    The tracking errors come from the plant's pose and the path; the speed PID runs at the
-    control rate; the plant integrates with RK4 at `plant_dt` holding each command. A controller
-    with `prepare(v_lo, v_hi)` builds its per-speed data for v_ref -+ PREPARED_SPEED_BAND first.
+
+def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None = None,
+             path: Path | None = None, duration: float | None = None,
+             constraints: ConstraintSet = ConstraintSet()) -> SimResult:
+    """Run `controller` on `scenario` from the path's start at the reference speed.
+
+    `plant` defaults to the built-in two-track plant with Table I's parameters (whatever the
+    controller assumes). The tracking errors come from the plant's pose and the path, measured
+    at the controller's preview time; the plant's speed loop holds the reference speed; the
+    friction under the car is the scenario's. Violations are counted against `constraints`.
+    A `Preparable` controller builds its per-speed data for v_ref -+ PREPARED_SPEED_BAND first.
     """
-    params, nominal = controller.params, controller.nominal
-    Ts, t_pre = nominal.Ts, nominal.t_pre
+    plant = make_plant() if plant is None else plant
+    Ts, t_pre, N_p = controller.nominal.Ts, controller.nominal.t_pre, int(controller.horizon)
     path = scenario.path() if path is None else path
     duration = scenario_duration(scenario, path) if duration is None else duration
     n_steps = int(round(duration / Ts))
-    plant = Plant(params, plant_dt)
-    N_p, N_c = controller.config.weights.N_p, controller.config.weights.N_c  # type: ignore[attr-defined]
     v_ref, mu = scenario.v_x, scenario.mu
     x0, y0 = path.position(0.0)
-    state = initial_plant_state(float(x0), float(y0), float(path.heading(0.0)), v_ref, params)
-    pid_state, u_prev, s_hint, a_y, torque = SpeedPIDState(), 0.0, 0.0, 0.0, 0.0
-    prepare = getattr(controller, "prepare", None)  # build per-speed data before the loop
-    if prepare is not None:
-        prepare(v_ref - PREPARED_SPEED_BAND, v_ref + PREPARED_SPEED_BAND)
+    rep = plant.reset(float(x0), float(y0), float(path.heading(0.0)), v_ref)
+    if isinstance(controller, Preparable):
+        controller.prepare(v_ref - PREPARED_SPEED_BAND, v_ref + PREPARED_SPEED_BAND)
     controller.reset()
-    rows, plans = [], np.empty((n_steps, N_p + 1, 4))
-    input_plans = np.full((n_steps, N_c), np.nan)
+    rows, plans, input_plans, diverged, s_hint, u_prev = [], [], [], "", 0.0, 0.0
     for k in range(n_steps):
-        X, Y, psi = state[PlantState.X], state[PlantState.Y], state[PlantState.PSI]
-        v_x = state[PlantState.V_X]
-        err = tracking_errors(X, Y, psi, v_x, path, t_pre, s_hint)
+        err = tracking_errors(rep.X, rep.Y, rep.psi, rep.v_x, path, t_pre, s_hint)
         s_hint = err.s_cg
-        x = np.array([err.e_y, err.e_phi, state[PlantState.V_Y], state[PlantState.R]])
+        x = np.array([err.e_y, err.e_phi, rep.v_y, rep.r])
         if not np.isfinite(x).all():
             raise NumericalError(f"non-finite tracking state at t = {k * Ts:.2f} s: {x}")
-        obs = Observation(x, v_x, mu, curvature_preview(path, err.s_preview, v_x, Ts, N_p),
-                          u_prev)
+        diverged = _loss_of_control(err.e_y, err.e_phi)
+        if diverged:
+            break
+        obs = Observation(x, rep.v_x, mu, curvature_preview(path, err.s_preview, rep.v_x, Ts,
+                                                            N_p), u_prev, rep.delta)
         t0 = time.perf_counter()
         cmd = controller.step(obs)
         step_time = time.perf_counter() - t0
-        torque, pid_state = speed_pid_step(pid, pid_state, v_ref, v_x, Ts, params)
-        out = plant.step(state, cmd.steering, torque, mu, Ts)
+        nxt = plant.step(cmd.steering, Ts, mu=mu, v_target=v_ref)
         d = cmd.diagnostics
-        plans[k] = d.x_pred
-        if d.u_plan is not None:
-            input_plans[k] = d.u_plan
-        rows.append((k * Ts, X, Y, psi, err.s_cg, err.e_y, err.e_phi, x[2], x[3], err.e_y_cg,
-                     err.e_phi_cg, err.rho, cmd.steering, state[PlantState.DELTA], v_x, a_y,
-                     torque, int(d.status), d.iterations, d.n_active, d.slack, int(d.fallback),
-                     d.tightening_floored, out.actuator_limited, 1e3 * step_time,
-                     1e3 * d.solve_time_s))
-        state, a_y, u_prev = out.state, out.a_y, cmd.steering
+        plans.append(d.x_pred)
+        input_plans.append(d.u_plan)
+        rows.append((k * Ts, rep.X, rep.Y, rep.psi, err.s_cg, err.e_y, err.e_phi, x[2], x[3],
+                     err.e_y_cg, err.e_phi_cg, err.rho, cmd.steering, rep.delta, rep.v_x,
+                     rep.a_y, nxt.longitudinal_input, int(d.status), d.iterations, d.n_active,
+                     d.slack, int(d.fallback), d.tightening_floored, nxt.actuator_limited,
+                     1e3 * step_time, 1e3 * d.solve_time_s))
+        rep, diverged, u_prev = nxt, nxt.diverged, cmd.steering
+        if diverged:
+            break
     log = pd.DataFrame(rows, columns=list(LOG_COLUMNS))
-    metrics = compute_metrics(log, controller, scenario)
+    plan_array = _stack(plans, (N_p + 1, 4))
+    metrics = compute_metrics(log, controller.name, scenario, plant.name, constraints,
+                              diverged)
     half_width = None
-    tube_at = getattr(controller, "tube_at", None)  # tube controllers expose their tube
-    if tube_at is not None:
-        tubes = [tube_at(v) for v in log["v_x"]]
+    if isinstance(controller, HasTube) and len(log):
+        tubes = [controller.tube_at(v) for v in log["v_x"]]
         half_width = np.stack([t.half_width for t in tubes])
-        metrics.update(tube_metrics(log, plans, tubes, tube_at(v_ref),
-                                    controller.config.constraints, mu,  # type: ignore[attr-defined]
-                                    v_ref, params.delta_max, params.delta_rate_max * Ts))
-    return SimResult(scenario, controller.name, log, metrics, plans, input_plans, half_width)
+        metrics.update(tube_metrics(log, plan_array, tubes, controller.tube_at(v_ref),
+                                    constraints, mu, v_ref, controller.params.delta_max,
+                                    controller.params.delta_rate_max * Ts))
+    width = max((len(u) for u in input_plans if u is not None), default=0)
+    return SimResult(scenario, controller.name, log, metrics, plan_array,
+                     _stack(input_plans, (width,)), half_width)
+
+
+def _stack(rows: list[np.ndarray | None], shape: tuple[int, ...]) -> np.ndarray:
+    """(T, *shape): each row, NaN where a controller gave none."""
+    out = np.full((len(rows), *shape), np.nan)
+    for k, row in enumerate(rows):
+        if row is not None:
+            out[k] = row
+    return out

@@ -15,8 +15,7 @@ from tubempc.vehicle.params import GRAVITY
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from tubempc.control.interface import Controller
-    from tubempc.control.std_mpc import ConstraintSet
+    from tubempc.control import ConstraintSet
     from tubempc.control.tube import Tube
     from tubempc.sim.scenarios import Scenario
 
@@ -28,11 +27,13 @@ def _rmse(a: pd.Series) -> float:
 
 
 def episode_metrics(log: pd.DataFrame, *, controller: str, scenario: str, speed_kmh: float,
-                    mu: float, corridor: float, yaw_rate_factor: float) -> dict[str, object]:
+                    mu: float, corridor: float, yaw_rate_factor: float, plant: str = "two-track",
+                    severity: float = float("nan"), diverged: str = "") -> dict[str, object]:
     """The CONTRACT metric dict from a log (see `closed_loop.LOG_COLUMNS`).
 
     A violation is a step whose actual state leaves the untightened constraint set
-    |e_y| <= corridor, |r| <= yaw_rate_factor mu g / v_x.
+    |e_y| <= corridor, |r| <= yaw_rate_factor mu g / v_x. `diverged` is why the run stopped
+    early ("" when it ran to the end); the errors are over the steps it ran.
     """
     yaw_bound = yaw_rate_factor * mu * GRAVITY / log["v_x"]
     violation = (log["e_y"].abs() > corridor) | (log["r"].abs() > yaw_bound)
@@ -42,8 +43,12 @@ def episode_metrics(log: pd.DataFrame, *, controller: str, scenario: str, speed_
     return {
         "controller": controller,
         "scenario": scenario,
+        "plant": plant,
         "speed_kmh": float(speed_kmh),
         "mu": float(mu),
+        "severity": float(severity),
+        "diverged": bool(diverged),
+        "diverged_reason": diverged,
         "rmse_e_y_m": _rmse(log["e_y"]),
         "max_e_y_m": float(log["e_y"].abs().max()),
         "rmse_e_y_cg_m": _rmse(log["e_y_cg"]),
@@ -65,17 +70,20 @@ def episode_metrics(log: pd.DataFrame, *, controller: str, scenario: str, speed_
         "steps": len(log),
         "steering_rate_rms_rad_s": float(np.sqrt(np.mean(rate**2))) if rate.size else 0.0,
         "max_abs_a_y_m_s2": float(log["a_y"].abs().max()),
+        "peak_a_y_over_mu_g": float(log["a_y"].abs().max() / (mu * GRAVITY)),
         "corridor_m": float(corridor),
     }
 
 
-def compute_metrics(log: pd.DataFrame, controller: Controller, scenario: Scenario
-                    ) -> dict[str, object]:
-    """`episode_metrics` with the controller's own constraint set."""
-    c = controller.config.constraints  # type: ignore[attr-defined]
-    return episode_metrics(log, controller=controller.name, scenario=scenario.id,
-                           speed_kmh=scenario.speed_kmh, mu=scenario.mu, corridor=c.corridor,
-                           yaw_rate_factor=c.yaw_rate_factor)
+def compute_metrics(log: pd.DataFrame, controller: str, scenario: Scenario, plant: str,
+                    constraints: ConstraintSet, diverged: str) -> dict[str, object]:
+    """`episode_metrics` of a run of `controller` on `scenario` and `plant`, violations counted
+    against the evaluation's `constraints`."""
+    return episode_metrics(log, controller=controller, scenario=scenario.id,
+                           speed_kmh=scenario.speed_kmh, mu=scenario.mu,
+                           corridor=constraints.corridor,
+                           yaw_rate_factor=constraints.yaw_rate_factor, plant=plant,
+                           severity=scenario.limit_fraction, diverged=diverged)
 
 
 def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube],

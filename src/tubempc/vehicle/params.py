@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import astuple, dataclass, fields
+from collections.abc import Mapping
+from dataclasses import astuple, dataclass, fields, replace
 
 import numpy as np
 
@@ -105,10 +106,27 @@ class VehicleParams:
         """All fields in declaration order (for hashing and for the compiled plant)."""
         return astuple(self)
 
+    def with_overrides(self, overrides: Mapping[str, float]) -> VehicleParams:
+        """These parameters with some fields replaced (`--plant-param mass=1836`: `m` or its
+        alias `mass`); unknown names are refused by name, values validated as usual."""
+        known = {f.name for f in fields(self)}
+        changes: dict[str, float] = {}
+        for key, value in overrides.items():
+            name = PARAM_ALIASES.get(key, key)
+            require(name in known, key, f"not a vehicle parameter; known: "
+                    f"{', '.join(sorted(known | set(PARAM_ALIASES)))}")
+            require(isinstance(value, int | float) and not isinstance(value, bool), key,
+                    f"must be a number, got {value!r}")
+            changes[name] = float(value)
+        return replace(self, **changes)
+
     def fingerprint(self) -> str:
         """SHA-256 (hex) of the field values as little-endian float64 (so 1530 and 1530.0 agree):
         artefacts record it and refuse other parameters."""
         return hashlib.sha256(np.asarray(self.as_tuple(), dtype="<f8").tobytes()).hexdigest()
+
+
+PARAM_ALIASES = {"mass": "m", "inertia": "I_z"}  # readable names accepted by `with_overrides`
 
 
 def check_mu(mu: float, name: str = "mu") -> float:
