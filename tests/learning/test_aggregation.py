@@ -87,7 +87,7 @@ def test_relabelling_for_another_alpha_keeps_the_weights_and_matches_the_estimat
     assert bound.provenance["alpha"] == 0.5
     # Independent: the estimator applied by hand to the validation errors at alpha 0.5.
     errors = residual_errors(model, small_dataset, small_dataset.rows("val"), 0.5, 10)
-    by_hand = estimate_w_err(errors, NominalSettings(), VehicleParams(), {})
+    by_hand = estimate_w_err(errors, NominalSettings(), VehicleParams(), {}, "two-track")
     np.testing.assert_allclose(bound.w_bar["q90"], by_hand.w_bar["q90"], rtol=1e-12)
     np.testing.assert_allclose(relabelled.info.w_err, by_hand.w_bar["q90"], rtol=1e-12)
     # The filter changes the error the tube must cover: not the same bound as at alpha 0.9.

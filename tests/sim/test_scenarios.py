@@ -31,7 +31,7 @@ def _peak_lateral_acceleration(scenario):
                                  "tune-scurve-100-0.4", "tune-circle-80-0.6"])
 def test_peak_lateral_acceleration_is_the_target_fraction(sid):
     sc = get_scenario(sid)
-    target = sc.limit_fraction * max_lateral_acceleration(sc.mu)
+    target = sc.severity * max_lateral_acceleration(sc.mu)
     assert _peak_lateral_acceleration(sc) == pytest.approx(target, rel=0.01)
 
 
@@ -40,7 +40,7 @@ def test_overrides_rescale_the_lane_change():
     faster = base.with_overrides(speed_kmh=100.0, mu=0.5)
     assert faster.speed_kmh == 100.0 and faster.mu == 0.5
     assert faster.path().length > base.path().length
-    target = faster.limit_fraction * max_lateral_acceleration(0.5)
+    target = faster.severity * max_lateral_acceleration(0.5)
     assert _peak_lateral_acceleration(faster) == pytest.approx(target, rel=0.01)
 
 
@@ -50,7 +50,7 @@ def test_registry_lists_evaluation_and_tuning_scenarios():
     tuning = scenarios(tuning=True)
     assert tuning and all(s.id.startswith("tune-") for s in tuning)
     assert all(not get_scenario(e).tuning for e in EVALUATION_SCENARIOS)
-    assert all(s.limit_fraction <= 0.8 for s in scenarios())
+    assert all(0.3 <= s.severity <= 1.5 for s in scenarios())
 
 
 def test_unknown_scenario_is_refused_with_the_known_ids():
@@ -68,3 +68,26 @@ def test_stored_limit_table_matches_the_plant(mu):
 def test_limit_interpolation_hits_table_entries():
     for mu, a in MAX_LATERAL_ACCELERATION.items():
         assert max_lateral_acceleration(mu) == pytest.approx(a, rel=1e-12)
+
+
+@pytest.mark.parametrize("sid, paper_m", [("paper-80-0.85", 0.0970), ("paper-100-0.3", 0.3315)])
+def test_difficulty_matched_scenarios_still_give_the_papers_std_error(sid, paper_m):
+    """The registered severity (bisection, `python -m tubempc.experiments.difficulty`) still
+    gives the paper's Std MPC RMSE e_y within 5 %: a change to the plant, the path or the Std
+    MPC that moves it fails here (re-derive and re-register)."""
+    from tubempc.control import make_controller
+    from tubempc.sim.closed_loop import simulate
+
+    m = simulate(make_controller("std"), get_scenario(sid)).metrics
+    assert m["rmse_e_y_m"] == pytest.approx(paper_m, rel=0.05)
+    assert m["severity"] == get_scenario(sid).severity
+
+
+def test_severity_override_rescales_the_path_and_is_validated():
+    base = get_scenario("dlc-100-0.3")
+    harder = base.with_overrides(severity=1.2)
+    assert harder.a_lat_peak == pytest.approx(1.5 * base.a_lat_peak, rel=1e-12)
+    assert harder.path().length < base.path().length
+    for bad in (0.2, 1.6, float("nan")):
+        with pytest.raises(InvalidInputError, match="severity"):
+            base.with_overrides(severity=bad)

@@ -25,6 +25,7 @@ import numpy as np
 from tubempc.control.bound import save_bound
 from tubempc.control.interface import Controller
 from tubempc.experiments.config import ReproduceConfig
+from tubempc.experiments.stages import cached_stage, file_hash, stage_key
 from tubempc.learning.config import TrainingConfig
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, scenarios
 from tubempc.vehicle.nominal import NominalSettings
@@ -146,7 +147,6 @@ def _retrain_config(inputs: Inputs) -> TrainingConfig:
 
 def _train_stage(inputs: Inputs, name: str, data_path: Path, rigid_body: bool,
                  alpha: float) -> Path:
-    from tubempc.experiments.reproduce import _file_hash, _key, _stage
     from tubempc.learning.dataset import load_dataset
     from tubempc.learning.model_file import save_model
     from tubempc.learning.pipeline import train_model
@@ -160,8 +160,8 @@ def _train_stage(inputs: Inputs, name: str, data_path: Path, rigid_body: bool,
                                progress=False)
         save_model(tmp, model)
 
-    path, seconds, cached = _stage(inputs.stages, name, _key(name, asdict(cfg), alpha,
-                                                        ctrl.statistic, _file_hash(data_path),
+    path, seconds, cached = cached_stage(inputs.stages, name, stage_key(name, asdict(cfg), alpha,
+                                                        ctrl.statistic, file_hash(data_path),
                                                         inputs.code),
                               ".safetensors", train, inputs.force)
     _note(inputs, "train", seconds, cached)
@@ -193,12 +193,11 @@ def base_data(inputs: Inputs, rigid_body: bool) -> Path:
 
 
 def _collect_rb(inputs: Inputs) -> Path:
-    from tubempc.experiments.reproduce import _key, _stage
     from tubempc.learning.dataset import collect_dataset, save_dataset
 
     d = inputs.config.data
-    path, seconds, cached = _stage(
-        inputs.stages, "ablation-collect-rb", _key("ablation-collect-rb", d.episodes, d.seed,
+    path, seconds, cached = cached_stage(
+        inputs.stages, "ablation-collect-rb", stage_key("ablation-collect-rb", d.episodes, d.seed,
                                                    inputs.code), ".npz",
         lambda tmp: save_dataset(collect_dataset(n_episodes=d.episodes, seed=d.seed,
                                                  workers=d.workers, nominal=_nominal(True),
@@ -210,7 +209,6 @@ def _collect_rb(inputs: Inputs) -> Path:
 def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path, Path]:
     """(model file, its training data) of a model variant; DAgger rounds chain on the model
     of the previous round (round r draws its episodes from the data seed + r)."""
-    from tubempc.experiments.reproduce import _file_hash, _key, _stage
     from tubempc.learning.dataset import aggregate, load_dataset, save_dataset
 
     memo = inputs.cache.setdefault("models", {})
@@ -234,10 +232,10 @@ def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path
                                        progress=False), tmp)
 
             name = f"ablation-dagger-{tag}-{r}"
-            data, seconds, cached = _stage(inputs.stages, name,
-                                      _key(name, a.dagger_episodes, d.seed + r,
-                                           asdict(inputs.config.controllers), _file_hash(data),
-                                           _file_hash(model), inputs.code),
+            data, seconds, cached = cached_stage(inputs.stages, name,
+                                      stage_key(name, a.dagger_episodes, d.seed + r,
+                                           asdict(inputs.config.controllers), file_hash(data),
+                                           file_hash(model), inputs.code),
                                       ".npz", collect, inputs.force)
             _note(inputs, "collect", seconds, cached)
             model = _train_stage(inputs, f"ablation-train-dagger-{tag}-{r}", data, rigid_body,
@@ -263,7 +261,6 @@ def relabelled_model(inputs: Inputs, rigid_body: bool, dagger: bool, alpha: floa
 
 def _relabel(inputs: Inputs, model_path: Path, data_path: Path, rigid_body: bool,
              alpha: float) -> Path:
-    from tubempc.experiments.reproduce import _file_hash, _key, _stage
     from tubempc.learning.dataset import load_dataset
     from tubempc.learning.model_file import load_model, save_model
     from tubempc.learning.pipeline import assess_model
@@ -276,9 +273,9 @@ def _relabel(inputs: Inputs, model_path: Path, data_path: Path, rigid_body: bool
                                 alpha=alpha, statistic=inputs.config.controllers.statistic)
         save_model(tmp, model)
 
-    path, seconds, cached = _stage(inputs.stages, "ablation-alpha",
-                              _key("ablation-alpha", alpha, _file_hash(model_path),
-                                   _file_hash(data_path), inputs.config.controllers.statistic,
+    path, seconds, cached = cached_stage(inputs.stages, "ablation-alpha",
+                              stage_key("ablation-alpha", alpha, file_hash(model_path),
+                                   file_hash(data_path), inputs.config.controllers.statistic,
                                    inputs.code), ".safetensors", relabel, inputs.force)
     _note(inputs, "relabel", seconds, cached)
     return path
@@ -293,13 +290,12 @@ def w_phys_file(inputs: Inputs, rigid_body: bool) -> Path:
 
 
 def _w_phys_rb(inputs: Inputs) -> Path:
-    from tubempc.experiments.reproduce import _key, _stage
     from tubempc.learning.collect import Envelope, measure_w_phys
 
     d = inputs.config.data
-    path, seconds, cached = _stage(
+    path, seconds, cached = cached_stage(
         inputs.stages, "ablation-bound-rb",
-        _key("ablation-bound-rb", d.w_phys_episodes, d.w_phys_seed, inputs.code), ".json",
+        stage_key("ablation-bound-rb", d.w_phys_episodes, d.w_phys_seed, inputs.code), ".json",
         lambda tmp: save_bound(measure_w_phys(Envelope(), d.w_phys_episodes, d.w_phys_seed,
                                               d.workers, nominal=_nominal(True),
                                               progress=False), tmp), inputs.force)
@@ -330,7 +326,6 @@ def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]
                ) -> dict[str, dict[str, object]]:
     """Closed-loop metrics of `v` per scenario (one cached stage per variant and scenario; the
     runs are sequential in this process, so their step times are comparable)."""
-    from tubempc.experiments.reproduce import _file_hash, _key, _stage
     from tubempc.sim.closed_loop import simulate
     from tubempc.sim.scenarios import get_scenario
 
@@ -341,14 +336,15 @@ def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]
             Path(tmp).write_text(json.dumps(dict(result.metrics, variant=v.name)))
 
         files = [] if v.controller == "std" else [
-            _file_hash(w_phys_file(inputs, v.rigid_body)) if v.controller == "tube" else
-            _file_hash(relabelled_model(inputs, v.rigid_body, v.dagger,
+            file_hash(w_phys_file(inputs, v.rigid_body)) if v.controller == "tube" else
+            file_hash(relabelled_model(inputs, v.rigid_body, v.dagger,
                                         inputs.config.controllers.alpha if v.alpha is None
                                         else v.alpha))]
         name = f"ablation-sim-{v.name}-{sid}"
-        path, seconds, cached = _stage(inputs.stages, name,
-                                  _key(name, asdict(v), asdict(inputs.config.controllers), files,
-                                       inputs.code), ".json", run, inputs.force)
+        path, seconds, cached = cached_stage(inputs.stages, name,
+                                       stage_key(name, asdict(v),
+                                                 asdict(inputs.config.controllers), files,
+                                                 inputs.code), ".json", run, inputs.force)
         _note(inputs, "simulate", seconds, cached)
         out[sid] = json.loads(path.read_text())
     return out
@@ -358,7 +354,6 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
     """One-step residual RMSE per component on the states the controllers visit: the paper
     model on the first round's data (its own states), and the paper model and the final
     DAgger model on a fresh collection with the final DAgger model in the loop."""
-    from tubempc.experiments.reproduce import _file_hash, _key, _stage
     from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
     from tubempc.learning.model_file import load_model
 
@@ -367,9 +362,9 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
     final, _ = model_and_data(inputs, False, True)
     seed = d.seed + a.dagger_rounds + 1
     name = "ablation-dagger-measure"
-    path, seconds, cached = _stage(
-        inputs.stages, name, _key(name, a.dagger_episodes, seed,
-                                  asdict(inputs.config.controllers), _file_hash(final),
+    path, seconds, cached = cached_stage(
+        inputs.stages, name, stage_key(name, a.dagger_episodes, seed,
+                                  asdict(inputs.config.controllers), file_hash(final),
                                   inputs.code),
         ".npz", lambda tmp: save_dataset(collect_dataset(
             n_episodes=a.dagger_episodes, seed=seed, workers=d.workers, controller="tube-dnn",

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-from dataclasses import replace
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import tubempc
+from tubempc._version import __version__
 from tubempc.errors import InvalidInputError
 from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import scenarios
@@ -28,7 +28,7 @@ METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [c
                ("step_time_p50_ms", "step time p50 [ms]", 1),
                ("step_time_p99_ms", "step time p99 [ms]", 1))
 COUNT_ROWS = ("violation_steps", "clipped_steps", "slack_steps", "fallback_steps",
-              "infeasible_steps", "steps")
+              "infeasible_steps", "steps", "diverged")
 
 log = logging.getLogger("tubempc")
 
@@ -78,10 +78,12 @@ def _plant_params(pairs: Sequence[str] | None) -> VehicleParams | None:
 
 
 def _metrics_table(m: dict[str, object]) -> str:
-    lines = [f"| {m['controller']} on {m['scenario']} ({m['speed_kmh']:.0f} km/h, mu {m['mu']}) "
-             "| value |", "|---|---:|"]
+    lines = [f"| {m['controller']} on {m['scenario']} ({m['speed_kmh']:.0f} km/h, mu {m['mu']}, "
+             f"plant {m['plant']}) | value |", "|---|---:|"]
     lines += [f"| {label} | {float(m[key]) * scale:.2f} |" for key, label, scale in METRIC_ROWS]
     lines += [f"| {key} | {m[key]} |" for key in COUNT_ROWS]
+    if m["diverged"]:
+        lines.append(f"| diverged_reason | {m['diverged_reason']} |")
     return "\n".join(lines)
 
 
@@ -98,14 +100,22 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from tubempc.sim.plants import make_plant
     from tubempc.sim.scenarios import get_scenario
 
-    task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu)
+    task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu,
+                                                      severity=args.severity)
     options: dict[str, object] = {}  # the factory refuses an option it does not take, by name
     if args.model is not None:
         options["model_file"] = args.model
     if args.w_phys is not None:
         options["w_phys_file"] = args.w_phys
     plant = make_plant(args.plant, _plant_params(args.plant_param))
-    controller = make_controller(args.controller, **options)
+    try:
+        controller = make_controller(args.controller, **options)
+    except InvalidInputError as exc:  # name the flag, not the option it became
+        for flag, option in (("--model", "model_file"), ("--w-phys", "w_phys_file")):
+            if str(exc).startswith(f"{option}: unknown option"):
+                raise InvalidInputError(f"{flag}: controller {args.controller!r} takes no "
+                                        f"{option}") from None
+        raise
     out = check_output_dir(args.out) if args.out is not None else None
     json_path = check_output_file(args.json, "--json") if args.json is not None else None
     result = simulate(controller, task, plant=plant)
@@ -264,8 +274,9 @@ def _float_arg(name: str):  # noqa: ANN202 - argparse type converter
 
 def build_parser() -> argparse.ArgumentParser:
     """The `tubempc` argument parser with its sub-commands."""
-    parser = _Parser(prog="tubempc", description=tubempc.__doc__)
-    parser.add_argument("--version", action="version", version=f"tubempc {tubempc.__version__}")
+    parser = _Parser(prog="tubempc", description="Learning-augmented tube model predictive "
+                     "control for road vehicles.")
+    parser.add_argument("--version", action="version", version=f"tubempc {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     sub.add_parser("scenarios", help="list the registered scenarios").set_defaults(
         func=_cmd_scenarios)
@@ -278,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", required=True, help="scenario id (see 'tubempc scenarios')")
     sim.add_argument("--speed-kmh", type=_float_arg("--speed-kmh"), default=None)
     sim.add_argument("--mu", type=_float_arg("--mu"), default=None)
+    sim.add_argument("--severity", type=_float_arg("--severity"), default=None,
+                     help="share of the measured steady limit the path asks for, 0.3-1.5 "
+                          "(default: the scenario's)")
     sim.add_argument("--model", default=None, help="model file (tube-dnn)")
     sim.add_argument("--w-phys", default=None, help="W_phys file (tube)")
     sim.add_argument("--seed", type=int, default=0, help="recorded; the loop is deterministic")

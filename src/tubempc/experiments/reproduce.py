@@ -9,26 +9,31 @@ them; an interrupted run leaves only complete artefacts and the next run resumes
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import json
 import logging
-import platform
 import resource
-import time
 from collections.abc import Callable
 from dataclasses import asdict
-from importlib import metadata, resources
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from tubempc.control.bound import load_bound, save_bound
+from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import json_writer, write_all_atomic
 from tubempc.experiments.config import ReproduceConfig, config_to_toml
 from tubempc.experiments.report import CONTROLLERS, PAPER, figure_for, report_markdown
+from tubempc.experiments.stages import (
+    cached_stage,
+    code_fingerprint,
+    file_hash,
+    stage_key,
+    versions,
+)
 from tubempc.sim.closed_loop import SimResult, simulate
+from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import get_scenario
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -36,45 +41,6 @@ from tubempc.vehicle.params import VehicleParams
 log = logging.getLogger(__name__)
 
 FIGURES = {"dlc-80-0.85": "fig2.png", "dlc-100-0.3": "fig3.png"}
-KEYED_DEPENDENCIES = ("numpy", "scipy", "daqp", "numba", "torch", "safetensors")
-
-
-def code_fingerprint() -> str:
-    """SHA-256 of the package's source files outside `experiments/` (reporting, plotting and
-    the CLI do not change an artefact) and of the numerical dependencies' versions: any change
-    there redoes every stage."""
-    h = hashlib.sha256()
-    root = Path(str(resources.files("tubempc")))
-    for p in sorted(root.rglob("*.py")):
-        rel = p.relative_to(root)
-        if rel.parts[0] != "experiments":
-            h.update(str(rel).encode())
-            h.update(p.read_bytes())
-    deps = versions()
-    h.update(json.dumps({k: deps[k] for k in KEYED_DEPENDENCIES}).encode())
-    return h.hexdigest()
-
-
-def _key(*parts: object) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _file_hash(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _stage(folder: Path, name: str, key: str, suffix: str, compute: Callable[[str], None],
-           force: bool) -> tuple[Path, float, bool]:
-    """Run `compute(tmp_path)` unless folder/name-key.suffix exists; (path, seconds, cached)."""
-    path = folder / f"{name}-{key[:16]}{suffix}"
-    record = folder / f"{name}-{key[:16]}.stage.json"
-    if path.exists() and record.exists() and not force:
-        return path, float(json.loads(record.read_text())["seconds"]), True
-    t0 = time.perf_counter()
-    write_all_atomic({path: compute})
-    seconds = time.perf_counter() - t0
-    write_all_atomic({record: json_writer({"stage": name, "key": key, "seconds": seconds})})
-    return path, seconds, False
 
 
 def _save_result(result: SimResult, tmp: str) -> None:
@@ -93,17 +59,6 @@ def _load_result(path: Path, controller: str, scenario: str) -> SimResult:
                          json.loads(str(f["metrics"])), f["plans"], f["input_plans"], half)
 
 
-def versions() -> dict[str, str]:
-    """Versions of the code and its numerical dependencies."""
-    out = {"python": platform.python_version()}
-    for dist in ("tubempc", "numpy", "scipy", "daqp", "numba", "torch", "safetensors"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "not installed"
-    return out
-
-
 def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
               progress: bool = True, ablation: bool = False) -> dict[str, object]:
     """Run (or reuse) every stage and write report.md, fig2.png, fig3.png, results.json and
@@ -117,6 +72,9 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
 
     nominal, params = NominalSettings(), VehicleParams()
     plant = PlantSpec(config.plant)
+    if ablation and plant.name != DEFAULT_PLANT:
+        raise InvalidInputError(f"--ablation: runs on the {DEFAULT_PLANT} plant only, "
+                                f"not {plant.name!r}")
     stages = out / "stages"
     code = code_fingerprint()
     seconds: dict[str, float] = {}
@@ -130,8 +88,9 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         log.info("stage %s: %s (%.1f s)", name, "up to date" if was_cached else "done", s)
 
     log.info("stage 1/5: collect %d episodes on %s", data_cfg.episodes, plant.name)
-    data_path, s, c = _stage(stages, "collect", _key("collect", data_cfg.episodes, data_cfg.seed,
-                                                     plant.name, code), ".npz",
+    data_path, s, c = cached_stage(stages, "collect",
+                                   stage_key("collect", data_cfg.episodes, data_cfg.seed,
+                                             plant.name, code), ".npz",
                              lambda tmp: save_dataset(collect_dataset(
                                  n_episodes=data_cfg.episodes, seed=data_cfg.seed,
                                  workers=data_cfg.workers, progress=progress, plant=plant),
@@ -139,7 +98,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     note("collect", s, c)
     log.info("stage 2/5: W_phys from %d episodes", data_cfg.w_phys_episodes)
     from tubempc.learning.collect import Envelope, measure_w_phys
-    w_phys_path, s, c = _stage(stages, "bound", _key("bound", data_cfg.w_phys_episodes,
+    w_phys_path, s, c = cached_stage(stages, "bound", stage_key("bound", data_cfg.w_phys_episodes,
                                                      data_cfg.w_phys_seed, plant.name, code),
                                ".json",
                                lambda tmp: save_bound(measure_w_phys(
@@ -155,15 +114,15 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                                statistic=ctrl_cfg.statistic, progress=progress)
         save_model(tmp, model)
 
-    model_path, s, c = _stage(stages, "train", _key("train", asdict(config.train),
+    model_path, s, c = cached_stage(stages, "train", stage_key("train", asdict(config.train),
                                                     ctrl_cfg.alpha, ctrl_cfg.statistic,
                                                     dataset.content_hash, code),
                               ".safetensors", train, force)
     note("train", s, c)
     model = load_model(model_path, nominal, params)
     w_phys = load_bound(w_phys_path)
-    upstream = {"std": (), "tube": (_file_hash(w_phys_path),),
-                "tube-dnn": (_file_hash(model_path),)}
+    upstream = {"std": (), "tube": (file_hash(w_phys_path),),
+                "tube-dnn": (file_hash(model_path),)}
     options: dict[str, dict[str, object]] = {
         "std": {},
         "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
@@ -181,8 +140,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
             _save_result(simulate(make_controller(ctrl, **options.get(ctrl, {})),
                                   get_scenario(scenario), plant=plant.make()), tmp)
 
-        path, s, c = _stage(stages, f"simulate-{ctrl.replace(':', '.')}-{scenario}",
-                            _key("simulate", ctrl, scenario, asdict(ctrl_cfg),
+        path, s, c = cached_stage(stages, f"simulate-{ctrl.replace(':', '.')}-{scenario}",
+                            stage_key("simulate", ctrl, scenario, asdict(ctrl_cfg),
                                  upstream.get(ctrl, ()), plant.name, code),
                             ".npz", run, force)
         note("simulate", s, c)
@@ -215,7 +174,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
 
         log.info("stage 6/6: ablation")
         # ablation.py defines its artefacts, so its source joins the code in their keys
-        ablation_code = _key(code, _file_hash(Path(inspect.getfile(run_ablation))))
+        ablation_code = stage_key(code, file_hash(Path(inspect.getfile(run_ablation))))
         doc.update(run_ablation(Inputs(stages, ablation_code, config, data_path, model_path,
                                        w_phys_path, force)))
         notes = doc["ablation_notes"]

@@ -19,16 +19,17 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
+from tubempc.control import make_controller
 from tubempc.control.bound import DisturbanceBound, bound_from_samples
 from tubempc.control.interface import Command, Controller, Observation, Preparable
-from tubempc.control import make_controller
 from tubempc.errors import InvalidInputError, require
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.plants import DEFAULT_PLANT, Plant, make_plant, plant_identity
 from tubempc.sim.scenarios import (
     EVALUATION_SCENARIOS,
-    MAX_LIMIT_FRACTION,
+    MATCHED_SCENARIOS,
     OFF_CENTRE_SCENARIOS,
+    SEVERITY_RANGE,
     Scenario,
     get_scenario,
     max_lateral_acceleration,
@@ -56,7 +57,7 @@ class Envelope:
 
     speed_kmh: tuple[float, float] = (60.0, 120.0)  # [km/h] reference speed
     mu: tuple[float, float] = (0.2, 1.0)  # [-] road friction
-    limit_fraction: tuple[float, float] = (0.4, MAX_LIMIT_FRACTION)  # [-] share of the limit
+    severity: tuple[float, float] = (0.4, 0.8)  # [-] peak v^2 kappa / measured steady limit
     kinds: tuple[str, ...] = PATH_KINDS
     excitation_share: float = 0.2  # [-] largest excitation, as a share of the limit a_y
     excitation_hold_s: tuple[float, float] = (0.2, 1.0)  # [s] duration of one excitation level
@@ -64,7 +65,9 @@ class Envelope:
     def __post_init__(self) -> None:
         _check_range(self.speed_kmh, "speed_kmh", 0.0, 300.0)
         _check_range(self.mu, "mu", 0.0, MU_MAX)
-        _check_range(self.limit_fraction, "limit_fraction", 0.0, MAX_LIMIT_FRACTION)
+        lo, hi = SEVERITY_RANGE
+        _check_range(self.severity, "severity", 0.0, hi)
+        require(self.severity[0] >= lo, "severity", f"must start at >= {lo}")
         _check_range(self.excitation_hold_s, "excitation_hold_s", 0.0, 10.0)
         require(len(self.kinds) > 0 and set(self.kinds) <= set(PATH_KINDS), "kinds",
                 f"must be a non-empty subset of {PATH_KINDS}, got {self.kinds!r}")
@@ -74,7 +77,7 @@ class Envelope:
     def as_dict(self) -> dict[str, object]:
         """JSON-friendly provenance."""
         return {"speed_kmh": list(self.speed_kmh), "mu": list(self.mu),
-                "limit_fraction": list(self.limit_fraction), "kinds": list(self.kinds),
+                "severity": list(self.severity), "kinds": list(self.kinds),
                 "excitation_share": self.excitation_share,
                 "excitation_hold_s": list(self.excitation_hold_s)}
 
@@ -90,7 +93,7 @@ class EpisodeSpec:
 
 
 def _near_evaluation(kind: str, speed_kmh: float, mu: float) -> bool:
-    for sid in (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS):
+    for sid in (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS):
         ev = get_scenario(sid)
         if (kind == ev.kind and abs(speed_kmh - ev.speed_kmh) < EXCLUSION_SPEED_KMH
                 and abs(mu - ev.mu) < EXCLUSION_MU):
@@ -119,7 +122,7 @@ def sample_episodes(envelope: Envelope, n_episodes: int, seed: int,
         kind = str(envelope.kinds[rng.integers(len(envelope.kinds))])
         speed = float(rng.uniform(*envelope.speed_kmh))
         mu = float(rng.uniform(*envelope.mu))
-        fraction = float(rng.uniform(*envelope.limit_fraction))
+        fraction = float(rng.uniform(*envelope.severity))
         share = float(rng.uniform(0.0, envelope.excitation_share))
         episode_seed = int(rng.integers(2**62))
         if _near_evaluation(kind, speed, mu):
@@ -265,7 +268,7 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
                    plant: PlantSpec = PlantSpec()) -> DisturbanceBound:
     """W_phys: every statistic of the raw one-step mismatch |w_k| (Eq. 6, no learning) over
     `n_episodes` episodes of `envelope` on `plant`, with its provenance."""
-    from tubempc import __version__
+    from tubempc._version import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
     data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,

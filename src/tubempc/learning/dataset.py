@@ -105,7 +105,7 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
                     progress: bool = True, plant: PlantSpec = PlantSpec()) -> Dataset:
     """Run `n_episodes` episodes of `envelope` on `plant` (`controller` with `options` plus
     excitation; default the Std MPC) and tabulate them."""
-    from tubempc import __version__
+    from tubempc._version import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
     data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,

@@ -83,7 +83,7 @@ def compute_metrics(log: pd.DataFrame, controller: str, scenario: Scenario, plan
                            speed_kmh=scenario.speed_kmh, mu=scenario.mu,
                            corridor=constraints.corridor,
                            yaw_rate_factor=constraints.yaw_rate_factor, plant=plant,
-                           severity=scenario.limit_fraction, diverged=diverged)
+                           severity=scenario.severity, diverged=diverged)
 
 
 def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube],

@@ -12,17 +12,19 @@ from tubempc.vehicle.params import VehicleParams
 
 
 def run(controller: str = "std", scenario: str = "dlc-80-0.85", *,
-        speed_kmh: float | None = None, mu: float | None = None, plant: str = DEFAULT_PLANT,
+        speed_kmh: float | None = None, mu: float | None = None,
+        severity: float | None = None, plant: str = DEFAULT_PLANT,
         plant_params: Mapping[str, float] | None = None,
         **controller_options: object) -> SimResult:
     """Simulate a registered controller (or `module:factory`) on a registered scenario.
 
-    `speed_kmh` / `mu` override the scenario (lane changes rescale); `plant` names the plant
+    `speed_kmh` / `mu` / `severity` override the scenario (the path rescales); `plant` names
+    the plant
     and `plant_params` overrides its vehicle parameters (Table I otherwise; the controller's
     model keeps its own); other keywords are the controller's options (for `std`: the fields
     of `MPCConfig`). Returns the log and metrics.
     """
-    task = get_scenario(scenario).with_overrides(speed_kmh=speed_kmh, mu=mu)
+    task = get_scenario(scenario).with_overrides(speed_kmh=speed_kmh, mu=mu, severity=severity)
     params = None if plant_params is None else VehicleParams().with_overrides(plant_params)
     return simulate(make_controller(controller, **controller_options), task,
                     plant=make_plant(plant, params))

@@ -1,8 +1,10 @@
-"""Scenario registry: the two evaluation double lane changes and the tuning scenarios.
+"""Scenario registry: the evaluation double lane changes and the tuning scenarios.
 
-Every path's peak lateral acceleration v_x^2 kappa_max is a fixed fraction of the plant's
-measured largest steady lateral acceleration at the scenario's mu, so overriding the speed or
-mu rescales the geometry and keeps the task's share of the friction limit.
+Every path's peak lateral acceleration v_x^2 kappa_max is the scenario's severity times the
+plant's measured largest steady lateral acceleration at the scenario's mu, so overriding the
+speed or mu rescales the geometry and keeps the task's share of the friction limit. Severity
+runs from 0.3 to 1.5: above 1.0 the path asks for more than the car can give in steady state,
+which is where graceful degradation is measured.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ MAX_LATERAL_ACCELERATION = {
     1.5: 9.8699,  # 0.671 mu g
 }
 LANE_OFFSET = 3.5  # [m] lateral offset of a lane change (centre to centre)
-MAX_LIMIT_FRACTION = 0.8  # tasks stay below this share of the measured limit
+SEVERITY_RANGE = (0.3, 1.5)  # [-] peak v^2 kappa as a share of the measured steady limit
 
 PathKind = Literal["dlc", "circle", "s-curve"]
 
@@ -60,15 +62,16 @@ class Scenario:
     kind: PathKind
     speed_kmh: float  # [km/h] reference speed held by the PID
     mu: float  # [-] road friction
-    limit_fraction: float  # [-] peak v^2 kappa as a share of the measured limit at mu
+    severity: float  # [-] peak v^2 kappa as a share of the measured steady limit at mu
     tuning: bool  # True: design choices may be made on it; False: evaluation only
     summary: str
 
     def __post_init__(self) -> None:
         check_positive(self.speed_kmh, "speed_kmh")
         check_mu(self.mu)
-        require(0 < self.limit_fraction <= MAX_LIMIT_FRACTION, "limit_fraction",
-                f"must lie in (0, {MAX_LIMIT_FRACTION}], got {self.limit_fraction}")
+        lo, hi = SEVERITY_RANGE
+        require(isinstance(self.severity, int | float) and lo <= self.severity <= hi,
+                "severity", f"must lie in [{lo}, {hi}], got {self.severity!r}")
 
     @property
     def v_x(self) -> float:
@@ -78,10 +81,10 @@ class Scenario:
     @property
     def a_lat_peak(self) -> float:
         """Peak path lateral acceleration v^2 kappa_max [m/s^2]."""
-        return self.limit_fraction * max_lateral_acceleration(self.mu)
+        return self.severity * max_lateral_acceleration(self.mu)
 
     def path(self) -> Path:
-        """The reference path, scaled to speed, mu and limit fraction."""
+        """The reference path, scaled to speed, mu and severity."""
         v, a = self.v_x, self.a_lat_peak
         if self.kind == "dlc":
             return double_lane_change(lane_change_length_for(v, a, LANE_OFFSET), hold_length=v,
@@ -93,7 +96,7 @@ class Scenario:
         return s_curve(a / v**2, wavelength=5.0 * v, lead_in=v, lead_out=3.0 * v, name=self.id)
 
     def describe(self) -> str:
-        """One line: id, use, speed, mu, fraction, geometry."""
+        """One line: id, use, speed, mu, severity, geometry."""
         use = "tuning" if self.tuning else "evaluation"
         path = self.path()
         geometry = f"path {path.length:.0f} m, peak a_y {self.a_lat_peak:.2f} m/s^2"
@@ -101,13 +104,15 @@ class Scenario:
             length = lane_change_length_for(self.v_x, self.a_lat_peak, LANE_OFFSET)
             geometry += f", lane change {LANE_OFFSET} m over {length:.1f} m, hold {self.v_x:.1f} m"
         return (f"{self.id:<22} {use:<10} {self.speed_kmh:5.0f} km/h  mu {self.mu:<4}  "
-                f"{self.limit_fraction:.0%} of limit  {geometry}  - {self.summary}")
+                f"severity {self.severity:.2f} (peak v^2 kappa {self.severity:.0%} of the steady "
+                f"limit)  {geometry}  - {self.summary}")
 
-    def with_overrides(self, speed_kmh: float | None = None, mu: float | None = None
-                       ) -> Scenario:
-        """The same task at another speed and/or friction, geometry rescaled."""
+    def with_overrides(self, speed_kmh: float | None = None, mu: float | None = None,
+                       severity: float | None = None) -> Scenario:
+        """The same task at another speed, friction and/or severity, geometry rescaled."""
         return replace(self, speed_kmh=self.speed_kmh if speed_kmh is None else speed_kmh,
-                       mu=self.mu if mu is None else mu)
+                       mu=self.mu if mu is None else mu,
+                       severity=self.severity if severity is None else severity)
 
 
 _REGISTRY: dict[str, Scenario] = {}
@@ -139,6 +144,15 @@ register(Scenario("dlc-80-0.85", "dlc", 80.0, 0.85, 0.7, False,
                   "paper's conventional condition (Table III)"))
 register(Scenario("dlc-100-0.3", "dlc", 100.0, 0.3, 0.8, False,
                   "paper's extreme condition (Table IV)"))
+# The paper's two conditions at the severity where our Std MPC's RMSE e_y equals the paper's
+# (9.70 cm, 33.15 cm): the paper's difficulty matched on the baseline alone, its geometry being
+# unknown. Derived by bisection (`python -m tubempc.experiments.difficulty`); a test checks
+# that the registered severities still give the paper's Std MPC error within 5 %.
+MATCHED_SCENARIOS = ("paper-80-0.85", "paper-100-0.3")
+register(Scenario("paper-80-0.85", "dlc", 80.0, 0.85, 0.8068, False,
+                  "paper's conventional condition, difficulty matched (Std MPC 9.70 cm)"))
+register(Scenario("paper-100-0.3", "dlc", 100.0, 0.3, 1.1959, False,
+                  "paper's extreme condition, difficulty matched (Std MPC 33.15 cm)"))
 # Two conditions away from the collection envelope's centre (90 km/h, mu 0.6), for the ablation
 # (docs/method.md); fixed before any ablation result was seen. Held out of the data like the
 # paper's two.
