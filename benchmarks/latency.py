@@ -256,9 +256,10 @@ def _checks(dnn: TubeDNNMPC, episodes: Episodes, problems: list[tuple], residual
         point = dnn.point_at(obs.v_x)
         fast = dnn.bounds(obs, point)
         plain = dnn.tightened_bounds(obs, point.tube)  # type: ignore[arg-type]
-        for a, b in zip(fast[:5], plain[:5], strict=True):
-            bound_err = max(bound_err, float(np.abs(np.asarray(a) - np.asarray(b)).max()))
-        bound_err = max(bound_err, float(fast[5] != plain[5]))
+        for name in ("u_lo", "u_hi", "y_lo", "y_hi", "du_max"):  # the arrays of QPBounds
+            bound_err = max(bound_err, float(np.abs(np.asarray(getattr(fast, name))
+                                                    - np.asarray(getattr(plain, name))).max()))
+        bound_err = max(bound_err, float(fast.floored != plain.floored))
     out = [
         _check("qp_workspace_vs_cold_daqp", cold_err, 1e-9,
                "dU, s: DAQP workspace (H factorised once) vs a fresh daqp.solve per step"),

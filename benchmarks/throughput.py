@@ -9,12 +9,12 @@ import numpy as np
 import torch
 
 from tubempc.control import make_controller
-from tubempc.learning.collect import Envelope, run_episodes, sample_episodes
 from tubempc.learning.config import TrainingConfig
-from tubempc.learning.dataset import episode_rows
-from tubempc.learning.network import train_residual_model
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import get_scenario
+from tubempc.training.collect import Envelope, run_episodes, sample_episodes
+from tubempc.training.dataset import episode_rows
+from tubempc.training.network import train_residual_model
 from tubempc.vehicle import VehicleParams
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.plant import Plant, initial_plant_state

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from tubempc.control import Observation
-from tubempc.control.std_mpc import SpeedPoint
+from tubempc.control.mpc import SpeedPoint
 from tubempc.control.tube_dnn import TubeDNNMPC
 from tubempc.learning.residual import filter_horizon, horizon_features
 
@@ -99,11 +99,12 @@ class TypicalTubeDNN:
             z = torch.from_numpy(((xi - self.xi_mean) / self.xi_std).astype(np.float32))
             w_hat = self.net(z).numpy().astype(np.float64) * self.w_std + self.w_mean
         self._w_f = filter_horizon(self._w_f, w_hat, ref.config.alpha)
-        u_lo, u_hi, y_lo, y_hi, du_max, _ = ref.tightened_bounds(obs, point.tube)  # type: ignore[arg-type]
+        b = ref.tightened_bounds(obs, point.tube)  # type: ignore[arg-type]
         problem, par, u, x = self._problem(point)
         for name, value in (("x0", obs.x), ("u_prev", obs.u_prev), ("W", self._w_f.ravel()),
-                            ("rho", obs.rho), ("u_lo", u_lo), ("u_hi", u_hi),
-                            ("y_lo", y_lo.ravel()), ("y_hi", y_hi.ravel()), ("du_max", du_max)):
+                            ("rho", obs.rho), ("u_lo", b.u_lo), ("u_hi", b.u_hi),
+                            ("y_lo", b.y_lo.ravel()), ("y_hi", b.y_hi.ravel()),
+                            ("du_max", b.du_max)):
             par[name].value = value
         problem.solve(solver=self.solver, warm_start=True, **self.options)
         if problem.status != cp.OPTIMAL:

@@ -7,11 +7,9 @@ import itertools
 import numpy as np
 import pytest
 
-from tubempc.control.condensed import (
-    MPCWeights,
-    build_condensed_qp,
-    lifted_matrices,
-)
+from tubempc.control.condensed import build_condensed_qp
+from tubempc.control.constraint_rows import QPBounds
+from tubempc.control.lifting import MPCWeights, lifted_matrices
 from tubempc.control.qp import QPStatus
 from tubempc.errors import InvalidInputError
 from tubempc.vehicle.nominal import NominalModel, TrackingState, nominal_model
@@ -99,7 +97,7 @@ def test_unconstrained_solution_equals_closed_form_and_brute_force(model: Nomina
     weights = MPCWeights(N_c=N_c)
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, weights)
     step = random_step(np.random.default_rng(4), weights.N_p)
-    sol = qp.solve(**step, **loose_bounds(weights.N_p, N_c))
+    sol = qp.solve(**step, bounds=QPBounds(**loose_bounds(weights.N_p, N_c)))
     assert sol.status is QPStatus.SOLVED and not sol.active.any()
 
     L = qp.lifted
@@ -123,8 +121,9 @@ def test_predicted_states_equal_simulation_of_the_inputs(model: NominalModel) ->
     """Independent check: x_pred against simulating the returned inputs; atol 1e-10."""
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, MPCWeights(N_c=6))
     step = random_step(np.random.default_rng(5), 10)
-    sol = qp.solve(**step, du_max=0.01, u_lo=np.full(6, -0.03), u_hi=np.full(6, 0.03),
-                   y_lo=np.full((10, 2), -INF), y_hi=np.full((10, 2), INF))
+    sol = qp.solve(**step, bounds=QPBounds(du_max=0.01, u_lo=np.full(6, -0.03),
+                                           u_hi=np.full(6, 0.03), y_lo=np.full((10, 2), -INF),
+                                           y_hi=np.full((10, 2), INF)))
     assert sol.status is QPStatus.SOLVED
     x_sim = simulate(model, step["x0"], held_inputs(step["u_prev"], sol.du, 10), step["w"],
                      step["rho"])
@@ -135,9 +134,9 @@ def test_slack_is_zero_when_the_corridor_is_met(model: NominalModel) -> None:
     """With an active input bound but a corridor the optimum meets, no slack (exactly 0 +- 1e-9)."""
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d)
     x0 = np.array([0.3, 0.0, 0.0, 0.0])
-    sol = qp.solve(x0, 0.0, None, np.zeros(10), du_max=0.005, u_lo=np.full(10, -0.5),
-                   u_hi=np.full(10, 0.5), y_lo=np.tile([-1.0, -1.0], (10, 1)),
-                   y_hi=np.tile([1.0, 1.0], (10, 1)))
+    sol = qp.solve(x0, 0.0, None, np.zeros(10), QPBounds(
+        du_max=0.005, u_lo=np.full(10, -0.5), u_hi=np.full(10, 0.5),
+        y_lo=np.tile([-1.0, -1.0], (10, 1)), y_hi=np.tile([1.0, 1.0], (10, 1))))
     assert sol.status is QPStatus.SOLVED
     np.testing.assert_allclose(sol.slack, 0.0, atol=1e-9)
     assert np.abs(sol.du).max() == pytest.approx(0.005, abs=1e-9)  # the rate bound is active
@@ -150,8 +149,9 @@ def test_slack_measures_the_violation_when_x0_is_outside(model: NominalModel) ->
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d)
     x0 = np.array([0.5, 0.0, 0.0, 0.0])
     y_hi = np.tile([0.2, 0.5], (10, 1))
-    sol = qp.solve(x0, 0.0, None, np.zeros(10), du_max=0.02, u_lo=np.full(10, -0.1),
-                   u_hi=np.full(10, 0.1), y_lo=-y_hi, y_hi=y_hi)
+    bounds = QPBounds(du_max=0.02, u_lo=np.full(10, -0.1), u_hi=np.full(10, 0.1), y_lo=-y_hi,
+                      y_hi=y_hi)
+    sol = qp.solve(x0, 0.0, None, np.zeros(10), bounds)
     assert sol.status is QPStatus.SOLVED
     violation = sol.x_pred[1:, E_Y] - 0.2
     assert sol.slack[0] > 0.25  # x_1 cannot move much in one step of 50 ms
@@ -160,8 +160,7 @@ def test_slack_measures_the_violation_when_x0_is_outside(model: NominalModel) ->
     np.testing.assert_allclose(sol.slack[1], 0.0, atol=1e-9)
     assert np.all(np.abs(sol.du) <= 0.02 + 1e-9) and np.all(np.abs(sol.u) <= 0.1 + 1e-9)
     assert sol.x_pred[-1, E_Y] < sol.x_pred[1, E_Y]  # heading back into the corridor
-    other = qp.solve(x0, 0.0, None, np.zeros(10), du_max=0.02, u_lo=np.full(10, -0.1),
-                     u_hi=np.full(10, 0.1), y_lo=-y_hi, y_hi=y_hi, solver="quadprog")
+    other = qp.solve(x0, 0.0, None, np.zeros(10), bounds, solver="quadprog")
     np.testing.assert_allclose(other.du, sol.du, atol=1e-6)
     np.testing.assert_allclose(other.slack, sol.slack, atol=1e-6)
 
@@ -169,13 +168,13 @@ def test_slack_measures_the_violation_when_x0_is_outside(model: NominalModel) ->
 def test_state_scale_normalises_the_slack(model: NominalModel) -> None:
     """s_c scale_c is the violation: doubling scale_c halves s_c (rtol 1e-6)."""
     x0 = np.array([0.5, 0.0, 0.0, 0.0])
-    bounds = dict(du_max=0.02, u_lo=np.full(10, -0.1), u_hi=np.full(10, 0.1),
-                  y_lo=np.tile([-0.2, -0.5], (10, 1)), y_hi=np.tile([0.2, 0.5], (10, 1)))
+    bounds = QPBounds(du_max=0.02, u_lo=np.full(10, -0.1), u_hi=np.full(10, 0.1),
+                      y_lo=np.tile([-0.2, -0.5], (10, 1)), y_hi=np.tile([0.2, 0.5], (10, 1)))
     slacks = []
     for scale in (1.0, 2.0):
         qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, state_scale=(scale, 1.0),
                                 slack_linear=1e5, slack_quadratic=1e-2)
-        slacks.append(qp.solve(x0, 0.0, None, np.zeros(10), **bounds).slack[0])
+        slacks.append(qp.solve(x0, 0.0, None, np.zeros(10), bounds).slack[0])
     assert slacks[1] == pytest.approx(slacks[0] / 2, rel=1e-4)
 
 
@@ -190,10 +189,10 @@ def test_daqp_agrees_with_quadprog_on_random_constrained_steps(model: NominalMod
         step["u_prev"] = rng.uniform(-u_max, u_max)  # keep the input bounds reachable
         width = rng.uniform(0.05, 0.6, 2)
         y_hi = np.tile(width, (10, 1))
-        bounds = dict(du_max=du_max, u_lo=np.full(8, -u_max), u_hi=np.full(8, u_max),
-                      y_lo=-y_hi, y_hi=y_hi)
-        a = qp.solve(**step, **bounds)
-        b = qp.solve(**step, **bounds, solver="quadprog")
+        bounds = QPBounds(du_max=du_max, u_lo=np.full(8, -u_max), u_hi=np.full(8, u_max),
+                          y_lo=-y_hi, y_hi=y_hi)
+        a = qp.solve(**step, bounds=bounds)
+        b = qp.solve(**step, bounds=bounds, solver="quadprog")
         assert a.status is QPStatus.SOLVED and b.status is QPStatus.SOLVED
         np.testing.assert_allclose(a.du, b.du, atol=1e-6)
         np.testing.assert_allclose(a.slack, b.slack, atol=1e-6)
@@ -247,9 +246,10 @@ def test_tiny_problem_matches_active_set_enumeration(model: NominalModel,
             cost = 0.5 * z @ Hs @ z + grad @ z
             if np.all(G @ z <= h + 1e-10) and cost < best:
                 z_ref, best = z, cost
-    sol = qp.solve(x0, u_prev, w, rho, du_max=du_max, u_lo=np.full(2, -u_lim),
-                   u_hi=np.full(2, u_lim), y_lo=np.full((3, 1), -e_lim),
-                   y_hi=np.full((3, 1), e_lim))
+    sol = qp.solve(x0, u_prev, w, rho, QPBounds(du_max=du_max, u_lo=np.full(2, -u_lim),
+                                                u_hi=np.full(2, u_lim),
+                                                y_lo=np.full((3, 1), -e_lim),
+                                                y_hi=np.full((3, 1), e_lim)))
     assert sol.status is QPStatus.SOLVED
     np.testing.assert_allclose(np.concatenate((sol.du, sol.slack)), z_ref, atol=1e-8)
     assert sol.slack[0] > 0 and sol.active.any()  # the case exercises the constraints
@@ -258,9 +258,9 @@ def test_tiny_problem_matches_active_set_enumeration(model: NominalModel,
 def test_infeasible_input_bounds_are_a_status(model: NominalModel) -> None:
     """u_prev = 0.3 rad out of reach of |u| <= 0.1 with |du| <= 0.01: INFEASIBLE, NaN arrays."""
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d)
-    sol = qp.solve(np.zeros(4), 0.3, None, np.zeros(10), du_max=0.01, u_lo=np.full(10, -0.1),
-                   u_hi=np.full(10, 0.1), y_lo=np.full((10, 2), -INF),
-                   y_hi=np.full((10, 2), INF))
+    sol = qp.solve(np.zeros(4), 0.3, None, np.zeros(10), QPBounds(
+        du_max=0.01, u_lo=np.full(10, -0.1), u_hi=np.full(10, 0.1),
+        y_lo=np.full((10, 2), -INF), y_hi=np.full((10, 2), INF)))
     assert sol.status is QPStatus.INFEASIBLE
     assert np.isnan(sol.du).all() and np.isnan(sol.x_pred).all()
 
@@ -275,19 +275,20 @@ def test_infeasible_input_bounds_are_a_status(model: NominalModel) -> None:
 def test_invalid_step_input_raises_naming_it(model: NominalModel, name: str,
                                              value: object) -> None:
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d)
-    args = dict(x0=np.zeros(4), u_prev=0.0, w=None, rho=np.zeros(10),
-                **loose_bounds(10, 10))
-    args[name] = value
+    args = dict(x0=np.zeros(4), u_prev=0.0, w=None, rho=np.zeros(10))
+    bounds = loose_bounds(10, 10)
+    (bounds if name in bounds else args)[name] = value
     with pytest.raises(InvalidInputError, match=f"^{name}:"):
-        qp.solve(**args)
+        qp.solve(**args, bounds=QPBounds(**bounds))
 
 
 def test_infinite_bounds_mean_absent(model: NominalModel) -> None:
     """+-inf bounds and du_max = inf give the unconstrained minimiser (atol 1e-9)."""
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d)
     step = random_step(np.random.default_rng(7), 10)
-    sol = qp.solve(**step, du_max=INF, u_lo=np.full(10, -INF), u_hi=np.full(10, INF),
-                   y_lo=np.full((10, 2), -INF), y_hi=np.full((10, 2), INF))
+    sol = qp.solve(**step, bounds=QPBounds(du_max=INF, u_lo=np.full(10, -INF),
+                                           u_hi=np.full(10, INF), y_lo=np.full((10, 2), -INF),
+                                           y_hi=np.full((10, 2), INF)))
     assert sol.status is QPStatus.SOLVED
     np.testing.assert_allclose(sol.du, qp.unconstrained_du(**step), atol=1e-9)
 
@@ -320,7 +321,7 @@ def test_ltv_condensing_equals_the_lti_qp_for_constant_matrices(model: NominalMo
     """solve_ltv with A_i = A', B_i = B' (any A', not the model's) and c_i = w_i + E rho_i
     equals the LTI QP built for (A', B', E): same increments, predictions and slack (1e-12),
     also with active state constraints, with and without the feedforward references."""
-    from tubempc.control.condensed import solve_ltv
+    from tubempc.control.ltv import solve_ltv
 
     rng = np.random.default_rng(7)
     A2 = model.A_d + 0.02 * rng.normal(size=(4, 4))
@@ -331,10 +332,10 @@ def test_ltv_condensing_equals_the_lti_qp_for_constant_matrices(model: NominalMo
         w, rho = rng.normal(size=(10, 4)) * 0.01, rng.normal(size=10) * 0.01
         du, u_hi = np.full(10, 0.03), np.full(10, 0.5)
         y_hi = np.tile([0.25, 0.2], (10, 1))
-        a = qp.solve(x0, 0.01, w, rho, du, -u_hi, u_hi, -y_hi, y_hi)
+        bounds = QPBounds(-u_hi, u_hi, -y_hi, y_hi, du)
+        a = qp.solve(x0, 0.01, w, rho, bounds)
         b = solve_ltv(qp, np.repeat(A2[None], 10, 0), np.repeat(B2[:, 0][None], 10, 0),
-                      w + rho[:, None] * model.E_d[:, 0], x0, 0.01, du, -u_hi, u_hi, -y_hi,
-                      y_hi, rho)
+                      w + rho[:, None] * model.E_d[:, 0], x0, 0.01, bounds, rho)
         assert a.status == b.status == QPStatus.SOLVED
         np.testing.assert_allclose(b.du, a.du, atol=1e-12)
         np.testing.assert_allclose(b.x_pred, a.x_pred, atol=1e-12)
@@ -342,7 +343,7 @@ def test_ltv_condensing_equals_the_lti_qp_for_constant_matrices(model: NominalMo
 
 
 def test_ltv_prediction_equals_stepping_the_time_varying_model(model: NominalModel) -> None:
-    from tubempc.control.condensed import solve_ltv
+    from tubempc.control.ltv import solve_ltv
 
     rng = np.random.default_rng(8)
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d)
@@ -350,8 +351,8 @@ def test_ltv_prediction_equals_stepping_the_time_varying_model(model: NominalMod
     B = model.B_d[:, 0] + 0.1 * rng.normal(size=(10, 4))
     c = 0.01 * rng.normal(size=(10, 4))
     x0, inf = np.array([0.1, 0.0, 0.05, 0.0]), np.full((10, 2), INF)
-    sol = solve_ltv(qp, A, B, c, x0, 0.0, np.full(10, 0.03), np.full(10, -0.5),
-                    np.full(10, 0.5), -inf, inf)
+    sol = solve_ltv(qp, A, B, c, x0, 0.0,
+                    QPBounds(np.full(10, -0.5), np.full(10, 0.5), -inf, inf, np.full(10, 0.03)))
     x = x0
     for i in range(10):
         x = A[i] @ x + B[i] * sol.u[i] + c[i]
@@ -364,7 +365,7 @@ def test_feedforward_cost_equals_least_squares_on_the_simulated_reference_cost(
     sum_i Q0 (y_i - y_ref,i)^2 + R_u (u_i - g_u rho_i)^2 + R_du du_i^2 (y_ref = [0, g_ephi,
     g_vy] rho)
     equals the QP's unconstrained solution; the gains hold the model in equilibrium."""
-    from tubempc.control.condensed import steady_state_gains
+    from tubempc.control.lifting import steady_state_gains
 
     g_u, g_ephi, g_vy = steady_state_gains(model.A_d, model.B_d, model.E_d)
     rho0 = 0.01
@@ -372,7 +373,7 @@ def test_feedforward_cost_equals_least_squares_on_the_simulated_reference_cost(
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, weights, feedforward=True)
     assert qp.feedforward == (g_u, g_ephi, g_vy)
     step = random_step(np.random.default_rng(9), weights.N_p)
-    sol = qp.solve(**step, **loose_bounds(weights.N_p, weights.N_c))
+    sol = qp.solve(**step, bounds=QPBounds(**loose_bounds(weights.N_p, weights.N_c)))
     assert sol.status is QPStatus.SOLVED
 
     def residual(du):

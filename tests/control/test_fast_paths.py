@@ -8,7 +8,7 @@ import pytest
 from tubempc.control import Observation, make_controller
 from tubempc.control.bound import bound_from_samples
 from tubempc.control.qp import DAQP_INF, DAQPWorkspace, QPStatus, solve_qp_stacked
-from tubempc.control.tube import TubeMPC, TubeMPCConfig
+from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
 from tubempc.learning.residual import (
     filter_horizon,
     horizon_features,
@@ -17,6 +17,8 @@ from tubempc.learning.residual import (
 )
 from tubempc.vehicle import VehicleParams
 from tubempc.vehicle.nominal import NominalSettings
+
+ARRAY_FIELDS = ("u_lo", "u_hi", "y_lo", "y_hi", "du_max")  # of QPBounds
 
 
 def _random_qp(rng, n, m):
@@ -81,29 +83,28 @@ def test_absent_sides_at_daqp_infinity_are_absent():
 def test_cached_bounds_equal_the_plain_ones(name):
     ctrl = make_controller(name)
     for v, mu in ((16.7, 0.3), (22.2, 0.85), (33.3, 1.0), (27.8, 0.2)):
-        obs = Observation(np.zeros(4), v, mu, np.zeros(10), 0.0)
+        obs = Observation(np.zeros(4), v, mu, np.zeros(10), 0.0, 0.0)
         point = ctrl.point_at(v)
         fast = ctrl.bounds(obs, point)
         if name == "tube":
             plain = ctrl.tightened_bounds(obs, point.tube)
         else:
-            u_lo, u_hi, y_lo, y_hi, du = ctrl.nominal_bounds(obs)
-            plain = (u_lo, u_hi, y_lo, y_hi, np.full(10, du), False)
-        for a, b in zip(fast[:5], plain[:5], strict=True):
-            np.testing.assert_array_equal(a, b)
-        assert fast[5] == plain[5]
+            plain = ctrl.nominal_bounds(obs)
+        for field in ARRAY_FIELDS:
+            np.testing.assert_array_equal(getattr(fast, field), getattr(plain, field))
+        assert fast.floored == plain.floored
 
 
 def test_cached_bounds_keep_the_floor_and_the_exhausted_corridor():
     big = bound_from_samples("W_phys", np.tile([0.2, 0.0084, 0.55, 0.29], (5, 1)),
                              NominalSettings(), VehicleParams(), {"test": True})
     ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max"))
-    obs = Observation(np.zeros(4), 22.2, 0.85, np.zeros(10), 0.0)
+    obs = Observation(np.zeros(4), 22.2, 0.85, np.zeros(10), 0.0, 0.0)
     point = ctrl.point_at(22.2)
     fast, plain = ctrl.bounds(obs, point), ctrl.tightened_bounds(obs, point.tube)
-    assert fast[5] and plain[5] and fast[3][-1, 0] == 0.0
-    for a, b in zip(fast[:5], plain[:5], strict=True):
-        np.testing.assert_array_equal(a, b)
+    assert fast.floored and plain.floored and fast.y_hi[-1, 0] == 0.0
+    for field in ARRAY_FIELDS:
+        np.testing.assert_array_equal(getattr(fast, field), getattr(plain, field))
 
 
 def test_prepare_builds_the_band_and_points_are_reused():

@@ -18,7 +18,7 @@ def _steady_offset(R_u, feedforward=False):
     model = ctrl.nominal.model(V, ctrl.params)
     x, u = np.zeros(4), 0.0
     for _ in range(400):
-        u = ctrl.step(Observation(x, V, 0.85, np.full(10, RHO), u)).steering
+        u = ctrl.step(Observation(x, V, 0.85, np.full(10, RHO), u, 0.0)).steering
         x = model.A_d @ x + model.B_d[:, 0] * u + model.E_d[:, 0] * RHO
     return x[0]
 
@@ -42,7 +42,7 @@ def test_unknown_option_is_refused_by_name():
 
 def test_solver_failure_falls_back_to_shifted_plan_then_hold(monkeypatch):
     ctrl = make_controller("std")
-    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.zeros(10), 0.0)
+    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.zeros(10), 0.0, 0.0)
     first = ctrl.step(obs)
     assert first.diagnostics.fallback == Fallback.NONE
     plan = ctrl._plan.u.copy()

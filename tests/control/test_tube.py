@@ -11,8 +11,10 @@ from tubempc.control import Fallback, Observation, make_controller
 from tubempc.control.bound import bound_from_samples, default_w_phys_path, load_bound
 from tubempc.control.condensed import CondensedQP
 from tubempc.control.lqr import dlqr
+from tubempc.control.mpc import CONSTRAINED_STATES
 from tubempc.control.qp import QPStatus
-from tubempc.control.tube import LQRWeights, TubeMPC, TubeMPCConfig, build_tube
+from tubempc.control.tube import LQRWeights, build_tube
+from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
 from tubempc.control.zonotope import box_tube_support
 from tubempc.errors import InvalidInputError
 from tubempc.vehicle import VehicleParams, nominal_model
@@ -42,7 +44,8 @@ def test_margins_equal_vertex_enumeration_4d():
     m = nominal_model(V)
     w_bar = np.array([[0.02, 0.001, 0.03, 0.01], [0.01, 0.002, 0.02, 0.02],
                       [0.03, 0.0005, 0.01, 0.015]])
-    tube = build_tube(m.A_d, m.B_d, w_bar, LQRWeights(R=10.0), N_c=3)
+    tube = build_tube(m.A_d, m.B_d, w_bar, LQRWeights(R=10.0), N_c=3,
+                      constrained_states=CONSTRAINED_STATES)
     X = _error_vertices(tube.A_K, w_bar)
     k = tube.K[0]
     for i in range(1, 4):
@@ -61,7 +64,8 @@ def test_held_last_input_takes_the_largest_margin_of_its_steps():
     max |K x~_1| and max |K x~_2| over all vertex sequences; rtol 1e-12."""
     m = nominal_model(V)
     w_bar = np.array([[0.02, 0.001, 0.03, 0.01]] * 3)
-    tube = build_tube(m.A_d, m.B_d, w_bar, LQRWeights(R=10.0), N_c=2)
+    tube = build_tube(m.A_d, m.B_d, w_bar, LQRWeights(R=10.0), N_c=2,
+                      constrained_states=CONSTRAINED_STATES)
     X = _error_vertices(tube.A_K, w_bar)
     k = tube.K[0]
     assert tube.input_margin[0] == 0.0
@@ -74,7 +78,8 @@ def test_margins_equal_closed_form_for_a_constant_box_2d_and_4d():
     (lateral position and velocity of a double integrator) and on the vehicle; rtol 1e-12."""
     m = nominal_model(V)
     w = np.array([0.04, 0.0005, 0.02, 0.007])
-    tube = build_tube(m.A_d, m.B_d, np.tile(w, (10, 1)), LQRWeights(), N_c=10)
+    tube = build_tube(m.A_d, m.B_d, np.tile(w, (10, 1)), LQRWeights(), N_c=10,
+                      constrained_states=CONSTRAINED_STATES)
     for i in range(1, 11):
         powers = [np.linalg.matrix_power(tube.A_K, j) for j in range(i)]
         for c, state in enumerate((0, 3)):
@@ -100,7 +105,8 @@ def test_sampled_error_trajectories_stay_in_the_tube():
     margins (support functions are exact upper bounds; tolerance 1e-12)."""
     m = nominal_model(100 / 3.6)
     w = np.array([0.04, 0.0005, 0.02, 0.007])
-    tube = build_tube(m.A_d, m.B_d, np.tile(w, (10, 1)), LQRWeights(), N_c=10)
+    tube = build_tube(m.A_d, m.B_d, np.tile(w, (10, 1)), LQRWeights(), N_c=10,
+                      constrained_states=CONSTRAINED_STATES)
     rng = np.random.default_rng(3)
     for _ in range(1000):
         x = np.zeros(4)
@@ -117,7 +123,8 @@ def test_gain_is_schur_stable_and_matches_the_dare():
 
     m = nominal_model(V)
     weights = LQRWeights()
-    tube = build_tube(m.A_d, m.B_d, np.zeros((10, 4)), weights, N_c=10)
+    tube = build_tube(m.A_d, m.B_d, np.zeros((10, 4)), weights, N_c=10,
+                      constrained_states=CONSTRAINED_STATES)
     P = scipy.linalg.solve_discrete_are(m.A_d, m.B_d, np.diag(weights.Q), [[weights.R]])
     K = -np.linalg.solve(weights.R + m.B_d.T @ P @ m.B_d, m.B_d.T @ P @ m.A_d)
     np.testing.assert_allclose(tube.K, K, rtol=1e-9)
@@ -131,9 +138,10 @@ def _bound(w_row, nominal=NominalSettings(), params=VehicleParams()):
 
 def test_tightened_bounds_subtract_the_margins():
     ctrl = make_controller("tube")
-    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0)
+    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0, 0.0)
     tube = ctrl.tube_at(V)
-    u_lo, u_hi, y_lo, y_hi, du, floored = ctrl.tightened_bounds(obs, tube)
+    b = ctrl.tightened_bounds(obs, tube)
+    u_lo, u_hi, y_lo, y_hi, du, floored = b.u_lo, b.u_hi, b.y_lo, b.y_hi, b.du_max, b.floored
     c = ctrl.config.constraints
     np.testing.assert_allclose(y_hi[:, 0], np.maximum(c.corridor - tube.state_margin[:, 0], 0))
     np.testing.assert_allclose(y_hi[:, 1], np.maximum(
@@ -146,8 +154,9 @@ def test_tightened_bounds_subtract_the_margins():
 def test_a_huge_bound_floors_the_input_authority_and_says_so():
     big = _bound([0.2, 0.0084, 0.55, 0.29])  # the scratch prototype's componentwise max
     ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max"))
-    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0)
-    _, u_hi, _, y_hi, du, floored = ctrl.tightened_bounds(obs, ctrl.tube_at(V))
+    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0, 0.0)
+    b = ctrl.tightened_bounds(obs, ctrl.tube_at(V))
+    u_hi, y_hi, du, floored = b.u_hi, b.y_hi, b.du_max, b.floored
     assert floored and (u_hi >= 0.05 - 1e-12).all() and (du >= 0.003 - 1e-12).all()
     assert y_hi[-1, 0] == 0.0  # the corridor is exhausted at i = N_p
     cmd = ctrl.step(obs)
@@ -156,7 +165,7 @@ def test_a_huge_bound_floors_the_input_authority_and_says_so():
 
 def test_solver_failure_falls_back_to_corrected_shifted_plan_then_feedback(monkeypatch):
     ctrl = make_controller("tube")
-    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.full(10, 0.002), 0.0)
+    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.full(10, 0.002), 0.0, 0.0)
     assert ctrl.step(obs).diagnostics.fallback == Fallback.NONE
     plan = ctrl._plan
     real = CondensedQP.solve
@@ -165,7 +174,7 @@ def test_solver_failure_falls_back_to_corrected_shifted_plan_then_feedback(monke
         return replace(real(self, *args, **kwargs), status=QPStatus.FAILED)
 
     monkeypatch.setattr(CondensedQP, "solve", failing)
-    moved = Observation(np.array([0.25, 0.01, 0.1, 0.02]), V, 0.85, np.full(10, 0.002), 0.0)
+    moved = Observation(np.array([0.25, 0.01, 0.1, 0.02]), V, 0.85, np.full(10, 0.002), 0.0, 0.0)
     cmds = [ctrl.step(moved) for _ in range(plan.u.size)]
     K = ctrl.tube_at(V).K[0]
     for age, cmd in enumerate(cmds[:-1], start=1):

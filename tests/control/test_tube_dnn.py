@@ -4,16 +4,17 @@ import numpy as np
 import pytest
 
 from tubempc.control import Fallback, Observation, make_controller
+from tubempc.control.bound import w_err_of
 from tubempc.errors import InvalidInputError
-from tubempc.learning.pipeline import w_err_of
 from tubempc.learning.residual import filter_horizon, horizon_features
 from tubempc.vehicle import NominalSettings
+from tubempc.vehicle.speed_grid import grid_speed
 
 V = 90 / 3.6
 
 
 def _obs(x, u_prev=0.0):
-    return Observation(np.asarray(x, dtype=float), V, 0.6, np.full(10, 0.003), u_prev)
+    return Observation(np.asarray(x, dtype=float), V, 0.6, np.full(10, 0.003), u_prev, 0.0)
 
 
 def test_residual_sequence_is_the_filtered_network_along_the_shifted_plan(small_model_file):
@@ -33,8 +34,7 @@ def test_residual_sequence_is_the_filtered_network_along_the_shifted_plan(small_
     ctrl.step(second)
     np.testing.assert_allclose(ctrl._w_f, W, atol=1e-12)
     qp, tube = ctrl.qp_at(V), ctrl.tube_at(V)
-    u_lo, u_hi, y_lo, y_hi, du, _ = ctrl.tightened_bounds(second, tube)
-    sol = qp.solve(second.x, second.u_prev, W, second.rho, du, u_lo, u_hi, y_lo, y_hi)
+    sol = qp.solve(second.x, second.u_prev, W, second.rho, ctrl.tightened_bounds(second, tube))
     np.testing.assert_allclose(ctrl._plan.u, sol.u, atol=1e-12)
 
 
@@ -166,8 +166,7 @@ def test_iteration_reaches_a_fixed_point(small_model_file):
     xi = horizon_features(second.x, plan.x_pred, plan.u, 0, second.u_prev, V, 0.6, 10)
     w = filter_horizon(previous, model.predict32(xi), ctrl.config.alpha)
     point = ctrl.point_at(V)
-    u_lo, u_hi, y_lo, y_hi, du, _ = ctrl.bounds(second, point)
-    again = point.qp.solve(second.x, second.u_prev, w, second.rho, du, u_lo, u_hi, y_lo, y_hi)
+    again = point.qp.solve(second.x, second.u_prev, w, second.rho, ctrl.bounds(second, point))
     assert again.status == QPStatus.SOLVED
     np.testing.assert_allclose(again.u, plan.u, atol=1e-8)
 
@@ -194,7 +193,7 @@ def test_linearised_plan_follows_the_network_linearised_by_finite_differences(sm
     plan, alpha = ctrl._plan, ctrl.config.alpha
     xi = horizon_features(second.x, prev_plan.x_pred, prev_plan.u, 1, second.u_prev, V, 0.6, 10)
     w_f = filter_horizon(previous, model.predict32(xi), alpha)
-    m = ctrl.nominal.model(round(V / 0.05) * 0.05, ctrl.params)
+    m = ctrl.nominal.model(grid_speed(V, ctrl.config.speed_grid), ctrl.params)
     x = second.x.copy()
     for i in range(10):
         d = np.concatenate((x - xi[i, :4], [plan.u[i] - xi[i, 4]], [0.0, 0.0]))
@@ -210,12 +209,12 @@ def test_non_finite_observation_is_refused_before_the_filter_moves(small_model_f
     ctrl.step(_obs([0.1, 0.0, 0.0, 0.0]))
     w_f = ctrl._w_f.copy()
     for bad in (_obs([np.nan, 0.0, 0.0, 0.0]), Observation(np.zeros(4), V, np.nan,
-                                                            np.zeros(10), 0.0)):
+                                                            np.zeros(10), 0.0, 0.0)):
         with pytest.raises(InvalidInputError):
             ctrl.step(bad)
         np.testing.assert_array_equal(ctrl._w_f, w_f)
     with pytest.raises(InvalidInputError, match="v_x"):
-        make_controller("std").step(Observation(np.zeros(4), np.nan, 0.6, np.zeros(10), 0.0))
+        make_controller("std").step(Observation(np.zeros(4), np.nan, 0.6, np.zeros(10), 0.0, 0.0))
     with pytest.raises(InvalidInputError, match="solver"):
         make_controller("tube-dnn", model_file=small_model_file[0], linearise=True,
                         solver="quadprog")
@@ -229,7 +228,7 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
     paper = make_controller("tube-dnn-paper", model_file=path)
     dnn = make_controller("tube-dnn", model_file=path)
     assert paper.name == "tube-dnn-paper"
-    obs = Observation(np.array([0.1, 0.01, 0.05, 0.02]), 22.0, 0.85, np.full(10, 0.002), 0.0)
+    obs = Observation(np.array([0.1, 0.01, 0.05, 0.02]), 22.0, 0.85, np.full(10, 0.002), 0.0, 0.0)
     for _ in range(3):  # the same commands and plans, step after step
         a, b = paper.step(obs), dnn.step(obs)
         assert a.steering == b.steering

@@ -54,7 +54,7 @@ def test_second_run_reuses_every_stage(quick_run, capsys):
 
 
 def test_a_failing_stage_leaves_no_artefact_and_the_next_run_completes(tmp_path, monkeypatch):
-    import tubempc.learning.pipeline as pipeline
+    import tubempc.training.pipeline as pipeline
 
     def broken(*args, **kwargs):
         raise RuntimeError("interrupted")

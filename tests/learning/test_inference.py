@@ -9,7 +9,7 @@ import torch
 
 from tubempc.errors import InvalidInputError
 from tubempc.learning import ResidualModel
-from tubempc.learning.network import build_mlp
+from tubempc.training.network import build_mlp
 
 
 def _torch_reference(model: ResidualModel, xi: np.ndarray, dtype: torch.dtype) -> np.ndarray:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from tubempc.errors import InvalidInputError, require
+from tubempc.learning.inference import ResidualModel
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -170,3 +171,14 @@ def default_w_phys_path() -> Path:
     """The W_phys file shipped in the package data (made by `tubempc bound`)."""
     return Path(str(resources.files("tubempc") / "data" / DEFAULT_W_PHYS))
 
+
+
+W_ERR_KEY = "w_err_bound"  # provenance key of a model file holding every W_err statistic
+
+
+def w_err_of(model: ResidualModel, source: str) -> DisturbanceBound:
+    """The W_err bound (every statistic) stored in a model file's provenance."""
+    doc = model.info.provenance.get(W_ERR_KEY)
+    if doc is None:
+        raise InvalidInputError(f"{source}: has no W_err (train it with 'tubempc train')")
+    return bound_from_doc(doc, f"{source} (W_err)")

@@ -1,4 +1,5 @@
-"""The tube of Sec. IV (Eq. 11-13) and the Tube-MPC baseline (middle column of Tables III-IV).
+"""The tube of Sec. IV (Eq. 11-13): the ancillary gain, the reachable sets of the error and the
+margins they take off the constraints, per speed.
 
 Error dynamics x~_{i+1} = A_K x~_i + w~_i (Eq. 11 with the ancillary law u = u_bar + K x~,
 A_K = A_d + B_d K, Eq. 12), w~_i in the box W_i = <0, diag(w_bar_i)>. From x~_0 = 0 (the nominal
@@ -17,31 +18,22 @@ with generators G_i = [A_K G_{i-1}, diag(w_bar_{i-1})]. Every margin below is th
   du_bar_j + K (x~_j - x~_{j-1}); j = 0 is exact (x~_0 = 0 and u_prev is known). With
   N_c < N_p the increments K (x~_j - x~_{j-1}) of the held input, j >= N_c, are not covered
   (the default N_c = N_p has none).
+
+The Tube-MPC that applies these margins is `control.tube_mpc`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from tubempc.control.bound import (
-    STATISTICS,
-    DisturbanceBound,
-    default_w_phys_path,
-    load_bound,
-)
-from tubempc.control.interface import Command, Fallback, Observation
 from tubempc.control.lqr import dlqr
-from tubempc.control.qp import QPStatus
-from tubempc.control.std_mpc import CONSTRAINED_STATES, CondensedMPC, MPCConfig, SpeedPoint
 from tubempc.control.zonotope import Zonotope
 from tubempc.errors import require
 from tubempc.vehicle.nominal import N_X
-
-DEFAULT_STATISTIC = "q90"  # chosen on the tuning scenarios (docs/method.md)
 
 
 @dataclass(frozen=True)
@@ -75,8 +67,9 @@ class Tube:
 
 
 def build_tube(A_d: np.ndarray, B_d: np.ndarray, w_bar: np.ndarray, weights: LQRWeights,
-               N_c: int, constrained_states: tuple[int, ...] = CONSTRAINED_STATES) -> Tube:
-    """K, A_K and the tube of one speed for the boxes `w_bar` (N_p, 4) [units of x per step]."""
+               N_c: int, constrained_states: Sequence[int]) -> Tube:
+    """K, A_K and the tube of one speed for the boxes `w_bar` (N_p, 4) [units of x per step];
+    the state margins along the states `constrained_states` (indices of x, n_c of them)."""
     w_bar = np.asarray(w_bar, dtype=np.float64)
     N_p = w_bar.shape[0]
     require(w_bar.ndim == 2 and w_bar.shape[1] == N_X and bool((w_bar >= 0).all()), "w_bar",
@@ -103,99 +96,3 @@ def build_tube(A_d: np.ndarray, B_d: np.ndarray, w_bar: np.ndarray, weights: LQR
         a.setflags(write=False)
     return Tube(K, A_K, sets, state_margin, input_margin, rate_margin, half_width)
 
-
-@dataclass(frozen=True, kw_only=True)
-class TubeMPCConfig(MPCConfig):
-    """`MPCConfig` plus the tube: the disturbance bound, its statistic, the LQR weights and
-    the authority floor."""
-
-    bound: DisturbanceBound  # W_phys (Tube-MPC) or W_err (Tube-DNN-MPC)
-    statistic: str = DEFAULT_STATISTIC  # which of the bound's statistics sizes the box
-    lqr: LQRWeights = field(default_factory=LQRWeights)
-    min_authority: float = 0.1  # [-] tightened input / increment bounds keep this share
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        require(self.statistic in STATISTICS, "statistic",
-                f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
-        require(0.0 < self.min_authority < 1.0, "min_authority",
-                f"must lie in (0, 1), got {self.min_authority!r}")
-        self.bound.check_settings(self.nominal, self.params)
-
-    def w_bar(self) -> np.ndarray:
-        """The boxes of the horizon steps i = 0..N_p-1, (N_p, 4)."""
-        return self.bound.horizon(self.statistic, self.weights.N_p)
-
-
-class TubeMPC(CondensedMPC):
-    """Tube-MPC: the nominal QP with constraints tightened by the tube of a fixed box W,
-    u_k = u_bar*_k + K (x_k - x_bar_k) with x_bar_k = x_k (so u_k = u_bar*_k), Sec. IV."""
-
-    name = "tube"
-
-    def __init__(self, config: TubeMPCConfig) -> None:
-        super().__init__(config)
-        self.config: TubeMPCConfig = config
-        self._w_bar = config.w_bar()
-
-    def tube_at(self, v_x: float) -> Tube:
-        """The tube at `v_x` rounded to the speed grid (cached with the QP)."""
-        return self.point_at(v_x).tube  # type: ignore[return-value]  # never None here
-
-    def _build_point(self, v_x: float) -> SpeedPoint:
-        model = self.nominal.model(v_x, self.params)
-        tube = build_tube(model.A_d, model.B_d, self._w_bar, self.config.lqr,
-                          self.config.weights.N_c)
-        u_t, du_t, floored = self._input_tightening(tube)
-        for a in (u_t, du_t):
-            a.setflags(write=False)
-        u_lo = -u_t
-        u_lo.setflags(write=False)
-        return SpeedPoint(self._build_qp(v_x), u_lo, u_t, du_t, tube.state_margin, floored,
-                          tube)
-
-    def _input_tightening(self, tube: Tube) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Steering and increment bounds tightened by `tube`, held at the `min_authority`
-        floor, and whether one was."""
-        p, floor = self.params, self.config.min_authority
-        u_max, du_max = p.delta_max, p.delta_rate_max * self.nominal.Ts
-        u_t, du_t = u_max - tube.input_margin, du_max - tube.rate_margin
-        floored = bool((u_t < floor * u_max).any() or (du_t < floor * du_max).any())
-        return np.maximum(u_t, floor * u_max), np.maximum(du_t, floor * du_max), floored
-
-    def tightened_bounds(self, obs: Observation, tube: Tube
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                    np.ndarray, bool]:
-        """u_lo, u_hi, y_lo, y_hi, du_max tightened by `tube` (Pontryagin differences), and
-        whether an input or increment bound hit the `min_authority` floor (then the robust
-        argument does not hold at that step). An exhausted state corridor becomes the single
-        point 0, which the softened QP meets with slack. The plain computation; `bounds` is the
-        cached one the steps use."""
-        _, _, _, y_hi, _ = self.nominal_bounds(obs)
-        y_hi = np.maximum(y_hi - tube.state_margin, 0.0)
-        u_t, du_t, floored = self._input_tightening(tube)
-        return -u_t, u_t, -y_hi, y_hi, du_t, floored
-
-    def step(self, obs: Observation) -> Command:
-        """One Tube-MPC step (no residual)."""
-        return self.solve_tube(obs, None)
-
-    def solve_tube(self, obs: Observation, w: np.ndarray | None) -> Command:
-        """Solve the tightened QP from x_bar_k = x_k with the residual sequence `w` (N_p, 4)
-        or None; on failure the shifted plan plus K (x_k - x_bar_{k|k-1}), then u = K x_k."""
-        point = self.point_at(obs.v_x)
-        u_lo, u_hi, y_lo, y_hi, du_max, floored = self.bounds(obs, point)
-        sol = point.qp.solve(obs.x, obs.u_prev, w, obs.rho, du_max, u_lo, u_hi, y_lo, y_hi,
-                             self.config.solver)
-        if sol.status == QPStatus.SOLVED:  # the feedback fallback is not needed
-            return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None, floored)
-        K = point.tube.K  # type: ignore[union-attr]
-        feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max, self.params.delta_max))
-        return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, K, floored)
-
-
-def make_tube_mpc(w_phys_file: str | Path | None = None, **options: object) -> TubeMPC:
-    """Factory for the registry: W_phys from `w_phys_file` (default: the packaged file);
-    other options are `TubeMPCConfig` fields (e.g. `statistic`, `lqr`)."""
-    path = default_w_phys_path() if w_phys_file is None else Path(w_phys_file)
-    return TubeMPC(TubeMPCConfig.from_options(bound=load_bound(path), **options))

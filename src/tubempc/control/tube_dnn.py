@@ -17,22 +17,20 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc.control.condensed import MPCSolution, solve_ltv
+from tubempc.control.bound import w_err_of
+from tubempc.control.condensed import MPCSolution
+from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.interface import Command, Fallback, Observation
+from tubempc.control.ltv import solve_ltv
+from tubempc.control.mpc import SpeedPoint
 from tubempc.control.qp import QPStatus
-from tubempc.control.std_mpc import SpeedPoint
-from tubempc.control.tube import TubeMPC, TubeMPCConfig
+from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.features import N_FEATURES, Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.learning.model_file import check_compatible, load_model
-from tubempc.learning.pipeline import w_err_of
-from tubempc.learning.residual import (
-    filter_horizon,
-    horizon_features,
-    residual_sequence_kernel,
-)
+from tubempc.learning.residual import filter_horizon, horizon_features, residual_sequence_kernel
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -113,7 +111,7 @@ class TubeDNNMPC(TubeMPC):
         if cfg.iterations == 1 and not cfg.linearise:  # the paper's step
             return self.solve_tube(obs, self.residual_sequence(obs))
         point = self.point_at(obs.v_x)
-        u_lo, u_hi, y_lo, y_hi, du_max, floored = self.bounds(obs, point)
+        bounds = self.bounds(obs, point)
         previous, plan, age = self._w_f, self._plan, self._plan_age + 1
         ref_x = None if plan is None else plan.x_pred
         ref_u = None if plan is None else plan.u
@@ -123,10 +121,9 @@ class TubeDNNMPC(TubeMPC):
                                   cfg.weights.N_p)
             w_f = filter_horizon(previous, cfg.model.predict32(xi), cfg.alpha)
             if cfg.linearise:
-                new = self._solve_linearised(point, obs, xi, w_f, du_max, u_lo, u_hi, y_lo, y_hi)
+                new = self._solve_linearised(point, obs, xi, w_f, bounds)
             else:
-                new = point.qp.solve(obs.x, obs.u_prev, w_f, obs.rho, du_max, u_lo, u_hi, y_lo,
-                                     y_hi, cfg.solver)
+                new = point.qp.solve(obs.x, obs.u_prev, w_f, obs.rho, bounds, cfg.solver)
             if new.status != QPStatus.SOLVED:
                 break  # keep the last solved iterate (or fall back if there is none)
             moved = math.inf if sol is None else float(np.abs(new.u - sol.u).max())
@@ -139,12 +136,13 @@ class TubeDNNMPC(TubeMPC):
             K = point.tube.K  # type: ignore[union-attr]
             feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max,
                                      self.params.delta_max))
-            return self.solve_or_fall_back(new, obs, feedback, Fallback.FEEDBACK, K, floored)
-        return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None, floored)
+            return self.solve_or_fall_back(new, obs, feedback, Fallback.FEEDBACK, K,
+                                           bounds.floored)
+        return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
+                                       bounds.floored)
 
     def _solve_linearised(self, point: SpeedPoint, obs: Observation, xi: np.ndarray,
-                          w_f: np.ndarray, du_max: np.ndarray, u_lo: np.ndarray,
-                          u_hi: np.ndarray, y_lo: np.ndarray, y_hi: np.ndarray) -> MPCSolution:
+                          w_f: np.ndarray, bounds: QPBounds) -> MPCSolution:
         """The QP with w_f,i(x, u) ~ w_f,i + (1 - alpha) J_i [x - x_bar_i; u - u_bar_i] along the
         features xi (only the new prediction's share (1 - alpha) of Eq. 9 depends on the plan):
         A_i = A_d + (1 - alpha) dw/dx, B_i = B_d + (1 - alpha) dw/du."""
@@ -157,7 +155,7 @@ class TubeDNNMPC(TubeMPC):
         c_seq = (w_f + obs.rho[:, None] * Lf.Ecal[:N_X, 0]
                  - np.einsum("ijk,ik->ij", J_x, xi[:, :N_X]) - J_u * xi[:, Feature.DELTA_F, None])
         return solve_ltv(point.qp, A_seq, B_seq, c_seq, np.asarray(obs.x, dtype=np.float64),
-                         float(obs.u_prev), du_max, u_lo, u_hi, y_lo, y_hi, obs.rho)
+                         float(obs.u_prev), bounds, obs.rho)
 
 
 def default_model_path() -> Path:

@@ -30,6 +30,7 @@ from tubempc.learning.config import TrainingConfig
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, scenarios
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
+from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
 
 log = logging.getLogger(__name__)
 
@@ -147,9 +148,9 @@ def _retrain_config(inputs: Inputs) -> TrainingConfig:
 
 def _train_stage(inputs: Inputs, name: str, data_path: Path, rigid_body: bool,
                  alpha: float) -> Path:
-    from tubempc.learning.dataset import load_dataset
     from tubempc.learning.model_file import save_model
-    from tubempc.learning.pipeline import train_model
+    from tubempc.training.dataset import load_dataset
+    from tubempc.training.pipeline import train_model
 
     nominal, cfg = _nominal(rigid_body), _retrain_config(inputs)
     ctrl = inputs.config.controllers
@@ -193,7 +194,7 @@ def base_data(inputs: Inputs, rigid_body: bool) -> Path:
 
 
 def _collect_rb(inputs: Inputs) -> Path:
-    from tubempc.learning.dataset import collect_dataset, save_dataset
+    from tubempc.training.dataset import collect_dataset, save_dataset
 
     d = inputs.config.data
     path, seconds, cached = cached_stage(
@@ -209,7 +210,7 @@ def _collect_rb(inputs: Inputs) -> Path:
 def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path, Path]:
     """(model file, its training data) of a model variant; DAgger rounds chain on the model
     of the previous round (round r draws its episodes from the data seed + r)."""
-    from tubempc.learning.dataset import aggregate, load_dataset, save_dataset
+    from tubempc.training.dataset import aggregate, load_dataset, save_dataset
 
     memo = inputs.cache.setdefault("models", {})
     if (rigid_body, dagger) in memo:  # type: ignore[operator]
@@ -261,9 +262,9 @@ def relabelled_model(inputs: Inputs, rigid_body: bool, dagger: bool, alpha: floa
 
 def _relabel(inputs: Inputs, model_path: Path, data_path: Path, rigid_body: bool,
              alpha: float) -> Path:
-    from tubempc.learning.dataset import load_dataset
     from tubempc.learning.model_file import load_model, save_model
-    from tubempc.learning.pipeline import assess_model
+    from tubempc.training.dataset import load_dataset
+    from tubempc.training.pipeline import assess_model
 
     nominal, params = _nominal(rigid_body), VehicleParams()
 
@@ -290,7 +291,7 @@ def w_phys_file(inputs: Inputs, rigid_body: bool) -> Path:
 
 
 def _w_phys_rb(inputs: Inputs) -> Path:
-    from tubempc.learning.collect import Envelope, measure_w_phys
+    from tubempc.training.collect import Envelope, measure_w_phys
 
     d = inputs.config.data
     path, seconds, cached = cached_stage(
@@ -354,8 +355,8 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
     """One-step residual RMSE per component on the states the controllers visit: the paper
     model on the first round's data (its own states), and the paper model and the final
     DAgger model on a fresh collection with the final DAgger model in the loop."""
-    from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
     from tubempc.learning.model_file import load_model
+    from tubempc.training.dataset import collect_dataset, load_dataset, save_dataset
 
     a, d = inputs.config.ablation, inputs.config.data
     nominal, params = NominalSettings(), VehicleParams()
@@ -490,7 +491,7 @@ def plant_residual_jacobian(xi: np.ndarray, nominal: NominalSettings = NominalSe
     road = path_from_curvature(np.array([0.0, 4000.0]), np.zeros(2))
     plant, Ts, t_pre = Plant(params), nominal.Ts, nominal.t_pre
     v_x, mu = float(xi[Feature.V_X]), float(xi[Feature.MU])
-    m = nominal.model(round(v_x / 0.05) * 0.05, params)
+    m = nominal.model(grid_speed(v_x, SPEED_GRID), params)
 
     def residual(z: np.ndarray) -> np.ndarray:
         e_y, e_phi, v_y, r, u = z
@@ -518,9 +519,9 @@ def plant_jacobian_check(model_path: Path, dataset_path: Path, n_samples: int = 
     `n_samples` feature rows drawn from the test episodes: medians over the rows of
     |J_net - J_plant| (the learned slopes' error) and of |J_plant| (what planning with A_d,
     B_d alone misses), and per input both as a share of the column norm of [A_d, B_d]."""
-    from tubempc.learning.dataset import load_dataset
     from tubempc.learning.features import Feature
     from tubempc.learning.model_file import load_model
+    from tubempc.training.dataset import load_dataset
     from tubempc.vehicle.nominal import N_X
 
     nominal, params = NominalSettings(), VehicleParams()
@@ -535,7 +536,7 @@ def plant_jacobian_check(model_path: Path, dataset_path: Path, n_samples: int = 
         J_plant = plant_residual_jacobian(ds.xi[i], nominal, params)
         gap.append(np.abs(model.jacobian(ds.xi[i], cols) - J_plant))
         size.append(np.abs(J_plant))
-        m = nominal.model(round(float(ds.xi[i, Feature.V_X]) / 0.05) * 0.05, params)
+        m = nominal.model(grid_speed(float(ds.xi[i, Feature.V_X]), SPEED_GRID), params)
         scale.append(np.linalg.norm(np.hstack([m.A_d, m.B_d]), axis=0))
     g, p = np.median(gap, axis=0), np.median(size, axis=0)
     ref = np.median(scale, axis=0)

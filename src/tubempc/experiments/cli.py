@@ -16,8 +16,8 @@ from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import scenarios
 
 if TYPE_CHECKING:
-    from tubempc.learning.collect import PlantSpec
-    from tubempc.learning.pipeline import TrainingReport
+    from tubempc.training.collect import PlantSpec
+    from tubempc.training.pipeline import TrainingReport
     from tubempc.vehicle.params import VehicleParams
 
 METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [cm]", 100),
@@ -143,7 +143,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_bound(args: argparse.Namespace) -> int:
     from tubempc.control.bound import save_bound
     from tubempc.experiments.artifacts import check_output_file, write_all_atomic
-    from tubempc.learning.collect import Envelope, measure_w_phys
+    from tubempc.training.collect import Envelope, measure_w_phys
 
     out = check_output_file(args.out, "--out")
     bound = measure_w_phys(Envelope(), args.episodes, args.seed, args.workers,
@@ -162,8 +162,8 @@ def _cmd_bound(args: argparse.Namespace) -> int:
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from tubempc.experiments.artifacts import check_output_file, write_all_atomic
-    from tubempc.learning.collect import Envelope
-    from tubempc.learning.dataset import collect_dataset, save_dataset
+    from tubempc.training.collect import Envelope
+    from tubempc.training.dataset import collect_dataset, save_dataset
 
     out = check_output_file(args.out, "--out")
     ds = collect_dataset(Envelope(), args.episodes, args.seed, args.workers,
@@ -180,9 +180,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.experiments.artifacts import check_output_file, write_all_atomic
     from tubempc.learning.config import TrainingConfig
-    from tubempc.learning.dataset import load_dataset
     from tubempc.learning.model_file import save_model
-    from tubempc.learning.pipeline import train_model
+    from tubempc.training.dataset import load_dataset
+    from tubempc.training.pipeline import train_model
     from tubempc.vehicle.nominal import NominalSettings
     from tubempc.vehicle.params import VehicleParams
 
@@ -203,7 +203,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def training_report_table(report: TrainingReport) -> str:
     """Markdown tables of a `TrainingReport`: RMSE per component, open loop, W_err."""
-    from tubempc.control.tube import DEFAULT_STATISTIC
+    from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 
     names = ("e_y [m]", "e_phi [rad]", "v_y [m/s]", "r [rad/s]")
     lines = [f"samples: {report.samples}", "",
@@ -244,8 +244,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _plant_spec(name: str) -> PlantSpec:
     """The plant `--plant` names, checked now (a typo fails before any work)."""
-    from tubempc.learning.collect import PlantSpec
     from tubempc.sim.plants import make_plant
+    from tubempc.training.collect import PlantSpec
 
     make_plant(name)
     return PlantSpec(name)

@@ -14,7 +14,8 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from tubempc.control.bound import STATISTICS
-from tubempc.control.tube import DEFAULT_STATISTIC, LQRWeights
+from tubempc.control.tube import LQRWeights
+from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha

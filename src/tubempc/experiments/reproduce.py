@@ -65,10 +65,11 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     config.toml into `out` (with `ablation`, the ablation study too); returns the results
     document."""
     from tubempc.control import make_controller
-    from tubempc.learning.collect import PlantSpec, plant_record
-    from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset
+    from tubempc.control.bound import w_err_of
     from tubempc.learning.model_file import load_model, save_model
-    from tubempc.learning.pipeline import train_model, w_err_of
+    from tubempc.training.collect import PlantSpec, plant_record
+    from tubempc.training.dataset import collect_dataset, load_dataset, save_dataset
+    from tubempc.training.pipeline import train_model
 
     nominal, params = NominalSettings(), VehicleParams()
     plant = PlantSpec(config.plant)
@@ -97,7 +98,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                                  tmp), force)
     note("collect", s, c)
     log.info("stage 2/5: W_phys from %d episodes", data_cfg.w_phys_episodes)
-    from tubempc.learning.collect import Envelope, measure_w_phys
+    from tubempc.training.collect import Envelope, measure_w_phys
     w_phys_path, s, c = cached_stage(stages, "bound", stage_key("bound", data_cfg.w_phys_episodes,
                                                      data_cfg.w_phys_seed, plant.name, code),
                                ".json",

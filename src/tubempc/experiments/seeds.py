@@ -27,11 +27,11 @@ def seed_spread(data: Path, w_phys: Path, seeds: Sequence[int]) -> list[dict[str
     epoch; the Tube-MPC's (seed-independent) metrics as the row of seed None."""
     from tubempc.control import make_controller
     from tubempc.learning.config import TrainingConfig
-    from tubempc.learning.dataset import load_dataset
     from tubempc.learning.model_file import save_model
-    from tubempc.learning.pipeline import train_model
     from tubempc.sim.closed_loop import simulate
     from tubempc.sim.scenarios import get_scenario
+    from tubempc.training.dataset import load_dataset
+    from tubempc.training.pipeline import train_model
     from tubempc.vehicle.nominal import NominalSettings
     from tubempc.vehicle.params import VehicleParams
 

@@ -107,8 +107,8 @@ def dataset_size_sweep(data_file: str, epochs: int = 100,
     from dataclasses import replace
 
     from tubempc.learning.config import TrainingConfig
-    from tubempc.learning.dataset import load_dataset
-    from tubempc.learning.pipeline import train_model
+    from tubempc.training.dataset import load_dataset
+    from tubempc.training.pipeline import train_model
     from tubempc.vehicle.params import VehicleParams
 
     ds = load_dataset(data_file, NominalSettings(), VehicleParams())

@@ -1,6 +1,6 @@
-"""Learning: the residual model of Sec. III (features, NumPy inference, model file, LPF).
-
-Training needs torch and is imported explicitly: `from tubempc.learning.network import ...`.
+"""Learning, the torch-free runtime of Sec. III: features, NumPy inference, the model file,
+the LPF and the horizon sequence (Eq. 9-10). It imports nothing above `vehicle/`; collection,
+training (torch) and W_err estimation live in `tubempc.training`.
 """
 
 from tubempc.learning.config import TrainingConfig, TrainingHistory

@@ -3,15 +3,12 @@
 import numpy as np
 import pytest
 
+from tubempc.control.bound import w_err_of
 from tubempc.errors import InvalidInputError
-from tubempc.learning.dataset import collect_dataset, load_dataset, save_dataset, split_episodes
 from tubempc.learning.features import Feature
-from tubempc.learning.pipeline import w_err_of
-from tubempc.learning.residual import (
-    filter_horizon,
-    horizon_features,
-    residual_errors,
-)
+from tubempc.learning.residual import filter_horizon, horizon_features
+from tubempc.training.dataset import collect_dataset, load_dataset, save_dataset, split_episodes
+from tubempc.training.w_err import residual_errors
 from tubempc.vehicle import NominalSettings, VehicleParams
 
 NOMINAL, PARAMS = NominalSettings(), VehicleParams()

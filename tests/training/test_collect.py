@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from tubempc.errors import InvalidInputError
-from tubempc.learning.collect import (
+from tubempc.training.collect import (
     EXCLUSION_MU,
     EXCLUSION_SPEED_KMH,
     Envelope,

@@ -36,6 +36,7 @@ from tubempc.sim.scenarios import (
 )
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import MU_MAX, VehicleParams
+from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
 
 PATH_KINDS = ("dlc", "circle", "s-curve")
 EXCLUSION_SPEED_KMH = 3.0  # a lane change this close to an evaluation speed ...
@@ -248,13 +249,13 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
 
 
 def one_step_mismatch(data: EpisodeData, nominal: NominalSettings, params: VehicleParams,
-                      speed_grid: float = 0.05) -> np.ndarray:
+                      speed_grid: float = SPEED_GRID) -> np.ndarray:
     """w_k = x_{k+1} - A_d x_k - B_d u_k - E_d rho_k (Eq. 6), (T-1, 4), with the model at the
     measured speed v_x,k rounded to `speed_grid` [m/s] (the controllers' QP grid)."""
     n = len(data.x) - 1
     w = np.empty((max(n, 0), N_X))
     for k in range(n):
-        m = nominal.model(round(float(data.v_x[k]) / speed_grid) * speed_grid, params)
+        m = nominal.model(grid_speed(float(data.v_x[k]), speed_grid), params)
         w[k] = (data.x[k + 1] - m.A_d @ data.x[k] - m.B_d[:, 0] * data.u[k]
                 - m.E_d[:, 0] * data.rho[k])
     if not np.isfinite(w).all():

@@ -7,14 +7,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from tubempc.control.bound import DisturbanceBound, bound_from_doc, bound_to_doc
-from tubempc.control.condensed import MPCWeights
-from tubempc.control.tube import DEFAULT_STATISTIC
+from tubempc.control.bound import W_ERR_KEY, DisturbanceBound, bound_to_doc
+from tubempc.control.lifting import MPCWeights
+from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.learning.config import TrainingConfig
-from tubempc.learning.dataset import Dataset
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA
-from tubempc.learning.residual import (
+from tubempc.training.dataset import Dataset
+from tubempc.training.w_err import (
     coverage,
     estimate_w_err,
     least_squares_fit,
@@ -24,8 +24,6 @@ from tubempc.learning.residual import (
 )
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
-
-W_ERR_KEY = "w_err_bound"  # provenance key of the model file holding every W_err statistic
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,7 +48,7 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
                 progress: bool = True
                 ) -> tuple[ResidualModel, TrainingReport]:
     """Train on the training episodes, keep the best-validation epoch, then `assess_model`."""
-    from tubempc.learning.network import train_residual_model
+    from tubempc.training.network import train_residual_model
 
     rows = {s: ds.rows(s) for s in ("train", "val")}
     trained = train_residual_model(ds.xi[rows["train"]], ds.w[rows["train"]],
@@ -96,13 +94,3 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
                              replace(info, w_err=w_err.w_bar[statistic].copy(),
                                      provenance=provenance))
     return labelled, report
-
-
-def w_err_of(model: ResidualModel, source: str) -> DisturbanceBound:
-    """The W_err bound (every statistic) stored in a model file's provenance."""
-    from tubempc.errors import InvalidInputError
-
-    doc = model.info.provenance.get(W_ERR_KEY)
-    if doc is None:
-        raise InvalidInputError(f"{source}: has no W_err (train it with 'tubempc train')")
-    return bound_from_doc(doc, f"{source} (W_err)")

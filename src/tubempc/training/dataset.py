@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from tubempc.errors import InvalidInputError, require
-from tubempc.learning.collect import (
+from tubempc.learning.features import N_FEATURES, Feature
+from tubempc.training.collect import (
     Envelope,
     EpisodeData,
     PlantSpec,
@@ -27,7 +28,6 @@ from tubempc.learning.collect import (
     run_episodes,
     sample_episodes,
 )
-from tubempc.learning.features import N_FEATURES, Feature
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 

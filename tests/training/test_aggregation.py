@@ -5,12 +5,13 @@ import hashlib
 import numpy as np
 import pytest
 
+from tubempc.control.bound import w_err_of
 from tubempc.errors import InvalidInputError
-from tubempc.learning.collect import Envelope, _near_evaluation, sample_episodes
-from tubempc.learning.dataset import aggregate, collect_dataset, merge_datasets
-from tubempc.learning.pipeline import assess_model, w_err_of
-from tubempc.learning.residual import estimate_w_err, residual_errors
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, get_scenario
+from tubempc.training.collect import Envelope, _near_evaluation, sample_episodes
+from tubempc.training.dataset import aggregate, collect_dataset, merge_datasets
+from tubempc.training.pipeline import assess_model
+from tubempc.training.w_err import estimate_w_err, residual_errors
 from tubempc.vehicle import NominalSettings, VehicleParams
 
 

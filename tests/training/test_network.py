@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import synthetic_data
 from tubempc.errors import InvalidInputError, NumericalError
 from tubempc.learning import TrainingConfig, fit_standardiser
-from tubempc.learning.network import residual_loss, train_residual_model
+from tubempc.training.network import residual_loss, train_residual_model
 from tubempc.vehicle import NominalSettings, VehicleParams
-
-from .conftest import synthetic_data
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

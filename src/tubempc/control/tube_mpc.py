@@ -1,0 +1,124 @@
+"""The Tube-MPC baseline (middle column of Tables III-IV): the nominal condensed QP with the
+constraints tightened by the tube of a fixed disturbance box (Sec. IV, `control.tube`).
+
+The state bounds lose the tube's state margins (a corridor they exhaust becomes the point 0, met
+with slack); the steering and increment bounds lose the input and rate margins, held at the
+`min_authority` share of the untightened ones (the step then reports `tightening_floored`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tubempc.control.bound import (
+    STATISTICS,
+    DisturbanceBound,
+    default_w_phys_path,
+    load_bound,
+)
+from tubempc.control.constraint_rows import QPBounds
+from tubempc.control.interface import Command, Fallback, Observation
+from tubempc.control.mpc import CONSTRAINED_STATES, CondensedMPC, MPCConfig, SpeedPoint
+from tubempc.control.qp import QPStatus
+from tubempc.control.tube import LQRWeights, Tube, build_tube
+from tubempc.errors import require
+
+DEFAULT_STATISTIC = "q90"  # chosen on the tuning scenarios (docs/method.md)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TubeMPCConfig(MPCConfig):
+    """`MPCConfig` plus the tube: the disturbance bound, its statistic, the LQR weights and
+    the authority floor."""
+
+    bound: DisturbanceBound  # W_phys (Tube-MPC) or W_err (Tube-DNN-MPC)
+    statistic: str = DEFAULT_STATISTIC  # which of the bound's statistics sizes the box
+    lqr: LQRWeights = field(default_factory=LQRWeights)
+    min_authority: float = 0.1  # [-] tightened input / increment bounds keep this share
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        require(self.statistic in STATISTICS, "statistic",
+                f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
+        require(0.0 < self.min_authority < 1.0, "min_authority",
+                f"must lie in (0, 1), got {self.min_authority!r}")
+        self.bound.check_settings(self.nominal, self.params)
+
+    def w_bar(self) -> np.ndarray:
+        """The boxes of the horizon steps i = 0..N_p-1, (N_p, 4)."""
+        return self.bound.horizon(self.statistic, self.weights.N_p)
+
+
+class TubeMPC(CondensedMPC):
+    """Tube-MPC: the nominal QP with constraints tightened by the tube of a fixed box W,
+    u_k = u_bar*_k + K (x_k - x_bar_k) with x_bar_k = x_k (so u_k = u_bar*_k), Sec. IV."""
+
+    name = "tube"
+
+    def __init__(self, config: TubeMPCConfig) -> None:
+        super().__init__(config)
+        self.config: TubeMPCConfig = config
+        self._w_bar = config.w_bar()
+
+    def tube_at(self, v_x: float) -> Tube:
+        """The tube at `v_x` rounded to the speed grid (cached with the QP)."""
+        return self.point_at(v_x).tube  # type: ignore[return-value]  # never None here
+
+    def _build_point(self, v_x: float) -> SpeedPoint:
+        model = self.nominal.model(v_x, self.params)
+        tube = build_tube(model.A_d, model.B_d, self._w_bar, self.config.lqr,
+                          self.config.weights.N_c, CONSTRAINED_STATES)
+        u_t, du_t, floored = self._input_tightening(tube)
+        for a in (u_t, du_t):
+            a.setflags(write=False)
+        u_lo = -u_t
+        u_lo.setflags(write=False)
+        return SpeedPoint(self._build_qp(v_x), u_lo, u_t, du_t, tube.state_margin, floored,
+                          tube)
+
+    def _input_tightening(self, tube: Tube) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Steering and increment bounds tightened by `tube`, held at the `min_authority`
+        floor, and whether one was."""
+        p, floor = self.params, self.config.min_authority
+        u_max, du_max = p.delta_max, p.delta_rate_max * self.nominal.Ts
+        u_t, du_t = u_max - tube.input_margin, du_max - tube.rate_margin
+        floored = bool((u_t < floor * u_max).any() or (du_t < floor * du_max).any())
+        return np.maximum(u_t, floor * u_max), np.maximum(du_t, floor * du_max), floored
+
+    def tightened_bounds(self, obs: Observation, tube: Tube) -> QPBounds:
+        """The bounds tightened by `tube` (Pontryagin differences), `floored` if an input or
+        increment bound hit the `min_authority` floor (then the robust argument does not hold
+        at that step). An exhausted state corridor becomes the single point 0, which the
+        softened QP meets with slack. The plain computation; `bounds` is the cached one the
+        steps use."""
+        y_hi = np.maximum(self.nominal_bounds(obs).y_hi - tube.state_margin, 0.0)
+        u_t, du_t, floored = self._input_tightening(tube)
+        return QPBounds(-u_t, u_t, -y_hi, y_hi, du_t, floored)
+
+    def step(self, obs: Observation) -> Command:
+        """One Tube-MPC step (no residual)."""
+        return self.solve_tube(obs, None)
+
+    def solve_tube(self, obs: Observation, w: np.ndarray | None) -> Command:
+        """Solve the tightened QP from x_bar_k = x_k with the residual sequence `w` (N_p, 4)
+        or None; on failure the shifted plan plus K (x_k - x_bar_{k|k-1}), then u = K x_k."""
+        point = self.point_at(obs.v_x)
+        bounds = self.bounds(obs, point)
+        sol = point.qp.solve(obs.x, obs.u_prev, w, obs.rho, bounds, self.config.solver)
+        if sol.status == QPStatus.SOLVED:  # the feedback fallback is not needed
+            return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
+                                           bounds.floored)
+        K = point.tube.K  # type: ignore[union-attr]
+        feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max, self.params.delta_max))
+        return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, K, bounds.floored)
+
+
+def make_tube_mpc(w_phys_file: str | Path | None = None, **options: object) -> TubeMPC:
+    """Factory for the registry: W_phys from `w_phys_file` (default: the packaged file);
+    other options are `TubeMPCConfig` fields (e.g. `statistic`, `lqr`)."""
+    path = default_w_phys_path() if w_phys_file is None else Path(w_phys_file)
+    return TubeMPC(TubeMPCConfig.from_options(bound=load_bound(path), **options))

@@ -1,0 +1,100 @@
+"""The remaining error of the residual over the horizon, W_err (Sec. IV-A/B), and the
+baselines the network is measured against: the loop's filtering emulated on recorded plans,
+the per-step statistics, their coverage, the open-loop error and a least-squares fit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tubempc.control.bound import DisturbanceBound, bound_from_samples
+from tubempc.learning.features import Feature
+from tubempc.learning.inference import ResidualModel
+from tubempc.learning.lowpass import check_alpha
+from tubempc.learning.residual import filter_horizon, horizon_features
+from tubempc.training.dataset import Dataset
+from tubempc.vehicle.nominal import N_X, NominalSettings
+from tubempc.vehicle.params import VehicleParams
+from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
+
+
+def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, alpha: float,
+                    N_p: int) -> np.ndarray:
+    """w_{k+i} - W_f(k)[i] on the episodes of the `rows` mask, emulating the loop on the
+    recorded plans: from k = 0 with the filter at rest, features along the latest solved plan
+    shifted by its age (none at the start or once it has run out, as in the controller);
+    `model` None: the zero predictor (the raw w). (m, N_p, 4) for the m steps whose whole
+    horizon lies inside their episode."""
+    check_alpha(alpha)
+    out = []
+    for ep in np.unique(ds.episode[rows]):
+        idx = np.flatnonzero(ds.episode == ep)
+        xi, w = ds.xi[idx], ds.w[idx]
+        prev, plan_at = None, None  # filter state; row of the latest solved plan
+        for k in range(len(idx)):
+            if model is None:
+                W_f = np.zeros((N_p, N_X))
+            else:
+                plan = None if plan_at is None else (ds.plan_x[idx[plan_at]],
+                                                     ds.plan_u[idx[plan_at]])
+                age = 0 if plan_at is None else k - plan_at
+                if plan is not None and age > plan[1].shape[0]:
+                    plan = None  # the plan has run out and was dropped (CondensedMPC)
+                u_prev = xi[k - 1, Feature.DELTA_F] if k > 0 else 0.0  # applied command
+                feats = horizon_features(xi[k, :N_X], None if plan is None else plan[0],
+                                         None if plan is None else plan[1], age, u_prev,
+                                         xi[k, Feature.V_X], xi[k, Feature.MU], N_p)
+                W_f = filter_horizon(prev, model.predict32(feats), alpha)
+                prev = W_f
+            if np.isfinite(ds.plan_x[idx[k]]).all():  # solved at k (fallback plans have NaN)
+                plan_at = k
+            if k + N_p <= len(idx):
+                out.append(w[k:k + N_p] - W_f)
+    return np.array(out).reshape(-1, N_p, N_X)
+
+
+def estimate_w_err(errors_val: np.ndarray, nominal: NominalSettings, params: VehicleParams,
+                   provenance: dict[str, object], plant: str) -> DisturbanceBound:
+    """W_err per horizon step, every statistic of |errors| (m, N_p, 4) from validation data
+    collected on `plant`."""
+    return bound_from_samples("W_err", errors_val, nominal, params, provenance, plant)
+
+
+def coverage(errors: np.ndarray, w_bar: np.ndarray) -> np.ndarray:
+    """Share of |errors| (m, N_p, 4) inside the bound w_bar (N_p, 4), per step and component."""
+    return (np.abs(errors) <= w_bar[None]).mean(axis=0)
+
+
+def open_loop_error(model: ResidualModel | None, ds: Dataset, rows: np.ndarray,
+                    nominal: NominalSettings, params: VehicleParams, N_p: int,
+                    speed_grid: float = SPEED_GRID) -> np.ndarray:
+    """Error x_{k+N_p} - x_hat of the N_p-step open-loop prediction from x_k under the applied
+    inputs and recorded curvature, with the network's residual added along the predicted
+    states (`model` None: the nominal model alone), every N_p-th step of the `rows` episodes;
+    (m, 4)."""
+    out = []
+    for ep in np.unique(ds.episode[rows]):
+        idx = np.flatnonzero(ds.episode == ep)
+        xi, rho = ds.xi[idx], ds.rho[idx]
+        for k in range(0, len(idx) - N_p, N_p):
+            x = xi[k, :N_X].copy()
+            for i in range(k, k + N_p):
+                m = nominal.model(grid_speed(float(xi[i, Feature.V_X]), speed_grid),
+                                  params)
+                x_next = m.A_d @ x + m.B_d[:, 0] * xi[i, Feature.DELTA_F] + m.E_d[:, 0] * rho[i]
+                if model is not None:
+                    x_next += model.predict(np.concatenate((x, xi[i, N_X:])))
+                x = x_next
+            out.append(xi[k + N_p, :N_X] - x)
+    return np.array(out).reshape(-1, N_X)
+
+
+def least_squares_fit(xi: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Affine least-squares residual model w ~ [xi, 1] beta; beta (8, 4)."""
+    X = np.hstack((xi, np.ones((len(xi), 1))))
+    return np.linalg.lstsq(X, w, rcond=None)[0]
+
+
+def least_squares_predict(beta: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """w_hat (n, 4) of `least_squares_fit`."""
+    return np.hstack((xi, np.ones((len(xi), 1)))) @ beta
