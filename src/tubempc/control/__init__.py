@@ -9,8 +9,10 @@ from tubempc.control.interface import (
     Fallback,
     Observation,
     controller_names,
+    controller_summary,
     make_controller,
     register_controller,
+    register_preset,
 )
 from tubempc.control.lifting import Lifted, MPCWeights, lifted_matrices
 from tubempc.control.mpc import ConstraintSet, MPCConfig
@@ -20,10 +22,25 @@ from tubempc.control.tube import LQRWeights, Tube, build_tube
 from tubempc.control.tube_dnn import TubeDNNConfig, TubeDNNMPC, make_tube_dnn, make_tube_dnn_paper
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig, make_tube_mpc
 
-register_controller("std", make_std_mpc)
-register_controller("tube", make_tube_mpc)
-register_controller("tube-dnn", make_tube_dnn)
-register_controller("tube-dnn-paper", make_tube_dnn_paper)
+register_controller("std", make_std_mpc, "Std MPC: the nominal condensed QP (Table III-IV, "
+                    "first column)")
+register_controller("tube", make_tube_mpc, "Tube-MPC: tightened by the tube of W_phys "
+                    "(--w-phys; packaged: the two-track plant's)")
+register_controller("tube-dnn", make_tube_dnn, "Tube-DNN-MPC: learned residual in the "
+                    "prediction, tube of W_err (--model; packaged: the two-track plant's)")
+register_controller("tube-dnn-paper", make_tube_dnn_paper, "the paper's Tube-DNN-MPC, pinned "
+                    "(refuses the options beyond the paper)")
+# The ablation's options-only variants (docs/method.md, "Beyond the paper") as presets.
+register_preset("std+feedforward", "std", "Std MPC with steady-state feedforward",
+                feedforward=True)
+register_preset("tube+feedforward", "tube", "Tube-MPC with steady-state feedforward",
+                feedforward=True)
+register_preset("tube-dnn+feedforward", "tube-dnn", "Tube-DNN-MPC with steady-state "
+                "feedforward", feedforward=True)
+register_preset("tube-dnn+iterations", "tube-dnn", "Tube-DNN-MPC re-evaluating the network "
+                "along the new plan (consistent residual)", iterations=3)
+register_preset("tube-dnn+linearise", "tube-dnn", "Tube-DNN-MPC planning with the network's "
+                "Jacobian (LTV prediction)", linearise=True)
 
 __all__ = [
     "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback",
@@ -31,4 +48,5 @@ __all__ = [
     "QPResult", "QPStatus", "StdMPC", "Tube", "TubeDNNConfig", "TubeDNNMPC", "TubeMPC",
     "TubeMPCConfig", "build_condensed_qp", "build_tube", "controller_names", "lifted_matrices",
     "make_controller", "make_tube_dnn", "make_tube_mpc", "register_controller", "solve_qp",
+    "controller_summary", "register_preset",
 ]

@@ -6,7 +6,9 @@ that state itself, and clears it with `reset()`. Per step: `step(Observation) ->
 and `step` runs in `simulate`, the metrics, `reproduce` and the sweeps (see
 `examples/own_controller.py`). Two optional capabilities, found by `isinstance`:
 `Preparable.prepare(v_lo, v_hi)` builds per-speed data before the first step, and
-`HasTube.tube_at(v_x)` exposes a tube controller's reachable sets (containment metrics, plots).
+`HasTube.tube_at(v_x)` exposes a tube controller's reachable sets (containment metrics, plots),
+and `MeasuredOn.measured_on()` names the plants its measured artefacts (W files, models) came
+from, so that the loop refuses to run it on another plant.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import enum
 import importlib
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -112,6 +114,14 @@ class HasTube(Protocol):
 
     def tube_at(self, v_x: float) -> Tube:
         """The tube used at `v_x` [m/s]."""
+
+
+@runtime_checkable
+class MeasuredOn(Protocol):
+    """Optional: where the controller's measured artefacts come from."""
+
+    def measured_on(self) -> Mapping[str, str]:
+        """Plant name (`sim.plants` registry) per artefact (a file, for messages)."""
 
 
 ControllerFactory = Callable[..., Controller]

@@ -85,6 +85,11 @@ class TubeDNNMPC(TubeMPC):
         self._xi32 = np.empty((config.weights.N_p, N_FEATURES), dtype=np.float32)
         self._layers = config.model.kernel_layers
 
+    def measured_on(self) -> dict[str, str]:
+        """The plants W_err and the network's training data came from."""
+        return {**super().measured_on(),
+                self.config.bound.source.removesuffix(" (W_err)"): self.config.model.info.plant}
+
     def reset(self) -> None:
         """Forget the plan and put the filter at rest."""
         super().reset()

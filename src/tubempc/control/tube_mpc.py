@@ -68,6 +68,10 @@ class TubeMPC(CondensedMPC):
         """The tube at `v_x` rounded to the speed grid (cached with the QP)."""
         return self.point_at(v_x).tube  # type: ignore[return-value]  # never None here
 
+    def measured_on(self) -> dict[str, str]:
+        """The plant the bound's samples came from, by the file they were read from."""
+        return {self.config.bound.source: self.config.bound.plant}
+
     def _build_point(self, v_x: float) -> SpeedPoint:
         model = self.nominal.model(v_x, self.params)
         tube = build_tube(model.A_d, model.B_d, self._w_bar, self.config.lqr,

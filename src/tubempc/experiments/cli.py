@@ -181,6 +181,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.experiments.artifacts import check_output_file, write_all_atomic
     from tubempc.learning.config import TrainingConfig
     from tubempc.learning.model_file import save_model
+    from tubempc.sim.plants import make_plant
     from tubempc.training.dataset import load_dataset
     from tubempc.training.pipeline import train_model
     from tubempc.vehicle.nominal import NominalSettings
@@ -190,7 +191,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     nominal, params = NominalSettings(), VehicleParams()
     ds = load_dataset(args.data, nominal, params)
     recorded = ds.meta["plant"]["name"]  # type: ignore[index]
-    if recorded != args.plant:
+    if recorded != make_plant(args.plant).name:
         raise InvalidInputError(f"--data: {args.data!r} was collected on plant {recorded!r}, "
                                 f"not {args.plant!r} (--plant)")
     config = TrainingConfig(epochs=args.epochs, seed=args.seed)

@@ -16,8 +16,8 @@ import numpy as np
 import pandas as pd
 
 from tubempc.control import ConstraintSet
-from tubempc.control.interface import Controller, HasTube, Observation, Preparable
-from tubempc.errors import NumericalError
+from tubempc.control.interface import Controller, HasTube, MeasuredOn, Observation, Preparable
+from tubempc.errors import InvalidInputError, NumericalError
 from tubempc.reference.paths import Path
 from tubempc.reference.preview import curvature_preview, tracking_errors
 from tubempc.sim.metrics import compute_metrics, tube_metrics
@@ -65,9 +65,16 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
     controller assumes). The tracking errors come from the plant's pose and the path, measured
     at the controller's preview time; the plant's speed loop holds the reference speed; the
     friction under the car is the scenario's. Violations are counted against `constraints`.
-    A `Preparable` controller builds its per-speed data for v_ref -+ PREPARED_SPEED_BAND first.
+    A `Preparable` controller builds its per-speed data for v_ref -+ PREPARED_SPEED_BAND first;
+    a `MeasuredOn` controller whose W file or model comes from another plant is refused.
     """
     plant = make_plant() if plant is None else plant
+    if isinstance(controller, MeasuredOn):
+        for source, measured in controller.measured_on().items():
+            if measured != plant.name:
+                raise InvalidInputError(f"{source}: measured on plant {measured!r}, not on "
+                                        f"{plant.name!r} (measure it there: tubempc reproduce "
+                                        f"--plant {plant.name})")
     Ts, t_pre, N_p = controller.nominal.Ts, controller.nominal.t_pre, int(controller.horizon)
     path = scenario.path() if path is None else path
     duration = scenario_duration(scenario, path) if duration is None else duration

@@ -282,7 +282,8 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
         "lost_control_episodes": int(sum(d.lost_control for d in data)),
         "tubempc_version": __version__, "plant": plant_record(plant),
     }
-    return bound_from_samples("W_phys", w, nominal, params, provenance, plant.name)
+    return bound_from_samples("W_phys", w, nominal, params, provenance,
+                              provenance["plant"]["name"])  # type: ignore[index]
 
 
 def plant_record(plant: PlantSpec) -> dict[str, str]:
