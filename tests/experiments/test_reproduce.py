@@ -20,6 +20,10 @@ METRIC_KEYS = {"controller", "scenario", "speed_kmh", "mu", "rmse_e_y_m", "max_e
                "slack_steps", "fallback_steps", "infeasible_steps"}
 
 
+def report_text(folder):
+    return (folder / "report.md").read_text()
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduction")
@@ -42,6 +46,25 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
         assert red == pytest.approx(100 * (1 - by["tube-dnn"]["rmse_e_y_m"]
                                            / by["tube"]["rmse_e_y_m"]))
     assert len(doc["w_phys"]) == 4 and len(doc["w_err"]) == 10
+    # the severity curves (CONTRACT keys) and the difficulty-matched tables
+    curve_keys = {"severity", "rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m",
+                  "rmse_e_phi_rad", "violation_steps", "diverged"}
+    assert set(doc["severity_curves"]) == {"dlc-80-0.85", "dlc-100-0.3"}
+    for by in doc["severity_curves"].values():
+        assert set(by) == {"std", "tube", "tube-dnn"}
+        for points in by.values():
+            assert [p["severity"] for p in points] == [0.8, 1.2]
+            assert all(curve_keys <= set(p) for p in points)
+    for sid in ("paper-80-0.85", "paper-100-0.3"):
+        assert set(doc["scenarios"][sid]) == {"std", "tube", "tube-dnn"}
+        assert doc["paper"][sid] == doc["paper"][sid.replace("paper", "dlc")]
+        assert sid in doc["reduction_vs_tube_pct"]
+    assert (quick_run / "fig4.png").stat().st_size > 0
+    assert "## Severity curves" in report_text(quick_run)
+    assert "## Evaluation runs against the training envelope" in report_text(quick_run)
+    for by in doc["envelope_exceedance"].values():
+        for e in by.values():
+            assert 0.0 <= e["share_outside"] <= 1.0 and set(e["excess"]) >= {"e_y", "mu"}
     report = (quick_run / "report.md").read_text()
     assert "Table III" in report and "Table IV" in report and "(9.70)" in report
     assert load_config(quick_run / "config.toml") == quick_config()
@@ -50,7 +73,7 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
 def test_second_run_reuses_every_stage(quick_run, capsys):
     assert main(["reproduce", "--quick", "--out", str(quick_run)]) == 0
     doc = json.loads((quick_run / "results.json").read_text())
-    assert set(doc["cached_stages"]) == {"collect", "bound", "train", "simulate"}
+    assert set(doc["cached_stages"]) == {"collect", "bound", "train", "simulate", "severity"}
 
 
 def test_a_failing_stage_leaves_no_artefact_and_the_next_run_completes(tmp_path, monkeypatch):

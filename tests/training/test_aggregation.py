@@ -7,8 +7,13 @@ import pytest
 
 from tubempc.control.bound import w_err_of
 from tubempc.errors import InvalidInputError
-from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, get_scenario
-from tubempc.training.collect import Envelope, _near_evaluation, sample_episodes
+from tubempc.sim.scenarios import (
+    EVALUATION_SCENARIOS,
+    MATCHED_SCENARIOS,
+    OFF_CENTRE_SCENARIOS,
+    get_scenario,
+)
+from tubempc.training.collect import Envelope, near_evaluation, sample_episodes
 from tubempc.training.dataset import aggregate, collect_dataset, merge_datasets
 from tubempc.training.pipeline import assess_model
 from tubempc.training.w_err import estimate_w_err, residual_errors
@@ -54,18 +59,19 @@ def test_an_aggregation_round_grows_the_data_deterministically(small_dataset, sm
 
 
 def test_aggregation_rounds_keep_the_evaluation_tasks_out():
-    held_out = [get_scenario(s) for s in (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS)]
-    # The exclusion covers the off-centre conditions as well as the paper's two ...
+    held_out = [get_scenario(s) for s in (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS,
+                                          *OFF_CENTRE_SCENARIOS)]
+    # The exclusion covers the off-centre and matched conditions as well as the paper's two ...
     for ev in held_out:
-        assert _near_evaluation(ev.kind, ev.speed_kmh, ev.mu)
-        assert _near_evaluation(ev.kind, ev.speed_kmh + 2.9, ev.mu - 0.049)
-        assert not _near_evaluation(ev.kind, ev.speed_kmh + 3.1, ev.mu)
+        assert near_evaluation(ev.speed_kmh, ev.mu)
+        assert near_evaluation(ev.speed_kmh + 2.9, ev.mu - 0.049)
+        assert not near_evaluation(ev.speed_kmh + 3.1, ev.mu)
     # ... and no round's episodes (the seeds the ablation uses) come near any of them.
     for seed in range(1, 4):
         for spec in sample_episodes(Envelope(), 400, seed):
             sc = spec.scenario
-            assert not any(sc.kind == ev.kind and abs(sc.speed_kmh - ev.speed_kmh) < 3
-                           and abs(sc.mu - ev.mu) < 0.05 for ev in held_out)
+            assert not any(abs(sc.speed_kmh - ev.speed_kmh) < 3 and abs(sc.mu - ev.mu) < 0.05
+                           for ev in held_out)  # whatever the path kind
     env = Envelope()  # the off-centre conditions lie inside the envelope, at its edges
     assert all(env.mu[0] <= ev.mu <= env.mu[1] and env.speed_kmh[0] <= ev.speed_kmh
                <= env.speed_kmh[1] for ev in held_out)

@@ -27,14 +27,19 @@ from tubempc.control.interface import Controller
 from tubempc.experiments.config import ReproduceConfig
 from tubempc.experiments.stages import cached_stage, file_hash, stage_key
 from tubempc.learning.config import TrainingConfig
-from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, scenarios
+from tubempc.sim.scenarios import (
+    EVALUATION_SCENARIOS,
+    MATCHED_SCENARIOS,
+    OFF_CENTRE_SCENARIOS,
+    scenarios,
+)
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
 
 log = logging.getLogger(__name__)
 
-TABLE_SCENARIOS = (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS)
+TABLE_SCENARIOS = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS)
 INGREDIENTS = ("iterations", "linearise", "dagger", "rigid-body", "feedforward", "alpha")
 STEP_P99_LIMIT_MS = 2.0  # the real-time bar
 BASELINES = ("std", "tube")

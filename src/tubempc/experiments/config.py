@@ -17,19 +17,28 @@ from tubempc.control.bound import STATISTICS
 from tubempc.control.tube import LQRWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.errors import InvalidInputError, require
+from tubempc.experiments.severity import CURVE_CONDITIONS, CURVE_SEVERITIES
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.sim.plants import DEFAULT_PLANT, plant_names
-from tubempc.sim.scenarios import EVALUATION_SCENARIOS, get_scenario, scenarios
+from tubempc.sim.scenarios import (
+    EVALUATION_SCENARIOS,
+    MATCHED_SCENARIOS,
+    SEVERITY_RANGE,
+    get_scenario,
+    scenarios,
+)
 
 
 @dataclass(frozen=True)
 class DataConfig:
     """How many episodes, and which seed, for the training data and for W_phys."""
 
-    episodes: int = 500  # training data (80 / 10 / 10 by episode)
+    # training data (80 / 10 / 10 by episode) and W_phys: twice the episodes of the runs up to
+    # severity 0.8, the envelope's severity range being 2.5x as wide (0.4-1.4)
+    episodes: int = 1000
     seed: int = 0
-    w_phys_episodes: int = 128
+    w_phys_episodes: int = 256
     w_phys_seed: int = 0
     workers: int = 2  # processes (the data do not depend on it)
 
@@ -111,14 +120,42 @@ class AblationConfig:
 
 
 @dataclass(frozen=True)
+class SeverityConfig:
+    """The severity curves: conditions (registered lane changes) and severities, ascending."""
+
+    conditions: tuple[str, ...] = CURVE_CONDITIONS
+    severities: tuple[float, ...] = CURVE_SEVERITIES
+
+    def __post_init__(self) -> None:
+        for name in ("conditions", "severities"):
+            value = getattr(self, name)
+            require(isinstance(value, tuple | list) and len(value) >= 1, name,
+                    f"must be a non-empty list, got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+        for sid in self.conditions:
+            require(isinstance(sid, str), "conditions", f"must hold scenario ids, got {sid!r}")
+            require(get_scenario(sid).kind == "dlc", "conditions",
+                    f"{sid!r} is not a lane change")
+        lo, hi = SEVERITY_RANGE
+        require(all(isinstance(v, int | float) and not isinstance(v, bool) and lo <= v <= hi
+                    for v in self.severities), "severities",
+                f"must be numbers in [{lo}, {hi}], got {self.severities!r}")
+        require(list(self.severities) == sorted(set(self.severities)), "severities",
+                "must be ascending without repeats")
+
+
+@dataclass(frozen=True)
 class ReproduceConfig:
     """Everything `reproduce` depends on."""
 
     data: DataConfig = field(default_factory=DataConfig)
-    train: TrainingConfig = field(default_factory=TrainingConfig)
+    # early stopping (patience 100 of at most 1000 epochs): the best-validation epoch is kept
+    # either way, and no full run's best epoch came later than epoch 80 (docs/method.md)
+    train: TrainingConfig = field(default_factory=lambda: TrainingConfig(patience=100))
     controllers: ControllerConfig = field(default_factory=ControllerConfig)
-    scenarios: tuple[str, ...] = EVALUATION_SCENARIOS
+    scenarios: tuple[str, ...] = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS)
     ablation: AblationConfig = field(default_factory=AblationConfig)
+    severity: SeverityConfig = field(default_factory=SeverityConfig)
     plant: str = DEFAULT_PLANT  # where data, W_phys and the closed loops run (`tubempc plants`)
 
     def __post_init__(self) -> None:
@@ -141,13 +178,14 @@ def quick_config() -> ReproduceConfig:
     """The `--quick` run: small data and few epochs, same code path (< 60 s)."""
     return ReproduceConfig(DataConfig(episodes=12, w_phys_episodes=6),
                            TrainingConfig(epochs=4),
+                           severity=SeverityConfig(CURVE_CONDITIONS[:2], (0.8, 1.2)),
                            ablation=AblationConfig(retrain_epochs=4, patience=2, dagger_rounds=1,
                                                    dagger_episodes=3, alphas=(0.5,),
                                                    tuning_scenarios=1))
 
 
 _SECTIONS = {"data": DataConfig, "train": TrainingConfig, "controllers": ControllerConfig,
-             "ablation": AblationConfig}
+             "ablation": AblationConfig, "severity": SeverityConfig}
 
 
 def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceConfig:

@@ -32,6 +32,12 @@ PAPER: dict[str, dict[str, dict[str, float]]] = {  # Tables III-IV of the paper 
     },
 }
 PAPER_REDUCTION_PCT = {"dlc-80-0.85": 71.8, "dlc-100-0.3": 51.7}
+MATCHED = {"paper-80-0.85": "dlc-80-0.85", "paper-100-0.3": "dlc-100-0.3"}  # same condition
+
+
+def paper_condition(scenario: str) -> str:
+    """The paper's table a scenario is compared with (a matched one: its condition's)."""
+    return MATCHED.get(scenario, scenario)
 TABLE_ROWS = (  # key, label, scale; the first four are the paper's rows
     ("rmse_e_y_m", "RMSE e_y (10^-2 m)", 100.0),
     ("max_e_y_m", "Max e_y (10^-2 m)", 100.0),
@@ -45,7 +51,9 @@ TABLE_ROWS = (  # key, label, scale; the first four are the paper's rows
 )
 COUNT_ROWS = ("diverged", "feasibility_rate", "tube_containment", "slack_steps", "violation_steps",
               "fallback_steps", "infeasible_steps", "clipped_steps", "floored_steps")
-TABLE_NAMES = {"dlc-80-0.85": "Table III", "dlc-100-0.3": "Table IV"}
+TABLE_NAMES = {"dlc-80-0.85": "Table III", "dlc-100-0.3": "Table IV",
+               "paper-80-0.85": "Table III, difficulty matched",
+               "paper-100-0.3": "Table IV, difficulty matched"}
 COMPONENTS = ("e_y [m]", "e_phi [rad]", "v_y [m/s]", "r [rad/s]")
 
 
@@ -110,12 +118,14 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     lines += ["## Headline: lateral RMSE of Tube-DNN-MPC relative to Tube-MPC", "",
               "| scenario | ours | paper |", "|---|---:|---:|"]
     for sid, red in doc["reduction_vs_tube_pct"].items():
-        paper = PAPER_REDUCTION_PCT.get(sid)
+        paper = PAPER_REDUCTION_PCT.get(paper_condition(sid))
         lines.append(f"| `{sid}` | {red:.1f} % | "
                      + ("-" if paper is None else f"{paper:.1f} %") + " |")
     lines += ["", "`tube-dnn` above is the paper-faithful controller (also available as "
               "`tube-dnn-paper`)" + _default_note(doc) + ".", ""]
     lines += _claims(doc)
+    lines += _severity_markdown(doc)
+    lines += _envelope_markdown(doc)
     lines += _evidence(doc)
     if "ablation" in doc:
         lines += ablation_markdown(doc)
@@ -125,6 +135,54 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
               f"Peak memory {doc['peak_rss_mb']:.0f} MB. Versions: "
               + ", ".join(f"{k} {v}" for k, v in doc["versions"].items()) + ".", ""]
     return "\n".join(lines)
+
+
+def _severity_markdown(doc: dict) -> list[str]:
+    """The severity curves: RMSE e_y (preview / CG) at a few severities, and where each
+    controller first violates a hard constraint or diverges (fig4.png has every point)."""
+    from tubempc.experiments.severity import first_failure
+
+    lines = ["## Severity curves (fig4.png)", "",
+             "Each lane change at the severity in the column (the share of the measured steady "
+             "limit its peak v^2 kappa asks for; above 1.0 more than the car can hold), every "
+             "controller on the same plant. Cells: RMSE e_y at the preview point / at the CG "
+             "[cm]; `d` marks a run that diverged (its errors are over the steps it ran). "
+             "\"fails at\": the lowest severity with a hard-constraint violation or a "
+             "divergence.", ""]
+    for cond, by in doc["severity_curves"].items():
+        sev = [p["severity"] for p in next(iter(by.values()))]
+        shown = [i for i, v in enumerate(sev) if round(v * 20) % 2 == 0 or len(sev) <= 6]
+        lines += [f"### `{cond}`", "",
+                  "| controller | " + " | ".join(f"{sev[i]:.2f}" for i in shown)
+                  + " | fails at |", "|---|" + "---:|" * (len(shown) + 1)]
+        for name, points in by.items():
+            cells = [f"{100 * points[i]['rmse_e_y_m']:.1f} / "
+                     f"{100 * points[i]['rmse_e_y_cg_m']:.1f}"
+                     + (" d" if points[i]["diverged"] else "") for i in shown]
+            fail = first_failure(points)
+            lines.append(f"| {TITLES.get(name, name)} | " + " | ".join(cells)
+                         + f" | {'-' if fail is None else f'{fail:.2f}'} |")
+        lines.append("")
+    return lines
+
+
+def _envelope_markdown(doc: dict) -> list[str]:
+    """How far each evaluation run leaves the training data's envelope."""
+    env = doc["envelope"]
+    lines = ["## Evaluation runs against the training envelope", "",
+             f"Data envelope: {env['speed_kmh'][0]:g}-{env['speed_kmh'][1]:g} km/h, mu "
+             f"{env['mu'][0]:g}-{env['mu'][1]:g}, severity {env['severity'][0]:g}-"
+             f"{env['severity'][1]:g}, paths {', '.join(env['kinds'])}; evaluation conditions "
+             "held out (no episode within 3 km/h and 0.05 mu). Per run: the share of steps whose "
+             "features (e_y, e_phi, v_y, r, commanded steering, v_x, mu) leave the box of the "
+             "training features (0.5-99.5 % quantiles), and the largest excess in box widths.",
+             "", "| scenario | controller | steps outside | largest excess |", "|---|---|---:|---|"]
+    for sid, by in doc["envelope_exceedance"].items():
+        for name, e in by.items():
+            feature, excess = max(e["excess"].items(), key=lambda kv: kv[1])
+            lines.append(f"| `{sid}` | {TITLES.get(name, name)} | {e['share_outside']:.2f} | "
+                         + (f"{feature} {excess:.2f}" if excess > 0 else "none") + " |")
+    return lines + [""]
 
 
 def _evidence(doc: dict) -> list[str]:

@@ -24,7 +24,14 @@ from tubempc.control.bound import load_bound, save_bound
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import json_writer, write_all_atomic
 from tubempc.experiments.config import ReproduceConfig, config_to_toml
-from tubempc.experiments.report import CONTROLLERS, PAPER, figure_for, report_markdown
+from tubempc.experiments.report import (
+    CONTROLLERS,
+    PAPER,
+    figure_for,
+    paper_condition,
+    report_markdown,
+)
+from tubempc.experiments.severity import severity_curves, severity_figure
 from tubempc.experiments.stages import (
     cached_stage,
     code_fingerprint,
@@ -68,7 +75,13 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     from tubempc.control.bound import w_err_of
     from tubempc.learning.model_file import load_model, save_model
     from tubempc.training.collect import PlantSpec, plant_record
-    from tubempc.training.dataset import collect_dataset, load_dataset, save_dataset
+    from tubempc.training.dataset import (
+        collect_dataset,
+        envelope_exceedance,
+        feature_box,
+        load_dataset,
+        save_dataset,
+    )
     from tubempc.training.pipeline import train_model
 
     nominal, params = NominalSettings(), VehicleParams()
@@ -121,6 +134,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                               ".safetensors", train, force)
     note("train", s, c)
     model = load_model(model_path, nominal, params)
+    box = feature_box(dataset)
     w_phys = load_bound(w_phys_path)
     upstream = {"std": (), "tube": (file_hash(w_phys_path),),
                 "tube-dnn": (file_hash(model_path),)}
@@ -148,12 +162,28 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         note("simulate", s, c)
         results.setdefault(scenario, {})[ctrl] = _load_result(path, ctrl, scenario)
 
-    log.info("stage 5/5: report")
+    log.info("stage 5/5: severity curves (%d conditions x %d severities x %d controllers)",
+             len(config.severity.conditions), len(config.severity.severities), len(controllers))
+    curve_controllers = {c: options.get(c, {}) for c in controllers}
+
+    def curves(tmp: str) -> None:
+        doc = severity_curves(curve_controllers, plant, config.severity.conditions,
+                              config.severity.severities, data_cfg.workers)
+        Path(tmp).write_text(json.dumps(doc))
+
+    curves_path, s, c = cached_stage(stages, "severity",
+                                     stage_key("severity", asdict(config.severity),
+                                               asdict(ctrl_cfg), upstream, plant.name, code),
+                                     ".json", curves, force)
+    note("severity", s, c)
+    curve_doc = json.loads(curves_path.read_text())
+    log.info("report")
 
     w_err = w_err_of(model, str(model_path))
     doc: dict[str, object] = {
         "scenarios": {sc: {c: r.metrics for c, r in by.items()} for sc, by in results.items()},
-        "paper": {sc: PAPER[sc] for sc in config.scenarios if sc in PAPER},
+        "paper": {sc: PAPER[paper_condition(sc)] for sc in config.scenarios
+                  if paper_condition(sc) in PAPER},
         "reduction_vs_tube_pct": {
             sc: 100.0 * (1.0 - by["tube-dnn"].metrics["rmse_e_y_m"]  # type: ignore[operator]
                          / by["tube"].metrics["rmse_e_y_m"]) for sc, by in results.items()},
@@ -161,6 +191,10 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
         "statistic": ctrl_cfg.statistic,
         "plant": plant_record(plant),
+        "severity_curves": curve_doc,
+        "envelope": dataset.meta["envelope"],
+        "envelope_exceedance": {sc: {c: envelope_exceedance(r.log, box) for c, r in by.items()}
+                                for sc, by in results.items()},
         "hashes": {"code": code, "dataset": dataset.content_hash,
                    "w_phys": upstream["tube"][0], "model": upstream["tube-dnn"][0]},
         "versions": versions(),
@@ -191,6 +225,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         fig = figure_for([by[c] for c in CONTROLLERS], sc)
         name = FIGURES.get(sc, f"fig-{sc}.png")
         files[out / name] = lambda tmp, fig=fig: fig.savefig(tmp, dpi=120, format="png")
+    fig4 = severity_figure(curve_doc)
+    files[out / "fig4.png"] = lambda tmp: fig4.savefig(tmp, dpi=120, format="png")
     write_all_atomic(files)
     return doc
 

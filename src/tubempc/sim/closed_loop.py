@@ -26,7 +26,7 @@ from tubempc.sim.scenarios import Scenario, scenario_duration
 
 LOG_COLUMNS = (
     "t", "X", "Y", "psi", "s_cg", "e_y", "e_phi", "v_y", "r", "e_y_cg", "e_phi_cg", "rho",
-    "delta_cmd", "delta", "v_x", "a_y", "longitudinal_input", "qp_status", "iterations",
+    "delta_cmd", "delta", "v_x", "mu", "a_y", "longitudinal_input", "qp_status", "iterations",
     "n_active", "slack", "fallback", "tightening_floored", "actuator_limited", "step_time_ms",
     "solve_time_ms",
 )
@@ -105,7 +105,7 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         plans.append(d.x_pred)
         input_plans.append(d.u_plan)
         rows.append((k * Ts, rep.X, rep.Y, rep.psi, err.s_cg, err.e_y, err.e_phi, x[2], x[3],
-                     err.e_y_cg, err.e_phi_cg, err.rho, cmd.steering, rep.delta, rep.v_x,
+                     err.e_y_cg, err.e_phi_cg, err.rho, cmd.steering, rep.delta, rep.v_x, mu,
                      rep.a_y, nxt.longitudinal_input, int(d.status), d.iterations, d.n_active,
                      d.slack, int(d.fallback), d.tightening_floored, nxt.actuator_limited,
                      1e3 * step_time, 1e3 * d.solve_time_s))

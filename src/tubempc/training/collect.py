@@ -39,9 +39,9 @@ from tubempc.vehicle.params import MU_MAX, VehicleParams
 from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
 
 PATH_KINDS = ("dlc", "circle", "s-curve")
-EXCLUSION_SPEED_KMH = 3.0  # a lane change this close to an evaluation speed ...
-EXCLUSION_MU = 0.05  # ... and friction is redrawn: no episode drives an evaluation task
-# (the paper's two or the ablation's two off-centre ones)
+EXCLUSION_SPEED_KMH = 3.0  # a task this close to an evaluation speed ...
+EXCLUSION_MU = 0.05  # ... and friction is redrawn, whatever its path: no episode drives an
+# evaluation condition (the paper's two, matched or not, or the two off-centre ones)
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,9 @@ class Envelope:
 
     speed_kmh: tuple[float, float] = (60.0, 120.0)  # [km/h] reference speed
     mu: tuple[float, float] = (0.2, 1.0)  # [-] road friction
-    severity: tuple[float, float] = (0.4, 0.8)  # [-] peak v^2 kappa / measured steady limit
+    # [-] peak v^2 kappa / measured steady limit: up to 1.4, beyond what the car can hold, so
+    # that the data and W_phys reach the states the controllers visit at the limit
+    severity: tuple[float, float] = (0.4, 1.4)
     kinds: tuple[str, ...] = PATH_KINDS
     excitation_share: float = 0.2  # [-] largest excitation, as a share of the limit a_y
     excitation_hold_s: tuple[float, float] = (0.2, 1.0)  # [s] duration of one excitation level
@@ -93,11 +95,12 @@ class EpisodeSpec:
     seed: int
 
 
-def _near_evaluation(kind: str, speed_kmh: float, mu: float) -> bool:
+def near_evaluation(speed_kmh: float, mu: float) -> bool:
+    """Whether a task at this speed and friction, of any path kind, lies within
+    EXCLUSION_SPEED_KMH and EXCLUSION_MU of an evaluation condition (redrawn)."""
     for sid in (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS):
         ev = get_scenario(sid)
-        if (kind == ev.kind and abs(speed_kmh - ev.speed_kmh) < EXCLUSION_SPEED_KMH
-                and abs(mu - ev.mu) < EXCLUSION_MU):
+        if abs(speed_kmh - ev.speed_kmh) < EXCLUSION_SPEED_KMH and abs(mu - ev.mu) < EXCLUSION_MU:
             return True
     return False
 
@@ -126,7 +129,7 @@ def sample_episodes(envelope: Envelope, n_episodes: int, seed: int,
         fraction = float(rng.uniform(*envelope.severity))
         share = float(rng.uniform(0.0, envelope.excitation_share))
         episode_seed = int(rng.integers(2**62))
-        if _near_evaluation(kind, speed, mu):
+        if near_evaluation(speed, mu):
             continue
         i = len(specs)
         task = Scenario(f"collect-{i:04d}", kind, round(speed, 3), round(mu, 4),

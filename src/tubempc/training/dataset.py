@@ -16,9 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from tubempc.errors import InvalidInputError, require
-from tubempc.learning.features import N_FEATURES, Feature
+from tubempc.learning.features import FEATURE_NAMES, N_FEATURES, Feature
 from tubempc.training.collect import (
     Envelope,
     EpisodeData,
@@ -211,3 +212,34 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
                                 "controller": "std", "options": {},
                                 "content_hash": meta["content_hash"]}])
     return Dataset(**arrays, meta=meta)
+
+
+ENVELOPE_QUANTILES = (0.5, 99.5)  # [%] the training features' box an evaluation run is held to
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureBox:
+    """The box of the training features xi (7,): low and high quantiles per feature."""
+
+    lo: np.ndarray  # (7,)
+    hi: np.ndarray  # (7,)
+
+
+def feature_box(ds: Dataset) -> FeatureBox:
+    """The ENVELOPE_QUANTILES of the training rows' features (Eq. 7)."""
+    xi = ds.xi[ds.rows("train")]
+    lo, hi = np.percentile(xi, ENVELOPE_QUANTILES, axis=0)
+    return FeatureBox(lo, hi)
+
+
+def envelope_exceedance(log: pd.DataFrame, box: FeatureBox) -> dict[str, object]:
+    """How far a closed-loop log leaves the training box: the share of steps with any feature
+    outside it, and per feature the largest distance outside, in box widths (0: inside)."""
+    xi = np.column_stack([log["e_y"], log["e_phi"], log["v_y"], log["r"], log["delta_cmd"],
+                          log["v_x"], log["mu"]])
+    width = np.maximum(box.hi - box.lo, 1e-12)
+    below, above = (box.lo - xi) / width, (xi - box.hi) / width
+    excess = np.nan_to_num(np.maximum(np.maximum(below, above), 0.0))
+    return {"share_outside": float((excess > 0).any(axis=1).mean()) if len(xi) else 0.0,
+            "excess": {n: float(excess[:, i].max(initial=0.0))
+                       for i, n in enumerate(FEATURE_NAMES)}}
