@@ -89,6 +89,7 @@ def test_lifted_matrices_equal_step_by_step_simulation(model: NominalModel, N_c:
     assert L.Bw.shape == (N_p * 4, N_p * 4) and L.Bcal.shape == (N_p * 4, N_c)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("N_c", [10, 5])
 def test_unconstrained_solution_equals_closed_form_and_brute_force(model: NominalModel,
                                                                    N_c: int) -> None:

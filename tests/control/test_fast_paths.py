@@ -114,6 +114,7 @@ def test_prepare_builds_the_band_and_points_are_reused():
     assert ctrl.point_at(22.21) is ctrl.point_at(22.19) and len(ctrl._points) == 11
 
 
+@pytest.mark.slow
 def test_residual_kernel_equals_features_forward_and_filter(small_model_file):
     """Equal (to float32 rounding) to filter_horizon(previous, predict32(horizon_features(...)),
     alpha) with and without a plan, with a plan older than its length, from a filter at rest."""

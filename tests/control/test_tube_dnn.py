@@ -121,12 +121,13 @@ def _constant_network(model):
     return dataclasses.replace(model, layers=tuple(layers))
 
 
-def _controller(model, **options):
-    from tubempc.control.tube_dnn import TubeDNNConfig, TubeDNNMPC
+def _controller(model, linearise=False, **options):
+    from tubempc.control.tube_dnn import LinearisedTubeDNNMPC, TubeDNNConfig, TubeDNNMPC
 
     bound = w_err_of(model, "test")
-    return TubeDNNMPC(TubeDNNConfig(model=model, bound=bound,
-                                    alpha=float(bound.provenance.get("alpha", 0.9)), **options))
+    cls = LinearisedTubeDNNMPC if linearise else TubeDNNMPC
+    return cls(TubeDNNConfig(model=model, bound=bound,
+                             alpha=float(bound.provenance.get("alpha", 0.9)), **options))
 
 
 def _episode(ctrl, n=6):
@@ -173,7 +174,7 @@ def test_iteration_reaches_a_fixed_point(small_model_file):
 
 def test_invalid_options_are_refused(small_model_file):
     for options, name in (({"iterations": 0}, "iterations"), ({"tolerance": -1.0}, "tolerance"),
-                          ({"linearise": "yes"}, "linearise")):
+                          ({"linearise": True}, "linearise")):  # a controller, not a flag
         with pytest.raises(InvalidInputError, match=name):
             make_controller("tube-dnn", model_file=small_model_file[0], **options)
 
@@ -216,8 +217,7 @@ def test_non_finite_observation_is_refused_before_the_filter_moves(small_model_f
     with pytest.raises(InvalidInputError, match="v_x"):
         make_controller("std").step(Observation(np.zeros(4), np.nan, 0.6, np.zeros(10), 0.0, 0.0))
     with pytest.raises(InvalidInputError, match="solver"):
-        make_controller("tube-dnn", model_file=small_model_file[0], linearise=True,
-                        solver="quadprog")
+        make_controller("tube-dnn-ltv", model_file=small_model_file[0], solver="quadprog")
     with pytest.raises(InvalidInputError, match="feedforward"):
         make_controller("std", feedforward="false")
 
@@ -233,12 +233,13 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
         a, b = paper.step(obs), dnn.step(obs)
         assert a.steering == b.steering
         np.testing.assert_array_equal(a.diagnostics.x_pred, b.diagnostics.x_pred)
-    for option in ({"feedforward": True}, {"iterations": 2}, {"linearise": True}):
+    for option in ({"feedforward": True}, {"iterations": 2}):
         with pytest.raises(InvalidInputError, match="not an option of the paper"):
             make_controller("tube-dnn-paper", model_file=path, **option)
     # Pinned, not inherited from tube-dnn's defaults.
     cfg = paper.config
-    assert (cfg.iterations, cfg.linearise, cfg.feedforward) == (1, False, False)
+    assert (cfg.iterations, cfg.feedforward) == (1, False)
+    assert type(paper).step is type(dnn).step  # the affine residual, not the LTV plan
     assert cfg.nominal.preview_kinematics == "paper"
     with pytest.raises(InvalidInputError, match="paper's preview kinematics"):
         make_controller("tube-dnn-paper", model_file=path,

@@ -121,6 +121,7 @@ def test_ablation_config_is_checked_by_name():
         AblationConfig(tuning_scenarios=8)
 
 
+@pytest.mark.slow
 def test_quick_ablation_end_to_end(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["reproduce", "--quick", "--ablation", "--out", str(out)]) == 0

@@ -19,7 +19,14 @@ from tubempc.control.mpc import ConstraintSet, MPCConfig
 from tubempc.control.qp import QPResult, QPStatus, solve_qp
 from tubempc.control.std_mpc import StdMPC, make_std_mpc
 from tubempc.control.tube import LQRWeights, Tube, build_tube
-from tubempc.control.tube_dnn import TubeDNNConfig, TubeDNNMPC, make_tube_dnn, make_tube_dnn_paper
+from tubempc.control.tube_dnn import (
+    LinearisedTubeDNNMPC,
+    TubeDNNConfig,
+    TubeDNNMPC,
+    make_tube_dnn,
+    make_tube_dnn_ltv,
+    make_tube_dnn_paper,
+)
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig, make_tube_mpc
 
 register_controller("std", make_std_mpc, "Std MPC: the nominal condensed QP (Table III-IV, "
@@ -39,11 +46,12 @@ register_preset("tube-dnn+feedforward", "tube-dnn", "Tube-DNN-MPC with steady-st
                 "feedforward", feedforward=True)
 register_preset("tube-dnn+iterations", "tube-dnn", "Tube-DNN-MPC re-evaluating the network "
                 "along the new plan (consistent residual)", iterations=3)
-register_preset("tube-dnn+linearise", "tube-dnn", "Tube-DNN-MPC planning with the network's "
-                "Jacobian (LTV prediction)", linearise=True)
+register_controller("tube-dnn-ltv", make_tube_dnn_ltv, "Tube-DNN-MPC planning with the "
+                    "network's Jacobian, an LTV prediction (beyond the paper)")
 
 __all__ = [
     "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback",
+    "LinearisedTubeDNNMPC",
     "LQRWeights", "Lifted", "MPCConfig", "MPCSolution", "MPCWeights", "Observation", "QPBounds",
     "QPResult", "QPStatus", "StdMPC", "Tube", "TubeDNNConfig", "TubeDNNMPC", "TubeMPC",
     "TubeMPCConfig", "build_condensed_qp", "build_tube", "controller_names", "lifted_matrices",

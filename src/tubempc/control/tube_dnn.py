@@ -48,10 +48,9 @@ class TubeDNNConfig(TubeMPCConfig):
     alpha: float  # [-] Eq. (9); must be the one W_err was estimated with
     # Beyond the paper (off by default; docs/method.md): re-evaluate the network along each new
     # plan and re-solve, up to `iterations` solves per step, until the planned inputs move less
-    # than `tolerance` [rad]; and plan with the network's Jacobian (an LTV prediction).
+    # than `tolerance` [rad]. (Planning with the network's Jacobian is `LinearisedTubeDNNMPC`.)
     iterations: int = 1
     tolerance: float = 1e-4
-    linearise: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -61,10 +60,6 @@ class TubeDNNConfig(TubeMPCConfig):
         require(isinstance(self.tolerance, int | float) and math.isfinite(self.tolerance)
                 and self.tolerance > 0, "tolerance",
                 f"must be a finite positive number, got {self.tolerance!r}")
-        require(isinstance(self.linearise, bool), "linearise",
-                f"must be true or false, got {self.linearise!r}")
-        require(not (self.linearise and self.solver != "daqp"), "solver",
-                "the linearised (LTV) QP is solved with daqp only")
         check_alpha(self.alpha)
         check_compatible(self.model.info, self.nominal, self.params)
         trained_alpha = self.bound.provenance.get("alpha")
@@ -111,10 +106,17 @@ class TubeDNNMPC(TubeMPC):
         return self._w_f
 
     def step(self, obs: Observation) -> Command:
-        """One Tube-DNN-MPC step."""
-        cfg = self.config
-        if cfg.iterations == 1 and not cfg.linearise:  # the paper's step
+        """One Tube-DNN-MPC step: the paper's (the residual along the shifted plan, one solve),
+        or with `iterations` > 1 the consistent residual."""
+        if self.config.iterations == 1:  # the paper's step
             return self.solve_tube(obs, self.residual_sequence(obs))
+        return self.iterate(obs)
+
+    def iterate(self, obs: Observation) -> Command:
+        """Up to `iterations` solves: the network re-evaluated along each new plan (features
+        from the shifted previous plan first), the filter from the same W_f(k-1), until the
+        planned inputs move less than `tolerance`; the last solved iterate is applied."""
+        cfg = self.config
         point = self.point_at(obs.v_x)
         bounds = self.bounds(obs, point)
         previous, plan, age = self._w_f, self._plan, self._plan_age + 1
@@ -125,10 +127,7 @@ class TubeDNNMPC(TubeMPC):
             xi = horizon_features(obs.x, ref_x, ref_u, age, obs.u_prev, obs.v_x, obs.mu,
                                   cfg.weights.N_p)
             w_f = filter_horizon(previous, cfg.model.predict32(xi), cfg.alpha)
-            if cfg.linearise:
-                new = self._solve_linearised(point, obs, xi, w_f, bounds)
-            else:
-                new = point.qp.solve(obs.x, obs.u_prev, w_f, obs.rho, bounds, cfg.solver)
+            new = self.solve_with(point, obs, xi, w_f, bounds)
             if new.status != QPStatus.SOLVED:
                 break  # keep the last solved iterate (or fall back if there is none)
             moved = math.inf if sol is None else float(np.abs(new.u - sol.u).max())
@@ -146,8 +145,29 @@ class TubeDNNMPC(TubeMPC):
         return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
                                        bounds.floored)
 
-    def _solve_linearised(self, point: SpeedPoint, obs: Observation, xi: np.ndarray,
-                          w_f: np.ndarray, bounds: QPBounds) -> MPCSolution:
+    def solve_with(self, point: SpeedPoint, obs: Observation, xi: np.ndarray,
+                   w_f: np.ndarray, bounds: QPBounds) -> MPCSolution:
+        """The tightened QP with the residual sequence w_f fixed (the affine term of Eq. 15)."""
+        return point.qp.solve(obs.x, obs.u_prev, w_f, obs.rho, bounds, self.config.solver)
+
+
+class LinearisedTubeDNNMPC(TubeDNNMPC):
+    """Beyond the paper: the Tube-DNN-MPC planning with the network's Jacobian, an LTV
+    prediction re-linearised along the plan at every iteration (docs/method.md)."""
+
+    name = "tube-dnn-ltv"
+
+    def __init__(self, config: TubeDNNConfig) -> None:
+        require(config.solver == "daqp", "solver", "the linearised (LTV) QP is solved with "
+                "daqp only")
+        super().__init__(config)
+
+    def step(self, obs: Observation) -> Command:
+        """Every step iterates (one linearised solve per iteration)."""
+        return self.iterate(obs)
+
+    def solve_with(self, point: SpeedPoint, obs: Observation, xi: np.ndarray,
+                   w_f: np.ndarray, bounds: QPBounds) -> MPCSolution:
         """The QP with w_f,i(x, u) ~ w_f,i + (1 - alpha) J_i [x - x_bar_i; u - u_bar_i] along the
         features xi (only the new prediction's share (1 - alpha) of Eq. 9 depends on the plan):
         A_i = A_d + (1 - alpha) dw/dx, B_i = B_d + (1 - alpha) dw/du."""
@@ -176,6 +196,12 @@ def make_tube_dnn(model_file: str | Path | None = None, alpha: float | None = No
     return TubeDNNMPC(_config(model_file, alpha, options))
 
 
+def make_tube_dnn_ltv(model_file: str | Path | None = None, alpha: float | None = None,
+                      **options: object) -> LinearisedTubeDNNMPC:
+    """Factory for the registry: `make_tube_dnn`'s options, planning with the Jacobian."""
+    return LinearisedTubeDNNMPC(_config(model_file, alpha, options))
+
+
 def _config(model_file: str | Path | None, alpha: float | None,
             options: dict[str, object]) -> TubeDNNConfig:
     path = default_model_path() if model_file is None else Path(model_file)
@@ -189,7 +215,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
     return TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha, **options)
 
 
-BEYOND_THE_PAPER = ("iterations", "tolerance", "linearise", "feedforward")
+BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):
@@ -201,7 +227,7 @@ class PaperTubeDNNMPC(TubeDNNMPC):
 def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | None = None,
                         **options: object) -> PaperTubeDNNMPC:
     """`make_tube_dnn` with the paper's structure pinned: one solve with the residual fixed,
-    no linearisation, no feedforward, the paper's preview kinematics; the options of
+    no feedforward, the paper's preview kinematics; the options of
     `BEYOND_THE_PAPER` and other kinematics are refused by name."""
     for name in BEYOND_THE_PAPER:
         require(name not in options, name, "is not an option of the paper's Tube-DNN-MPC "
@@ -210,5 +236,4 @@ def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | Non
     require(isinstance(nominal, NominalSettings) and nominal.preview_kinematics == "paper",
             "nominal", "the paper's Tube-DNN-MPC uses the paper's preview kinematics")
     return PaperTubeDNNMPC(_config(model_file, alpha, {**options, "iterations": 1,
-                                                       "linearise": False,
                                                        "feedforward": False}))

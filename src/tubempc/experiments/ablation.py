@@ -324,8 +324,8 @@ def controller_for(inputs: Inputs, v: Variant) -> Controller:
     if v.name == "tube-dnn-paper":
         return make_controller("tube-dnn-paper", model_file=model, alpha=alpha,
                                **_tube_options(inputs))
-    return make_controller("tube-dnn", model_file=model, alpha=alpha, iterations=v.iterations,
-                           linearise=v.linearise, **options)
+    return make_controller("tube-dnn-ltv" if v.linearise else "tube-dnn", model_file=model,
+                           alpha=alpha, iterations=v.iterations, **options)
 
 
 def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]

@@ -150,7 +150,8 @@ class ReproduceConfig:
 
     data: DataConfig = field(default_factory=DataConfig)
     # early stopping (patience 100 of at most 1000 epochs): the best-validation epoch is kept
-    # either way, and no full run's best epoch came later than epoch 80 (docs/method.md)
+    # either way, and it came early in every full run (epoch 30 of 1000 with the data up to
+    # severity 0.8, 20-46 for the ablation's retrained variants, 86 with the data up to 1.4)
     train: TrainingConfig = field(default_factory=lambda: TrainingConfig(patience=100))
     controllers: ControllerConfig = field(default_factory=ControllerConfig)
     scenarios: tuple[str, ...] = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS)

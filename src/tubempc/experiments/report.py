@@ -109,10 +109,14 @@ def _claims(doc: dict) -> list[str]:
 def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     """The whole report.md."""
     lines = ["# Reproduction of Tables III-IV (He and Zheng, Learning-Augmented Tube MPC)", "",
-             f"Plant: `{config.plant}` (`tubempc plants`; docs/method.md); training "
-             f"{config.train.epochs} "
-             f"epochs on {config.data.episodes} episodes (seed {config.data.seed}); tube "
-             f"statistic `{doc['statistic']}`; code `{doc['hashes']['code'][:12]}`.", ""]
+             f"Plant: `{config.plant}` (`tubempc plants`; docs/method.md); training at most "
+             f"{config.train.epochs} epochs (early stopping after {config.train.patience} "
+             "without a better validation loss; the best epoch is kept) on "
+             f"{config.data.episodes} episodes (seed {config.data.seed}); tube "
+             f"statistic `{doc['statistic']}`; code `{doc['hashes']['code'][:12]}`.", "",
+             "The same pipeline on the other plants: `tubempc reproduce --plant NAME`; the "
+             "committed runs are docs/reproduction/ (`two-track`) and "
+             "docs/reproduction-commonroad-std/ (CommonRoad's single-track drift model).", ""]
     for sid in doc["scenarios"]:
         lines += _scenario_table(sid, doc["scenarios"][sid], doc["paper"].get(sid, {}))
     lines += ["## Headline: lateral RMSE of Tube-DNN-MPC relative to Tube-MPC", "",
