@@ -28,10 +28,12 @@ def _settings(quick: bool) -> dict[str, object]:
     if quick:  # every code path and check, few samples: for the test suite
         return {"min_steps": 1, "max_steps_per_episode": 25, "paced_steps": 10,
                 "pace_s": 0.002, "plant_s": 5.0, "closed_loop_repeats": 1,
-                "collect_episodes": 2, "train_rows": 2048, "train_epochs": 1}
+                "collect_episodes": 2, "train_rows": 2048, "train_epochs": 1,
+                "sweep_cases": 4}
     return {"min_steps": 2000, "max_steps_per_episode": None, "paced_steps": 400,
             "pace_s": 0.005, "plant_s": 200.0, "closed_loop_repeats": 3,
-            "collect_episodes": 16, "train_rows": 60_961, "train_epochs": 3}
+            "collect_episodes": 16, "train_rows": 60_961, "train_epochs": 3,
+            "sweep_cases": 120}
 
 
 def run(quick: bool) -> dict[str, object]:
@@ -47,7 +49,8 @@ def run(quick: bool) -> dict[str, object]:
     collect, episodes = throughput.collect(cfg["collect_episodes"])  # type: ignore[arg-type]
     training = throughput.training(episodes, cfg["train_rows"],  # type: ignore[arg-type]
                                    cfg["train_epochs"])  # type: ignore[arg-type]
-    out.update(plant=plant, collect=collect, training=training)
+    sweep = throughput.sweep(cfg["sweep_cases"])  # type: ignore[arg-type]
+    out.update(plant=plant, collect=collect, training=training, sweep=sweep)
     out["settings"] = {**cfg, "quick": quick, "wall_s": time.perf_counter() - t0,
                        "machine": f"{platform.processor() or platform.machine()}, "
                                   f"{os.cpu_count()} CPUs, Python {platform.python_version()}",
@@ -96,6 +99,10 @@ def table(r: dict) -> str:
               f"| training, samples/s ({r['training']['train_rows']} rows) | "
               f"{r['training']['samples_per_s']:.0f} |",
               f"| training, s per epoch | {r['training']['s_per_epoch']:.2f} |",
+              f"| sweep, 10-s lane changes per minute, tube-dnn, local, "
+              f"{r['sweep']['workers']:.0f} workers | {r['sweep']['episodes_per_min_local']:.0f} |",
+              f"| sweep, the same on a local Ray | {r['sweep']['episodes_per_min_ray']:.0f} "
+              f"({r['sweep']['ray_over_local']:.2f}x) |",
               "", "| check | max error | tolerance | ok |", "|---|---|---|---|"]
     lines += [f"| {c['check']} | {c['max_abs_error']:.2e} | {c['tolerance']:.0e} | "
               f"{'yes' if c['ok'] else 'NO'} |" for c in r["checks"]]

@@ -89,3 +89,27 @@ def training(episodes: list, rows: int, epochs: int) -> dict[str, float]:
     wall = time.perf_counter() - t0
     return {"samples_per_s": rows * epochs / wall, "s_per_epoch": wall / epochs,
             "train_rows": rows, "epochs": epochs, "torch_threads": torch.get_num_threads()}
+
+
+def sweep(n_cases: int, workers: int = 2) -> dict[str, float]:
+    """Sweep throughput: `n_cases` ten-second lane changes (dlc-80-0.85 at severities spread
+    over 0.5-1.4) with the Tube-DNN-MPC, on the local pool and on a local Ray, each on
+    `workers` processes into a fresh store; episodes per minute of the whole sweep (pool or
+    Ray start, controller set-up and the store included)."""
+    import tempfile
+    from pathlib import Path
+
+    from tubempc.experiments.sweep import cases_from_grid
+    from tubempc.experiments.sweep import sweep as run_sweep
+
+    severities = [round(0.5 + 0.9 * i / max(n_cases - 1, 1), 4) for i in range(n_cases)]
+    cases = cases_from_grid({"controllers": ["tube-dnn"], "scenarios": [CLOSED_LOOP_SCENARIO],
+                             "severity": severities, "duration_s": CLOSED_LOOP_S})
+    out: dict[str, float] = {"cases": float(n_cases), "workers": float(workers)}
+    with tempfile.TemporaryDirectory() as tmp:
+        for backend in ("local", "ray"):
+            done = run_sweep(cases, Path(tmp) / backend, backend=backend, workers=workers,
+                             progress=False)
+            out[f"episodes_per_min_{backend}"] = 60.0 * done.ran / done.seconds
+    out["ray_over_local"] = out["episodes_per_min_ray"] / out["episodes_per_min_local"]
+    return out

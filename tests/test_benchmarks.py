@@ -17,6 +17,7 @@ CONTRACT_KEYS = {
     "plant": ("sim_s_per_wall_s", "closed_loop_10s_wall_s"),
     "collect": ("samples_per_s_1_worker", "samples_per_s_2_workers"),
     "training": ("samples_per_s", "s_per_epoch"),
+    "sweep": ("episodes_per_min_local", "episodes_per_min_ray"),
 }
 
 

@@ -78,3 +78,15 @@ def test_module_graph_is_acyclic() -> None:
         if m not in state:
             visit(m, [m])
     assert cycles == []
+
+
+def test_the_runtime_imports_no_torch():
+    """learning/ is the torch-free runtime: the controllers and the loop run without torch."""
+    import subprocess
+    import sys
+
+    code = ("import sys, tubempc, tubempc.control, tubempc.learning, tubempc.sim.closed_loop; "
+            "tubempc.run('tube-dnn', 'dlc-80-0.85'); print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "False"

@@ -252,6 +252,31 @@ def _plant_spec(name: str) -> PlantSpec:
     return PlantSpec(name)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from tubempc.experiments.artifacts import check_output_dir
+    from tubempc.experiments.sweep import load_grid, sweep, write_outputs
+
+    if args.report is not None:
+        if args.grid is not None or args.out is not None:
+            raise InvalidInputError("--report: redraws an existing sweep; give it alone")
+        out = Path(args.report)
+        if not out.is_dir():
+            raise InvalidInputError(f"--report: no sweep folder {args.report!r}")
+        write_outputs(out)
+        print(f"wrote {out / 'summary.md'}, results.parquet, results.csv and figures/")
+        return 0
+    if args.grid is None or args.out is None:
+        raise InvalidInputError("--grid and --out are required (or --report DIR)")
+    cases = load_grid(args.grid)
+    out = check_output_dir(args.out)
+    done = sweep(cases, out, backend=args.backend, workers=args.workers, address=args.address)
+    rate = 60.0 * done.ran / done.seconds if done.ran else 0.0
+    print(f"{done.cases} cases: {done.ran} run ({rate:.0f} per minute), {done.skipped} "
+          f"already in the store; wrote {out / 'summary.md'}, results.parquet, results.csv "
+          "and figures/")
+    return 0
+
+
 def _int_arg(name: str, minimum: int):  # noqa: ANN202 - argparse type converter
     def convert(text: str) -> int:
         try:
@@ -327,6 +352,19 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--config", default=None, help="TOML configuration (see config.toml)")
     rep.add_argument("--ablation", action="store_true", help="add the ablation study")
     rep.set_defaults(func=_cmd_reproduce)
+    swp = sub.add_parser("sweep", help="closed loops over a grid of controllers, plants, "
+                         "conditions and seeds")
+    swp.add_argument("--grid", default=None, help="grid file (TOML; see examples/grids/)")
+    swp.add_argument("--out", default=None, help="the sweep's folder (its store is resumed)")
+    swp.add_argument("--backend", choices=("local", "ray"), default="local",
+                     help="local process pool or Ray (default: %(default)s)")
+    swp.add_argument("--workers", type=_int_arg("--workers", 1), default=2,
+                     help="processes (local) or CPUs of a local Ray (default: %(default)s)")
+    swp.add_argument("--address", default=None, help="Ray cluster address (default: start "
+                     "Ray on this machine)")
+    swp.add_argument("--report", default=None, metavar="DIR",
+                     help="redraw the tables, summary and figures of a sweep folder")
+    swp.set_defaults(func=_cmd_sweep)
     for command in (sim, bnd, col, trn, rep):  # reproduce: the config's plant unless given
         command.add_argument("--plant", default=None if command is rep else DEFAULT_PLANT,
                              help="plant name (see 'tubempc plants') or module:factory "

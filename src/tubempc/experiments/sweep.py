@@ -1,0 +1,532 @@
+"""`tubempc sweep`: closed loops over controllers x plants x conditions x seeds, on a local
+process pool or on Ray, into a store that survives being killed.
+
+A grid file (TOML) lists controllers (registered names, presets or module:factory, optionally
+with options and a label), plants (optionally with vehicle-parameter overrides), base scenarios
+and, optionally, speeds, frictions and severities that override them, and seeds; the cases are
+their cartesian product plus any explicit `[[case]]` tables. A string option may contain
+"{seed}" (e.g. one trained model per seed); otherwise the loop is deterministic and seeds
+replicate. Each case is one closed loop whose key (`case_id`) hashes everything that defines
+it: its fields, the content of the files its options name, and the code fingerprint.
+
+The store is DIR/cases.jsonl: one JSON line per finished case, appended and fsynced by the
+one process that writes it, so a kill at any moment loses at most the cases in flight and a
+half-written last line (which the next run drops). A rerun skips the finished cases. Tables
+(`results.parquet`, `results.csv`), `summary.md` and `figures/*.png` are written from the store
+at the end, and again by `tubempc sweep --report DIR`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import hashlib
+import itertools
+import json
+import logging
+import multiprocessing
+import os
+import tempfile
+import tomllib
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+from tqdm import tqdm
+
+from tubempc.control import make_controller
+from tubempc.errors import InvalidInputError, require
+from tubempc.experiments.artifacts import write_all_atomic
+from tubempc.experiments.stages import code_fingerprint
+from tubempc.sim.closed_loop import simulate
+from tubempc.sim.plants import make_plant
+from tubempc.sim.scenarios import SEVERITY_RANGE, get_scenario
+from tubempc.vehicle.params import VehicleParams
+
+log = logging.getLogger(__name__)
+
+STORE = "cases.jsonl"
+FILE_OPTIONS = ("model_file", "w_phys_file")  # options naming a file: keyed by its content
+TIMING_KEYS = ("step_time_mean_ms", "step_time_p50_ms", "step_time_p99_ms")
+GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity", "seeds",
+             "duration_s", "case"}
+CONTROLLER_CACHE = 16  # controllers kept per worker (their QPs and tubes are reused)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One closed loop of a sweep (picklable); None fields take the scenario's value."""
+
+    controller: str  # label (the registered name unless the grid gives one)
+    controller_name: str
+    controller_options: str  # JSON object, "{seed}" already filled in
+    plant: str  # label
+    plant_name: str
+    plant_params: str  # JSON object of VehicleParams overrides
+    scenario: str
+    speed_kmh: float | None
+    mu: float | None
+    severity: float | None
+    seed: int
+    duration_s: float | None  # None: the scenario's
+
+    def key(self, code: str) -> str:
+        """case_id: SHA-256 of the fields, the named files' content and the code."""
+        options = json.loads(self.controller_options)
+        files = {k: _file_sha(options[k]) for k in FILE_OPTIONS if k in options}
+        doc = json.dumps([asdict(self), files, code], sort_keys=True)
+        return hashlib.sha256(doc.encode()).hexdigest()[:20]
+
+
+def _file_sha(path: str) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError as exc:
+        raise InvalidInputError(f"grid: cannot read {path!r} ({exc.strerror})") from None
+
+
+# --- the grid file ---------------------------------------------------------------------------
+
+def _entries(value: object, name: str) -> list[dict[str, Any]]:
+    """A list of strings or tables {name, label?, options?/params?} as tables."""
+    require(isinstance(value, list) and len(value) > 0, name,
+            f"must be a non-empty list, got {value!r}")
+    out = []
+    for v in value:  # type: ignore[union-attr]
+        entry = {"name": v} if isinstance(v, str) else v
+        require(isinstance(entry, dict) and isinstance(entry.get("name"), str), name,
+                f"entries must be names or tables with a 'name', got {v!r}")
+        out.append(dict(entry))
+    return out
+
+
+def _numbers(value: object, name: str, integer: bool = False) -> list[Any]:
+    """A list of numbers, or a range table {start, stop, step} (stop included)."""
+    if isinstance(value, dict):
+        require(set(value) == {"start", "stop", "step"}, name,
+                "a range needs exactly start, stop and step")
+        start, stop, step = (value[k] for k in ("start", "stop", "step"))
+        require(all(isinstance(v, int | float) and not isinstance(v, bool)
+                    for v in (start, stop, step)) and step > 0 and stop >= start, name,
+                f"range must be numbers with step > 0 and stop >= start, got {value!r}")
+        n = int(round((stop - start) / step)) + 1
+        value = [round(start + i * step, 10) for i in range(n)]
+    require(isinstance(value, list) and len(value) > 0, name,
+            f"must be a non-empty list or a range table, got {value!r}")
+    kind = int if integer else int | float
+    for v in value:  # type: ignore[union-attr]
+        require(isinstance(v, kind) and not isinstance(v, bool), name,
+                f"must hold {'integers' if integer else 'numbers'}, got {v!r}")
+    return list(value)  # type: ignore[arg-type]
+
+
+def cases_from_grid(doc: Mapping[str, Any], source: str = "grid") -> list[Case]:
+    """The cases of a parsed grid document; every key and value is checked by name."""
+    unknown = sorted(set(doc) - GRID_KEYS)
+    if unknown:
+        raise InvalidInputError(f"{source}: unknown key {unknown[0]!r}; known: "
+                                f"{', '.join(sorted(GRID_KEYS))}")
+    try:
+        return _cases(doc)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{source}: {exc}") from None
+
+
+def _cases(doc: Mapping[str, Any]) -> list[Case]:
+    controllers = {}
+    for e in _entries(doc.get("controllers"), "controllers"):
+        extra = sorted(set(e) - {"name", "label", "options"})
+        require(not extra, "controllers", f"unknown key {extra[0]!r}" if extra else "")
+        require(isinstance(e.get("options", {}), dict), "controllers", "options must be a table")
+        controllers[str(e.get("label", e["name"]))] = (e["name"], e.get("options", {}))
+    plants = {}
+    for e in _entries(doc.get("plants", ["two-track"]), "plants"):
+        extra = sorted(set(e) - {"name", "label", "params"})
+        require(not extra, "plants", f"unknown key {extra[0]!r}" if extra else "")
+        params = e.get("params", {})
+        require(isinstance(params, dict), "plants", "params must be a table")
+        VehicleParams().with_overrides(params)  # refuse a bad name or value now
+        plants[str(e.get("label", e["name"]))] = (e["name"], params)
+    scenarios = doc.get("scenarios")
+    require(isinstance(scenarios, list) and len(scenarios) > 0
+            and all(isinstance(s, str) for s in scenarios), "scenarios",
+            f"must be a non-empty list of scenario ids, got {scenarios!r}")
+    for sid in scenarios:
+        get_scenario(sid)
+    axes = {k: _numbers(doc[k], k) if k in doc else [None]
+            for k in ("speed_kmh", "mu", "severity")}
+    seeds = _numbers(doc.get("seeds", [0]), "seeds", integer=True)
+    duration = doc.get("duration_s")
+    require(duration is None or (isinstance(duration, int | float) and duration > 0),
+            "duration_s", f"must be a positive number, got {duration!r}")
+    combos = [dict(controller=c, plant=p, scenario=s, speed_kmh=v, mu=m, severity=f, seed=n)
+              for c, p, s, v, m, f, n in itertools.product(
+                  controllers, plants, scenarios, axes["speed_kmh"], axes["mu"],
+                  axes["severity"], seeds)]
+    for extra in doc.get("case", []):
+        require(isinstance(extra, dict), "case", f"must be tables, got {extra!r}")
+        known = {"controller", "plant", "scenario", "speed_kmh", "mu", "severity", "seed"}
+        bad = sorted(set(extra) - known)
+        require(not bad, "case", f"unknown key {bad[0]!r}" if bad else "")
+        combos.append({"plant": next(iter(plants)), "speed_kmh": None, "mu": None,
+                       "severity": None, "seed": seeds[0], **extra})
+    out = []
+    for c in combos:
+        require(c["controller"] in controllers, "case", f"unknown controller {c['controller']!r}")
+        require(c["plant"] in plants, "case", f"unknown plant {c['plant']!r}")
+        name, options = controllers[c["controller"]]
+        filled = {k: v.replace("{seed}", str(c["seed"])) if isinstance(v, str) else v
+                  for k, v in options.items()}
+        plant_name, params = plants[c["plant"]]
+        case = Case(c["controller"], name, json.dumps(filled, sort_keys=True), c["plant"],
+                    plant_name, json.dumps(params, sort_keys=True), c["scenario"],
+                    c["speed_kmh"], c["mu"], c["severity"], int(c["seed"]),
+                    None if duration is None else float(duration))
+        task(case)  # the scenario overrides are valid
+        out.append(case)
+    require(len({asdict(c).__repr__() for c in out}) == len(out), "grid",
+            "lists a case twice")
+    return out
+
+
+def load_grid(path: str | os.PathLike[str]) -> list[Case]:
+    """The cases of a grid file."""
+    source = f"grid {str(path)!r}"
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise InvalidInputError(f"{source}: no such file") from None
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{source}: not valid TOML ({exc})") from None
+    return cases_from_grid(doc, source)
+
+
+def task(case: Case):  # noqa: ANN201 - a Scenario
+    """The scenario of a case, with its overrides."""
+    lo, hi = SEVERITY_RANGE
+    require(case.severity is None or lo <= case.severity <= hi, "severity",
+            f"must lie in [{lo}, {hi}], got {case.severity}")
+    return get_scenario(case.scenario).with_overrides(speed_kmh=case.speed_kmh, mu=case.mu,
+                                                      severity=case.severity)
+
+
+# --- running one case ------------------------------------------------------------------------
+
+_CONTROLLERS: OrderedDict[tuple[str, str], Any] = OrderedDict()  # per worker process
+
+
+def _controller(case: Case, options: Mapping[str, object]):  # noqa: ANN202 - a Controller
+    """A controller for the case, reused across a worker's cases with the same settings (its
+    QPs, tubes and compiled kernels are built once; `simulate` resets its episode state)."""
+    key = (case.controller_name, case.controller_options)
+    ctrl = _CONTROLLERS.pop(key, None)
+    if ctrl is None:
+        ctrl = make_controller(case.controller_name, **options)
+    _CONTROLLERS[key] = ctrl
+    while len(_CONTROLLERS) > CONTROLLER_CACHE:
+        _CONTROLLERS.popitem(last=False)
+    return ctrl
+
+
+def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
+             ) -> dict[str, object]:
+    """One closed loop: the case's fields and every metric, as one store row. `files` maps a
+    file option's value to a local copy (Ray workers on other machines)."""
+    options = json.loads(case.controller_options)
+    for k in FILE_OPTIONS:
+        if k in options and files and options[k] in files:
+            options[k] = files[options[k]]
+    params = json.loads(case.plant_params)
+    plant = make_plant(case.plant_name, VehicleParams().with_overrides(params) if params
+                       else None)
+    metrics = simulate(_controller(case, options), task(case), plant=plant,
+                       duration=case.duration_s).metrics
+    # the metrics' speed, mu and severity are the resolved ones; the labels name the rest
+    return {"case_id": case_id, **metrics, "controller": case.controller,
+            "plant": case.plant, "controller_name": case.controller_name,
+            "controller_options": case.controller_options, "plant_name": case.plant_name,
+            "plant_params": case.plant_params, "seed": case.seed,
+            "duration_s": case.duration_s}
+
+
+# --- the store -------------------------------------------------------------------------------
+
+def read_store(out: Path) -> list[dict[str, object]]:
+    """The finished rows; a half-written last line (killed mid-write) is dropped from the
+    file, so that appending goes on from a clean end."""
+    path = out / STORE
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    rows, good = [], 0
+    for line in data.splitlines(keepends=True):
+        if not line.endswith(b"\n"):
+            break
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            break
+        good += len(line)
+    if good < len(data):
+        log.warning("%s: dropped a half-written last line", path)
+        with open(path, "r+b") as fh:
+            fh.truncate(good)
+    return rows
+
+
+def _append(fh, row: Mapping[str, object]) -> None:  # noqa: ANN001 - a binary file
+    fh.write((json.dumps(row, allow_nan=True) + "\n").encode())
+    fh.flush()
+    os.fsync(fh.fileno())
+
+
+# --- backends --------------------------------------------------------------------------------
+
+def _local(todo: Sequence[tuple[Case, str]], workers: int) -> Iterator[dict[str, object]]:
+    if workers == 1:
+        for case, cid in todo:
+            yield run_case(case, cid)
+        return
+    ctx = multiprocessing.get_context("fork")  # the workers never use torch
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        futures = [pool.submit(run_case, case, cid) for case, cid in todo]
+        try:
+            for f in concurrent.futures.as_completed(futures):
+                yield f.result()
+        finally:
+            for f in futures:
+                f.cancel()
+
+
+def _ray(todo: Sequence[tuple[Case, str]], workers: int, address: str | None
+         ) -> Iterator[dict[str, object]]:
+    try:
+        import ray
+    except ImportError:
+        raise InvalidInputError("--backend ray: needs the optional extra 'ray' "
+                                "(pip install 'tubempc[ray]')") from None
+    started = not ray.is_initialized()
+    if started:
+        if address is None:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    try:
+        # Each file an option names goes to the object store once, not with every case.
+        paths = {json.loads(c.controller_options)[k] for c, _ in todo for k in FILE_OPTIONS
+                 if k in json.loads(c.controller_options)}
+        blobs = {p: ray.put(Path(p).read_bytes()) for p in sorted(paths)}
+        remote = ray.remote(_ray_case).options(num_cpus=1)
+        pending = [remote.remote(case, cid, blobs) for case, cid in todo]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+_MATERIALISED: dict[str, str] = {}  # per Ray worker: file option value -> local copy
+
+
+def _ray_case(case: Case, case_id: str, blobs: Mapping[str, Any]) -> dict[str, object]:
+    """`run_case` on a Ray worker: the case's files from the object store, written once per
+    worker to a local temporary file."""
+    import ray
+
+    for path, ref in blobs.items():
+        if path not in _MATERIALISED:
+            fd, local = tempfile.mkstemp(suffix=Path(path).suffix)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(ray.get(ref))
+            _MATERIALISED[path] = local
+    return run_case(case, case_id, _MATERIALISED)
+
+
+# --- the sweep -------------------------------------------------------------------------------
+
+def preflight(cases: Sequence[Case]) -> None:
+    """Build each distinct controller and plant of the grid once, before any work: a bad
+    option, a missing file or a W file or model from another plant fails now, by name."""
+    from tubempc.control.interface import MeasuredOn
+
+    seen = set()
+    for c in cases:
+        key = (c.controller_name, c.controller_options, c.plant_name, c.plant_params)
+        if key in seen:
+            continue
+        seen.add(key)
+        params = json.loads(c.plant_params)
+        plant = make_plant(c.plant_name, VehicleParams().with_overrides(params) if params
+                           else None)
+        ctrl = make_controller(c.controller_name, **json.loads(c.controller_options))
+        if isinstance(ctrl, MeasuredOn):
+            for source, measured in ctrl.measured_on().items():
+                require(measured == plant.name, "grid", f"controller {c.controller!r} on "
+                        f"plant {c.plant!r}: {source} was measured on {measured!r}")
+
+
+@dataclass(frozen=True)
+class SweepSummary:
+    """What a sweep did."""
+
+    cases: int  # in the grid
+    skipped: int  # finished by an earlier run
+    ran: int
+    seconds: float
+
+
+def sweep(cases: Sequence[Case], out: Path, *, backend: str = "local", workers: int = 1,
+          address: str | None = None, progress: bool = True) -> SweepSummary:
+    """Run every case not yet in the store of `out`, appending as they finish; then write the
+    tables, summary and figures."""
+    import time
+
+    require(backend in ("local", "ray"), "--backend", f"must be local or ray, got {backend!r}")
+    require(isinstance(workers, int) and workers >= 1, "--workers",
+            f"must be a positive integer, got {workers!r}")
+    require(address is None or backend == "ray", "--address", "needs --backend ray")
+    code = code_fingerprint()
+    keyed = [(c, c.key(code)) for c in cases]
+    preflight(cases)
+    out.mkdir(parents=True, exist_ok=True)
+    done = {r["case_id"] for r in read_store(out)}
+    todo = [(c, k) for c, k in keyed if k not in done]
+    t0 = time.perf_counter()
+    runner = _local(todo, workers) if backend == "local" else _ray(todo, workers, address)
+    with open(out / STORE, "ab") as fh, tqdm(total=len(todo), unit="case", desc="sweep",
+                                             disable=not progress) as bar:
+        for row in runner:
+            _append(fh, row)
+            bar.update()
+    seconds = time.perf_counter() - t0
+    write_outputs(out, {k for _, k in keyed})
+    return SweepSummary(len(keyed), len(keyed) - len(todo), len(todo), seconds)
+
+
+# --- outputs ---------------------------------------------------------------------------------
+
+def results_table(out: Path, keep: Iterable[str] | None = None) -> pd.DataFrame:
+    """The store as a tidy table, one row per case (only the `keep` case ids when given)."""
+    rows = read_store(out)
+    require(len(rows) > 0, "--report", f"no finished cases in {str(out / STORE)!r}")
+    df = pd.DataFrame(rows).drop_duplicates("case_id", keep="last")
+    if keep is not None:
+        df = df[df["case_id"].isin(set(keep))]
+    return df.reset_index(drop=True)
+
+
+def write_outputs(out: Path, keep: Iterable[str] | None = None) -> None:
+    """results.parquet, results.csv, summary.md and figures/*.png from the store."""
+    df = results_table(out, keep)
+    figs = {"severity.png": severity_figure(df), "heatmap_rmse.png": heatmap_figure(df),
+            "failures.png": failures_figure(df)}
+    files: dict[Path, Callable[[str], None]] = {
+        out / "results.parquet": lambda tmp: df.to_parquet(tmp, index=False),
+        out / "results.csv": lambda tmp: df.to_csv(tmp, index=False),
+        out / "summary.md": lambda tmp: Path(tmp).write_text(summary_markdown(df)),
+    }
+    (out / "figures").mkdir(exist_ok=True)
+    for name, fig in figs.items():
+        files[out / "figures" / name] = lambda tmp, fig=fig: fig.savefig(tmp, dpi=110,
+                                                                         format="png")
+    write_all_atomic(files)
+
+
+CONDITION = ["plant", "scenario", "speed_kmh", "mu", "severity"]
+
+
+def summary_markdown(df: pd.DataFrame) -> str:
+    """Per controller and condition: mean and spread (sd) over seeds, divergences, violations."""
+    g = df.groupby(["controller", *CONDITION], dropna=False)
+    lines = ["# Sweep summary", "", f"{len(df)} cases; errors in cm, mean +- sd over seeds.",
+             "", "| controller | plant | scenario | km/h | mu | severity | seeds | RMSE e_y | "
+             "RMSE e_y CG | max e_y | diverged | violation steps |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for key, part in g:
+        c, plant, sid, v, mu, sev = key  # type: ignore[misc]
+
+        def ms(col: str, part: pd.DataFrame = part) -> str:
+            x = 100 * part[col].astype(float)
+            return f"{x.mean():.2f} +- {x.std(ddof=0):.2f}"
+
+        lines.append(f"| {c} | {plant} | {sid} | {v:.0f} | {mu:g} | {sev:.2f} | {len(part)} | "
+                     f"{ms('rmse_e_y_m')} | {ms('rmse_e_y_cg_m')} | {ms('max_e_y_m')} | "
+                     f"{int(part['diverged'].sum())} | {int(part['violation_steps'].sum())} |")
+    return "\n".join(lines) + "\n"
+
+
+def _mean(df: pd.DataFrame, by: list[str], col: str) -> pd.Series:
+    return df.groupby(by, dropna=False)[col].mean()
+
+
+def severity_figure(df: pd.DataFrame) -> Figure:
+    """RMSE e_y (preview, solid; CG, dotted) against severity, a panel per plant, speed and
+    mu, a line per controller (means over seeds); crosses: a diverged run."""
+    panels = list(df.groupby(["plant", "speed_kmh", "mu"]).groups)
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig = Figure(figsize=(5 * cols, 3.8 * rows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    controllers = sorted(df["controller"].unique())
+    for ax, (plant, v, mu) in zip(axes, panels, strict=False):
+        part = df[(df["plant"] == plant) & (df["speed_kmh"] == v) & (df["mu"] == mu)]
+        for k, c in enumerate(controllers):
+            pc = part[part["controller"] == c]
+            if pc.empty:
+                continue
+            for col, ls in (("rmse_e_y_m", "-"), ("rmse_e_y_cg_m", ":")):
+                m = _mean(pc, ["severity"], col)
+                ax.plot(m.index, 100 * m.to_numpy(), color=f"C{k}", ls=ls, marker=".",
+                        label=f"{c} ({'preview' if ls == '-' else 'CG'})")
+            div = pc[pc["diverged"].astype(bool)]
+            ax.plot(div["severity"], 100 * div["rmse_e_y_m"], "x", color=f"C{k}", ms=8)
+        ax.set(title=f"{plant}: {v:.0f} km/h, mu {mu:g}", xlabel="severity",
+               ylabel="RMSE e_y [cm]")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=7)
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    return fig
+
+
+def heatmap_figure(df: pd.DataFrame) -> Figure:
+    """Mean RMSE e_y over speed x mu, one panel per controller (means over the rest)."""
+    controllers = sorted(df["controller"].unique())
+    fig = Figure(figsize=(4.5 * len(controllers), 3.8), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(controllers))).ravel()
+    for ax, c in zip(axes, controllers, strict=True):
+        m = _mean(df[df["controller"] == c], ["speed_kmh", "mu"], "rmse_e_y_m").unstack()
+        im = ax.imshow(100 * m.to_numpy(dtype=float), origin="lower", aspect="auto",
+                       cmap="viridis")
+        ax.set_xticks(range(m.shape[1]), [f"{x:g}" for x in m.columns])
+        ax.set_yticks(range(m.shape[0]), [f"{x:.0f}" for x in m.index])
+        ax.set(title=c, xlabel="mu", ylabel="speed [km/h]")
+        fig.colorbar(im, ax=ax, label="RMSE e_y [cm]")
+    return fig
+
+
+def failures_figure(df: pd.DataFrame) -> Figure:
+    """Diverged runs and cases with a hard-constraint violation, per controller."""
+    g = df.groupby("controller")
+    diverged = g["diverged"].sum()
+    violated = g["violation_steps"].apply(lambda s: int((s > 0).sum()))
+    fig = Figure(figsize=(6, 3.5), layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(len(diverged))
+    ax.bar(x - 0.2, diverged.to_numpy(), 0.4, label="diverged")
+    ax.bar(x + 0.2, violated.to_numpy(), 0.4, label="violated a hard constraint")
+    ax.set_xticks(x, diverged.index, rotation=20)
+    ax.set(ylabel="cases", title=f"failures over {len(df)} cases")
+    ax.legend()
+    return fig
+
+
+def strip_timings(row: Mapping[str, object]) -> dict[str, object]:
+    """A row without its wall-clock timings (what must agree between backends)."""
+    return {k: v for k, v in row.items() if k not in TIMING_KEYS}
