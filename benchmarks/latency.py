@@ -140,7 +140,7 @@ def measure(min_steps: int, max_steps_per_episode: int | None,
     typical_u = {s: _replay(t.step, t.reset, dnn_eps, []) for s, t in typical.items()}
     problems = [c for c in calls if c[0] == "qp"]
     residuals = [c for c in calls if c[0] == "residual"]
-    checks = _checks(dnn, dnn_eps, problems, residuals, ours_u, typical_u)
+    checks, deviations = _checks(dnn, dnn_eps, problems, residuals, ours_u, typical_u)
 
     floor_models = {}
     for _, ws, f, upper, lower, _ in problems:
@@ -227,13 +227,15 @@ def measure(min_steps: int, max_steps_per_episode: int | None,
         "step_paced": {"tube-dnn": stats(paced), "sleep_ms": 1e3 * pace_s},
         "rounds": rounds,
         "checks": checks,
+        "typical_deviation": deviations,
     }
 
 
 def _checks(dnn: TubeDNNMPC, episodes: Episodes, problems: list[tuple], residuals: list[tuple],
             ours_u: list[np.ndarray | None], typical_u: dict[str, list[np.ndarray]]
-            ) -> list[dict[str, object]]:
-    """The fast paths against the plain ones, on what the recorded steps actually solved."""
+            ) -> tuple[list[dict[str, object]], dict[str, float]]:
+    """The fast paths against the plain ones, on what the recorded steps actually solved, and
+    the typical ADMM peer's largest plan deviation [rad] (reported, not checked)."""
     cold_err, qp_err = 0.0, 0.0
     for _, ws, f, upper, lower, z in problems:
         cold = solve_qp_stacked(ws.H, f, ws.A, upper, lower, "daqp").z
@@ -272,10 +274,19 @@ def _checks(dnn: TubeDNNMPC, episodes: Episodes, problems: list[tuple], residual
         _check("cached_bounds_vs_plain", bound_err, 0.0,
                "per-speed cached tightened bounds vs computing them per step"),
     ]
+    deviations: dict[str, float] = {}
+    # The interior-point peer (Clarabel, 1e-8 gaps) is the independent solver the plans must
+    # agree with; OSQP (ADMM) is the typical implementation's speed, and its deviation is
+    # reported (`typical_deviation`), not checked: on steps whose tightened corridor is
+    # exhausted (a point, met with slack) it stops 1e-3 rad away at eps 1e-7 and fails to
+    # converge at 1e-9.
     for solver, us in typical_u.items():
         err = max((float(np.abs(a - b).max()) for a, b in zip(ours_u, us, strict=True)
                    if a is not None and b is not None and np.isfinite(a).all()),
                   default=math.inf)  # nothing comparable: the check fails
-        out.append(_check(f"typical_{solver.lower()}_vs_ours", err, 1e-4,
-                          f"planned inputs [rad]: cvxpy + {solver} + torch vs ours"))
-    return out
+        if solver == "CLARABEL":
+            out.append(_check(f"typical_{solver.lower()}_vs_ours", err, 1e-4,
+                              f"planned inputs [rad]: cvxpy + {solver} + torch vs ours"))
+        else:
+            deviations[f"{solver.lower()}_max_abs_rad"] = err
+    return out, deviations
