@@ -33,7 +33,7 @@ def _settings(quick: bool) -> dict[str, object]:
     return {"min_steps": 2000, "max_steps_per_episode": None, "paced_steps": 400,
             "pace_s": 0.005, "plant_s": 200.0, "closed_loop_repeats": 3,
             "collect_episodes": 16, "train_rows": 60_961, "train_epochs": 3,
-            "sweep_cases": 120}
+            "sweep_cases": 360}
 
 
 def run(quick: bool) -> dict[str, object]:
@@ -101,8 +101,10 @@ def table(r: dict) -> str:
               f"| training, s per epoch | {r['training']['s_per_epoch']:.2f} |",
               f"| sweep, 10-s lane changes per minute, tube-dnn, local, "
               f"{r['sweep']['workers']:.0f} workers | {r['sweep']['episodes_per_min_local']:.0f} |",
-              f"| sweep, the same on a local Ray | {r['sweep']['episodes_per_min_ray']:.0f} "
-              f"({r['sweep']['ray_over_local']:.2f}x) |",
+              f"| sweep, the same on a local Ray (started) | "
+              f"{r['sweep']['episodes_per_min_ray']:.0f} ({r['sweep']['ray_over_local']:.2f}x; "
+              f"{r['sweep']['episodes_per_min_ray_with_start']:.0f} with its "
+              f"{r['sweep']['ray_start_s']:.1f}-s start) |",
               "", "| check | max error | tolerance | ok |", "|---|---|---|---|"]
     lines += [f"| {c['check']} | {c['max_abs_error']:.2e} | {c['tolerance']:.0e} | "
               f"{'yes' if c['ok'] else 'NO'} |" for c in r["checks"]]

@@ -94,8 +94,8 @@ def training(episodes: list, rows: int, epochs: int) -> dict[str, float]:
 def sweep(n_cases: int, workers: int = 2) -> dict[str, float]:
     """Sweep throughput: `n_cases` ten-second lane changes (dlc-80-0.85 at severities spread
     over 0.5-1.4) with the Tube-DNN-MPC, on the local pool and on a local Ray, each on
-    `workers` processes into a fresh store; episodes per minute of the whole sweep (pool or
-    Ray start, controller set-up and the store included)."""
+    `workers` processes into a fresh store; episodes per minute of the whole sweep (the pool's
+    start, controller set-up and the store included; Ray's start reported apart, and with)."""
     import tempfile
     from pathlib import Path
 
@@ -105,11 +105,22 @@ def sweep(n_cases: int, workers: int = 2) -> dict[str, float]:
     severities = [round(0.5 + 0.9 * i / max(n_cases - 1, 1), 4) for i in range(n_cases)]
     cases = cases_from_grid({"controllers": ["tube-dnn"], "scenarios": [CLOSED_LOOP_SCENARIO],
                              "severity": severities, "duration_s": CLOSED_LOOP_S})
+    import ray
+
     out: dict[str, float] = {"cases": float(n_cases), "workers": float(workers)}
     with tempfile.TemporaryDirectory() as tmp:
-        for backend in ("local", "ray"):
-            done = run_sweep(cases, Path(tmp) / backend, backend=backend, workers=workers,
+        done = run_sweep(cases, Path(tmp) / "local", workers=workers, progress=False)
+        out["episodes_per_min_local"] = 60.0 * done.ran / done.seconds
+        t0 = time.perf_counter()  # Ray's start is a fixed cost, measured apart
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        out["ray_start_s"] = time.perf_counter() - t0
+        try:
+            done = run_sweep(cases, Path(tmp) / "ray", backend="ray", workers=workers,
                              progress=False)
-            out[f"episodes_per_min_{backend}"] = 60.0 * done.ran / done.seconds
+        finally:
+            ray.shutdown()
+        out["episodes_per_min_ray"] = 60.0 * done.ran / done.seconds
+        out["episodes_per_min_ray_with_start"] = 60.0 * done.ran / (done.seconds
+                                                                    + out["ray_start_s"])
     out["ray_over_local"] = out["episodes_per_min_ray"] / out["episodes_per_min_local"]
     return out
