@@ -162,3 +162,22 @@ def test_a_model_from_another_plant_fails_before_any_case_runs(tmp_path):
     with pytest.raises(InvalidInputError, match="measured on 'two-track'"):
         sweep(cases_from_grid(doc), tmp_path, workers=1, progress=False)
     assert read_store(tmp_path) == []
+
+
+def test_structured_options_are_tables_of_their_fields():
+    from tubempc.control import LQRWeights
+    from tubempc.experiments.sweep import controller_options, encode_options
+
+    lqr = {"Q": [1.0, 1.0, 0.01, 0.01], "R": 10.0}
+    (case,) = cases_from_grid({"controllers": [{"name": "tube", "options": {"lqr": lqr}}],
+                               "scenarios": ["dlc-80-0.85"]})
+    built = controller_options(case)["lqr"]
+    assert built == LQRWeights((1.0, 1.0, 0.01, 0.01), 10.0)
+    assert json.loads(encode_options({"lqr": built})) == {"lqr": {**lqr, "Q": lqr["Q"]}}
+    (bad,) = cases_from_grid({"controllers": [{"name": "tube", "options": {"lqr": {"S": 1}}}],
+                              "scenarios": ["dlc-80-0.85"]})
+    with pytest.raises(InvalidInputError, match="lqr"):
+        controller_options(bad)
+    with pytest.raises(InvalidInputError, match="must be tables of fields"):
+        cases_from_grid({"controllers": [{"name": "tube", "options": {"lqr": 3}}],
+                         "scenarios": ["dlc-80-0.85"]})

@@ -1,25 +1,24 @@
 """Severity curves: every controller's errors against the share of the limit the path asks for.
 
 For each condition (a registered lane change: speed and mu) and each severity, one closed loop
-per controller on the reproduction's plant, run on a local process pool (each case is
-independent and deterministic, so the curves do not depend on the number of workers). A run
-that diverges is kept (its errors are over the steps it ran) and flagged.
+per controller on the reproduction's plant, run by the sweep engine (`experiments/sweep.py`,
+local backend; each case is independent and deterministic, so the curves do not depend on the
+number of workers). A run that diverges is kept (its errors are over the steps it ran) and
+flagged.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import multiprocessing
+import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict
 
 import numpy as np
 from matplotlib.figure import Figure
 
-from tubempc.control import make_controller
-from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, OFF_CENTRE_SCENARIOS, get_scenario
 from tubempc.training.collect import PlantSpec
+from tubempc.vehicle.params import VehicleParams
 
 CURVE_CONDITIONS = (*EVALUATION_SCENARIOS, *OFF_CENTRE_SCENARIOS)
 CURVE_SEVERITIES = tuple(round(0.5 + 0.05 * i, 2) for i in range(19))  # 0.5, 0.55, .., 1.4
@@ -28,42 +27,27 @@ CURVE_KEYS = ("severity", "rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_c
               "peak_a_y_over_mu_g", "slack_steps", "fallback_steps")
 
 
-@dataclass(frozen=True)
-class Case:
-    """One closed loop of a curve (picklable: it travels to a worker)."""
-
-    condition: str
-    controller: str
-    options: tuple[tuple[str, object], ...]
-    severity: float
-    plant: PlantSpec
-
-
-def run_case(case: Case) -> dict[str, object]:
-    """The curve point of one case: `CURVE_KEYS` of its metrics."""
-    task = get_scenario(case.condition).with_overrides(severity=case.severity)
-    m = simulate(make_controller(case.controller, **dict(case.options)), task,
-                 plant=case.plant.make()).metrics
-    return {k: m[k] for k in CURVE_KEYS}
-
-
 def severity_curves(controllers: Mapping[str, Mapping[str, object]], plant: PlantSpec,
                     conditions: Sequence[str] = CURVE_CONDITIONS,
                     severities: Sequence[float] = CURVE_SEVERITIES, workers: int = 1
                     ) -> dict[str, dict[str, list[dict[str, object]]]]:
     """{condition: {controller: [point per severity, ascending]}} for `controllers` (name ->
-    factory options) on `plant`, on `workers` processes."""
-    cases = [Case(c, name, tuple(opts.items()), float(s), plant) for c in conditions
-             for name, opts in controllers.items() for s in severities]
-    if workers == 1:
-        points = [run_case(c) for c in cases]
-    else:  # fork: the workers never use torch
-        ctx = multiprocessing.get_context("fork")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            points = list(pool.map(run_case, cases, chunksize=4))
+    factory options) on `plant`, run by the sweep engine's local backend on `workers`
+    processes (no store: the reproduction caches the curves as one stage)."""
+    from tubempc.experiments.sweep import Case, encode_options, run_local
+
+    params = "{}" if plant.params is None else json.dumps(  # overrides relative to Table I
+        {k: v for k, v in asdict(plant.params).items() if getattr(VehicleParams(), k) != v},
+        sort_keys=True)
+    todo = [(Case(name, name, encode_options(opts), plant.name, plant.name, params, cond, None,
+                  None, float(s), 0, None), f"{cond}|{name}|{i}")
+            for cond in conditions for name, opts in controllers.items()
+            for i, s in enumerate(severities)]
+    rows = {row["case_id"]: row for row in run_local(todo, workers)}
     out: dict[str, dict[str, list[dict[str, object]]]] = {}
-    for case, point in zip(cases, points, strict=True):
-        out.setdefault(case.condition, {}).setdefault(case.controller, []).append(point)
+    for case, cid in todo:
+        point = {k: rows[cid][k] for k in CURVE_KEYS}
+        out.setdefault(case.scenario, {}).setdefault(case.controller, []).append(point)
     return out
 
 

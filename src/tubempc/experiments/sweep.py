@@ -38,19 +38,24 @@ import pandas as pd
 from matplotlib.figure import Figure
 from tqdm import tqdm
 
-from tubempc.control import make_controller
+from tubempc.control import ConstraintSet, LQRWeights, MPCWeights, make_controller
 from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import write_all_atomic
 from tubempc.experiments.stages import code_fingerprint
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.plants import make_plant
 from tubempc.sim.scenarios import SEVERITY_RANGE, get_scenario
+from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
 log = logging.getLogger(__name__)
 
 STORE = "cases.jsonl"
 FILE_OPTIONS = ("model_file", "w_phys_file")  # options naming a file: keyed by its content
+# Options that are frozen dataclasses: a grid gives them as tables of their fields
+# (e.g. `lqr = {Q = [1, 1, 0.01, 0.01], R = 10}`), built when the case runs.
+STRUCTURED_OPTIONS = {"lqr": LQRWeights, "weights": MPCWeights, "nominal": NominalSettings,
+                      "constraints": ConstraintSet}
 TIMING_KEYS = ("step_time_mean_ms", "step_time_p50_ms", "step_time_p99_ms")
 GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity", "seeds",
              "duration_s", "case"}
@@ -181,8 +186,10 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
         name, options = controllers[c["controller"]]
         filled = {k: v.replace("{seed}", str(c["seed"])) if isinstance(v, str) else v
                   for k, v in options.items()}
+        require(all(isinstance(v, dict) for k, v in filled.items() if k in STRUCTURED_OPTIONS),
+                "controllers", f"{', '.join(STRUCTURED_OPTIONS)} must be tables of fields")
         plant_name, params = plants[c["plant"]]
-        case = Case(c["controller"], name, json.dumps(filled, sort_keys=True), c["plant"],
+        case = Case(c["controller"], name, encode_options(filled), c["plant"],
                     plant_name, json.dumps(params, sort_keys=True), c["scenario"],
                     c["speed_kmh"], c["mu"], c["severity"], int(c["seed"]),
                     None if duration is None else float(duration))
@@ -217,6 +224,29 @@ def task(case: Case):  # noqa: ANN201 - a Scenario
 
 # --- running one case ------------------------------------------------------------------------
 
+def encode_options(options: Mapping[str, object]) -> str:
+    """Controller options as the JSON a case carries: paths as strings, the
+    `STRUCTURED_OPTIONS` dataclasses as tables of their fields."""
+    def plain(key: str, value: object) -> object:
+        if key in STRUCTURED_OPTIONS and isinstance(value, STRUCTURED_OPTIONS[key]):
+            return asdict(value)  # type: ignore[call-overload]
+        return str(value) if isinstance(value, os.PathLike) else value
+    return json.dumps({k: plain(k, v) for k, v in options.items()}, sort_keys=True)
+
+
+def controller_options(case: Case) -> dict[str, object]:
+    """The factory options of a case, tables of `STRUCTURED_OPTIONS` built into their
+    dataclasses (a bad field is refused by name)."""
+    options = json.loads(case.controller_options)
+    for key, cls in STRUCTURED_OPTIONS.items():
+        if isinstance(options.get(key), dict):
+            try:
+                options[key] = cls(**options[key])
+            except TypeError as exc:
+                raise InvalidInputError(f"{key}: {exc}") from None
+    return options
+
+
 _CONTROLLERS: OrderedDict[tuple[str, str], Any] = OrderedDict()  # per worker process
 
 
@@ -237,7 +267,7 @@ def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
              ) -> dict[str, object]:
     """One closed loop: the case's fields and every metric, as one store row. `files` maps a
     file option's value to a local copy (Ray workers on other machines)."""
-    options = json.loads(case.controller_options)
+    options = controller_options(case)
     for k in FILE_OPTIONS:
         if k in options and files and options[k] in files:
             options[k] = files[options[k]]
@@ -287,7 +317,8 @@ def _append(fh, row: Mapping[str, object]) -> None:  # noqa: ANN001 - a binary f
 
 # --- backends --------------------------------------------------------------------------------
 
-def _local(todo: Sequence[tuple[Case, str]], workers: int) -> Iterator[dict[str, object]]:
+def run_local(todo: Sequence[tuple[Case, str]], workers: int) -> Iterator[dict[str, object]]:
+    """Rows of the cases (with their ids) as they finish, on a fork pool of `workers`."""
     if workers == 1:
         for case, cid in todo:
             yield run_case(case, cid)
@@ -364,7 +395,7 @@ def preflight(cases: Sequence[Case]) -> None:
         params = json.loads(c.plant_params)
         plant = make_plant(c.plant_name, VehicleParams().with_overrides(params) if params
                            else None)
-        ctrl = make_controller(c.controller_name, **json.loads(c.controller_options))
+        ctrl = make_controller(c.controller_name, **controller_options(c))
         if isinstance(ctrl, MeasuredOn):
             for source, measured in ctrl.measured_on().items():
                 require(measured == plant.name, "grid", f"controller {c.controller!r} on "
@@ -398,7 +429,7 @@ def sweep(cases: Sequence[Case], out: Path, *, backend: str = "local", workers: 
     done = {r["case_id"] for r in read_store(out)}
     todo = [(c, k) for c, k in keyed if k not in done]
     t0 = time.perf_counter()
-    runner = _local(todo, workers) if backend == "local" else _ray(todo, workers, address)
+    runner = run_local(todo, workers) if backend == "local" else _ray(todo, workers, address)
     with open(out / STORE, "ab") as fh, tqdm(total=len(todo), unit="case", desc="sweep",
                                              disable=not progress) as bar:
         for row in runner:
