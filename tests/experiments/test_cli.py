@@ -121,3 +121,32 @@ def test_module_entry_point_exit_code():
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+
+
+def test_an_output_never_overwrites_an_input_or_a_device(tmp_path, small_dataset, capsys):
+    """Regression (hardening): `train --out` equal to `--data` used to overwrite the dataset
+    with the model; writing the metrics JSON to a device node replaced the device."""
+    from tubempc.training.dataset import save_dataset
+
+    data = tmp_path / "d.npz"
+    save_dataset(small_dataset, data)
+    before = data.read_bytes()
+    assert main(["train", "--data", str(data), "--out", str(data), "--epochs", "1"]) == 2
+    assert "also an input" in capsys.readouterr().err and data.read_bytes() == before
+    assert main(["simulate", "--controller", "std", "--scenario", "dlc-80-0.85",
+                 "--json", "/dev/null"]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["collect", "--out", "x.npz", "--episodes", "2"], "argument --episodes: must be >= 3, got 2"),
+    (["collect", "--out", "x.npz", "--workers", "64"], "argument --workers: 64 exceeds the"),
+    (["simulate", "--controller", "std", "--scenario", "dlc-80-0.85", "--mu", "x"],
+     "argument --mu: not a number: 'x'"),
+])
+def test_argparse_keeps_the_projects_message(argv, message, capsys, tmp_path, monkeypatch):
+    """Regression (hardening): argparse used to print `invalid convert value: '2'`."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]

@@ -6,7 +6,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from tubempc.errors import InvalidInputError
@@ -24,11 +24,20 @@ def check_output_dir(path: str | os.PathLike[str], name: str = "--out") -> Path:
     return p
 
 
-def check_output_file(path: str | os.PathLike[str], name: str) -> Path:
-    """Check, without creating anything, that `path` can be written as a file."""
+def check_output_file(path: str | os.PathLike[str], name: str,
+                      inputs: Sequence[str | os.PathLike[str] | None] = ()) -> Path:
+    """Check, without creating anything, that `path` can be written as a file: not a folder,
+    not an existing non-regular file (a device node is never replaced), and none of the
+    command's `inputs` (an input is never overwritten by an output)."""
     p = Path(path).resolve()
     if p.is_dir():
         raise InvalidInputError(f"{name}: {str(path)!r} is a folder, not a file")
+    if p.exists() and not p.is_file():
+        raise InvalidInputError(f"{name}: {str(path)!r} exists and is not a regular file")
+    for source in inputs:
+        if source is not None and Path(source).resolve() == p:
+            raise InvalidInputError(f"{name}: {str(path)!r} is also an input of this command; "
+                                    "write elsewhere")
     check_output_dir(p.parent, name)
     return p
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -73,7 +74,10 @@ def _plant_params(pairs: Sequence[str] | None) -> VehicleParams | None:
         key, sep, text = pair.partition("=")
         if not sep or not key:
             raise InvalidInputError(f"--plant-param: {pair!r} is not KEY=VALUE")
-        overrides[key] = _float_arg(f"--plant-param {key}")(text)
+        try:
+            overrides[key] = float(text)
+        except ValueError:
+            raise InvalidInputError(f"--plant-param {key}: not a number: {text!r}") from None
     return VehicleParams().with_overrides(overrides)
 
 
@@ -117,7 +121,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                                         f"{option}") from None
         raise
     out = check_output_dir(args.out) if args.out is not None else None
-    json_path = check_output_file(args.json, "--json") if args.json is not None else None
+    json_path = (check_output_file(args.json, "--json", (args.model, args.w_phys))
+                 if args.json is not None else None)
     result = simulate(controller, task, plant=plant)
     metrics = dict(result.metrics, seed=args.seed)
     print(_metrics_table(metrics))
@@ -187,7 +192,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.vehicle.nominal import NominalSettings
     from tubempc.vehicle.params import VehicleParams
 
-    out = check_output_file(args.out, "--out")
+    out = check_output_file(args.out, "--out", (args.data,))
     nominal, params = NominalSettings(), VehicleParams()
     ds = load_dataset(args.data, nominal, params)
     recorded = ds.meta["plant"]["name"]  # type: ignore[index]
@@ -278,13 +283,26 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _int_arg(name: str, minimum: int):  # noqa: ANN202 - argparse type converter
+    """An integer >= `minimum`; argparse names the argument in front of the message."""
     def convert(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise InvalidInputError(f"{name}: not an integer: {text!r}") from None
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
         if value < minimum:
-            raise InvalidInputError(f"{name}: must be >= {minimum}, got {value}")
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+    return convert
+
+
+def _workers_arg(name: str):  # noqa: ANN202 - argparse type converter
+    """A worker count between 1 and this machine's CPUs (more only oversubscribes them)."""
+    def convert(text: str) -> int:
+        value = _int_arg(name, 1)(text)
+        cpus = os.cpu_count() or 1
+        if value > cpus:
+            raise argparse.ArgumentTypeError(f"{value} exceeds the {cpus} CPUs of this "
+                                             "machine")
         return value
     return convert
 
@@ -294,7 +312,7 @@ def _float_arg(name: str):  # noqa: ANN202 - argparse type converter
         try:
             return float(text)
         except ValueError:
-            raise InvalidInputError(f"{name}: not a number: {text!r}") from None
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     return convert
 
 
@@ -330,14 +348,14 @@ def build_parser() -> argparse.ArgumentParser:
     bnd = sub.add_parser("bound", help="measure W_phys, the plant-model mismatch bound")
     bnd.add_argument("--out", required=True, help="the bound file to write (JSON)")
     bnd.add_argument("--seed", type=_int_arg("--seed", 0), default=0)
-    bnd.add_argument("--workers", type=_int_arg("--workers", 1), default=1)
+    bnd.add_argument("--workers", type=_workers_arg("--workers"), default=1)
     bnd.add_argument("--episodes", type=_int_arg("--episodes", 1), default=128)
     bnd.set_defaults(func=_cmd_bound)
     col = sub.add_parser("collect", help="collect plant data for the residual network")
     col.add_argument("--out", required=True, help="the dataset file to write (.npz)")
     col.add_argument("--episodes", type=_int_arg("--episodes", 3), default=500)
     col.add_argument("--seed", type=_int_arg("--seed", 0), default=0)
-    col.add_argument("--workers", type=_int_arg("--workers", 1), default=1)
+    col.add_argument("--workers", type=_workers_arg("--workers"), default=1)
     col.set_defaults(func=_cmd_collect)
     trn = sub.add_parser("train", help="train the residual network and estimate W_err")
     trn.add_argument("--data", required=True, help="dataset from 'tubempc collect'")
@@ -358,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--out", default=None, help="the sweep's folder (its store is resumed)")
     swp.add_argument("--backend", choices=("local", "ray"), default="local",
                      help="local process pool or Ray (default: %(default)s)")
-    swp.add_argument("--workers", type=_int_arg("--workers", 1), default=2,
+    swp.add_argument("--workers", type=_workers_arg("--workers"), default=2,
                      help="processes (local) or CPUs of a local Ray (default: %(default)s)")
     swp.add_argument("--address", default=None, help="Ray cluster address (default: start "
                      "Ray on this machine)")
