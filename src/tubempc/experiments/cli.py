@@ -376,7 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--out", default=None, help="the sweep's folder (its store is resumed)")
     swp.add_argument("--backend", choices=("local", "ray"), default="local",
                      help="local process pool or Ray (default: %(default)s)")
-    swp.add_argument("--workers", type=_workers_arg("--workers"), default=2,
+    swp.add_argument("--workers", type=_workers_arg("--workers"),
+                     default=min(2, os.cpu_count() or 1),
                      help="processes (local) or CPUs of a local Ray (default: %(default)s)")
     swp.add_argument("--address", default=None, help="Ray cluster address (default: start "
                      "Ray on this machine)")
