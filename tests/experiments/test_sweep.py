@@ -55,6 +55,11 @@ def test_grid_is_the_cartesian_product_plus_explicit_cases():
     ({"case": [{"controller": "pid", "scenario": "dlc-80-0.85"}]}, "unknown controller 'pid'"),
     ({"seeds": [0.5]}, "seeds: must hold integers"),
     ({"controllers": [{"name": "std", "opts": {}}]}, "unknown key 'opts'"),
+    ({"controllers": ["std", {"name": "std", "options": {"solver": "quadprog"}}]}, "twice"),
+    ({"case": [{"scenario": "dlc-80-0.85"}]}, "needs a controller and a scenario"),
+    ({"case": [{"controller": "std", "scenario": "dlc-80-0.85", "seed": "x"}]}, "integer"),
+    ({"duration_s": True}, "duration_s"),
+    ({"duration_s": 0.01}, "duration_s"),
 ])
 def test_bad_grids_are_refused_by_name(change, fragment):
     with pytest.raises(InvalidInputError, match=fragment.replace("(", r"\(")):
@@ -181,3 +186,62 @@ def test_structured_options_are_tables_of_their_fields():
     with pytest.raises(InvalidInputError, match="must be tables of fields"):
         cases_from_grid({"controllers": [{"name": "tube", "options": {"lqr": 3}}],
                          "scenarios": ["dlc-80-0.85"]})
+
+
+class _FailingPlant:
+    """A plant whose reset raises (as CommonRoad's multi-body equilibrium solve can)."""
+
+    name = "failing"
+
+    def __init__(self, params=None):  # noqa: ANN001 - the factory signature
+        from tubempc.vehicle import VehicleParams
+
+        self.params = VehicleParams() if params is None else params
+
+    def reset(self, X, Y, psi, v_x):  # noqa: ANN001, ANN201, N803
+        raise RuntimeError("no equilibrium")
+
+
+def make_failing_plant(params=None):  # noqa: ANN001, ANN201
+    return _FailingPlant(params)
+
+
+def test_a_failing_case_is_a_row_and_the_grid_completes(tmp_path):
+    doc = {"controllers": ["std"], "plants": ["two-track",
+           "tests.experiments.test_sweep:make_failing_plant"], "scenarios": ["dlc-80-0.85"],
+           "duration_s": 2.0}
+    done = sweep(cases_from_grid(doc), tmp_path, workers=1, progress=False)
+    assert done.ran == 2
+    table = pd.read_parquet(tmp_path / "results.parquet")
+    failed = table[table["error"].notna()]
+    assert len(failed) == 1 and "RuntimeError: no equilibrium" in failed.iloc[0]["error"]
+    assert "## Failed cases" in (tmp_path / "summary.md").read_text()
+
+
+def test_a_rewritten_file_is_a_new_case_and_a_new_controller(tmp_path):
+    """Regression (review): the workers' controller cache was keyed by the file's path, so a
+    W file rewritten in place gave the old file's results under the new case id."""
+    from tubempc.control.bound import default_w_phys_path
+
+    w = tmp_path / "w.json"
+    doc = json.loads(default_w_phys_path().read_text())
+    w.write_text(json.dumps(doc))
+    grid = {"controllers": [{"name": "tube", "options": {"w_phys_file": str(w)}}],
+            "scenarios": ["dlc-80-0.85"], "duration_s": 3.0}
+    sweep(cases_from_grid(grid), tmp_path / "a", workers=1, progress=False)
+    doc["w_bar"] = {k: [[0.5 * x for x in row] for row in v] for k, v in doc["w_bar"].items()}
+    w.write_text(json.dumps(doc))
+    sweep(cases_from_grid(grid), tmp_path / "b", workers=1, progress=False)
+    (a,), (b,) = read_store(tmp_path / "a"), read_store(tmp_path / "b")
+    assert a["case_id"] != b["case_id"]
+    assert b["corridor_tightening_iN_frac"] == pytest.approx(
+        0.5 * a["corridor_tightening_iN_frac"], rel=1e-9)  # the margin is linear in w_bar
+
+
+def test_outputs_show_the_last_grid_only(tmp_path):
+    sweep(cases_from_grid({**SMALL, "severity": [0.7]}), tmp_path, workers=1, progress=False)
+    sweep(cases_from_grid({**SMALL, "severity": [1.1]}), tmp_path, workers=1, progress=False)
+    assert len(read_store(tmp_path)) == 4  # both grids stay in the store ...
+    assert main(["sweep", "--report", str(tmp_path)]) == 0
+    table = pd.read_parquet(tmp_path / "results.parquet")
+    assert set(table["severity"]) == {1.1} and len(table) == 2  # ... the outputs are the last

@@ -28,8 +28,9 @@ import os
 import tempfile
 import tomllib
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,7 @@ from tubempc.vehicle.params import VehicleParams
 log = logging.getLogger(__name__)
 
 STORE = "cases.jsonl"
+GRID_IDS = "grid.json"  # the case ids of the last grid run in a folder: what outputs show
 FILE_OPTIONS = ("model_file", "w_phys_file")  # options naming a file: keyed by its content
 # Options that are frozen dataclasses: a grid gives them as tables of their fields
 # (e.g. `lqr = {Q = [1, 1, 0.01, 0.01], R = 10}`), built when the case runs.
@@ -60,6 +62,7 @@ TIMING_KEYS = ("step_time_mean_ms", "step_time_p50_ms", "step_time_p99_ms")
 GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity", "seeds",
              "duration_s", "case"}
 CONTROLLER_CACHE = 16  # controllers kept per worker (their QPs and tubes are reused)
+MIN_DURATION = 1.0  # [s] shortest closed loop a case may ask for
 
 
 @dataclass(frozen=True)
@@ -80,11 +83,19 @@ class Case:
     duration_s: float | None  # None: the scenario's
 
     def key(self, code: str) -> str:
-        """case_id: SHA-256 of the fields, the named files' content and the code."""
+        """case_id: SHA-256 of the fields, the content of the files its options name and of
+        the packaged defaults (W_phys, model), and the code."""
         options = json.loads(self.controller_options)
         files = {k: _file_sha(options[k]) for k in FILE_OPTIONS if k in options}
-        doc = json.dumps([asdict(self), files, code], sort_keys=True)
+        doc = json.dumps([asdict(self), files, _packaged_data(), code], sort_keys=True)
         return hashlib.sha256(doc.encode()).hexdigest()[:20]
+
+
+def _packaged_data() -> dict[str, str]:
+    """SHA-256 of the package's data files (the defaults a controller without a file option
+    loads)."""
+    root = Path(str(resources.files("tubempc") / "data"))
+    return {p.name: _file_sha(str(p)) for p in sorted(root.iterdir()) if p.is_file()}
 
 
 def _file_sha(path: str) -> str:
@@ -147,7 +158,10 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
         extra = sorted(set(e) - {"name", "label", "options"})
         require(not extra, "controllers", f"unknown key {extra[0]!r}" if extra else "")
         require(isinstance(e.get("options", {}), dict), "controllers", "options must be a table")
-        controllers[str(e.get("label", e["name"]))] = (e["name"], e.get("options", {}))
+        label = str(e.get("label", e["name"]))
+        require(label not in controllers, "controllers", f"{label!r} twice: give the entries "
+                "different labels")
+        controllers[label] = (e["name"], e.get("options", {}))
     plants = {}
     for e in _entries(doc.get("plants", ["two-track"]), "plants"):
         extra = sorted(set(e) - {"name", "label", "params"})
@@ -155,7 +169,10 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
         params = e.get("params", {})
         require(isinstance(params, dict), "plants", "params must be a table")
         VehicleParams().with_overrides(params)  # refuse a bad name or value now
-        plants[str(e.get("label", e["name"]))] = (e["name"], params)
+        label = str(e.get("label", e["name"]))
+        require(label not in plants, "plants", f"{label!r} twice: give the entries different "
+                "labels")
+        plants[label] = (e["name"], params)
     scenarios = doc.get("scenarios")
     require(isinstance(scenarios, list) and len(scenarios) > 0
             and all(isinstance(s, str) for s in scenarios), "scenarios",
@@ -166,8 +183,9 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
             for k in ("speed_kmh", "mu", "severity")}
     seeds = _numbers(doc.get("seeds", [0]), "seeds", integer=True)
     duration = doc.get("duration_s")
-    require(duration is None or (isinstance(duration, int | float) and duration > 0),
-            "duration_s", f"must be a positive number, got {duration!r}")
+    require(duration is None or (isinstance(duration, int | float)
+                                 and not isinstance(duration, bool) and duration >= MIN_DURATION),
+            "duration_s", f"must be a number >= {MIN_DURATION} s, got {duration!r}")
     combos = [dict(controller=c, plant=p, scenario=s, speed_kmh=v, mu=m, severity=f, seed=n)
               for c, p, s, v, m, f, n in itertools.product(
                   controllers, plants, scenarios, axes["speed_kmh"], axes["mu"],
@@ -177,6 +195,14 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
         known = {"controller", "plant", "scenario", "speed_kmh", "mu", "severity", "seed"}
         bad = sorted(set(extra) - known)
         require(not bad, "case", f"unknown key {bad[0]!r}" if bad else "")
+        require("controller" in extra and "scenario" in extra, "case",
+                f"needs a controller and a scenario, got {extra!r}")
+        require(isinstance(extra.get("seed", 0), int) and not isinstance(extra.get("seed"), bool),
+                "case", f"seed must be an integer, got {extra.get('seed')!r}")
+        for axis in ("speed_kmh", "mu", "severity"):
+            v = extra.get(axis)
+            require(v is None or (isinstance(v, int | float) and not isinstance(v, bool)),
+                    "case", f"{axis} must be a number, got {v!r}")
         combos.append({"plant": next(iter(plants)), "speed_kmh": None, "mu": None,
                        "severity": None, "seed": seeds[0], **extra})
     out = []
@@ -247,13 +273,14 @@ def controller_options(case: Case) -> dict[str, object]:
     return options
 
 
-_CONTROLLERS: OrderedDict[tuple[str, str], Any] = OrderedDict()  # per worker process
+_CONTROLLERS: OrderedDict[tuple[object, ...], Any] = OrderedDict()  # per worker process
 
 
 def _controller(case: Case, options: Mapping[str, object]):  # noqa: ANN202 - a Controller
     """A controller for the case, reused across a worker's cases with the same settings (its
     QPs, tubes and compiled kernels are built once; `simulate` resets its episode state)."""
-    key = (case.controller_name, case.controller_options)
+    shas = tuple(_file_sha(str(options[k])) for k in FILE_OPTIONS if k in options)
+    key = (case.controller_name, case.controller_options, shas)  # a rewritten file: a new one
     ctrl = _CONTROLLERS.pop(key, None)
     if ctrl is None:
         ctrl = make_controller(case.controller_name, **options)
@@ -265,8 +292,9 @@ def _controller(case: Case, options: Mapping[str, object]):  # noqa: ANN202 - a 
 
 def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
              ) -> dict[str, object]:
-    """One closed loop: the case's fields and every metric, as one store row. `files` maps a
-    file option's value to a local copy (Ray workers on other machines)."""
+    """One closed loop: the case's fields and every metric, as one store row; a case whose
+    loop raises is a row with its `error` (and no metrics), so the rest of the grid goes on.
+    `files` maps a file option's value to a local copy (Ray workers on other machines)."""
     options = controller_options(case)
     for k in FILE_OPTIONS:
         if k in options and files and options[k] in files:
@@ -274,8 +302,11 @@ def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
     params = json.loads(case.plant_params)
     plant = make_plant(case.plant_name, VehicleParams().with_overrides(params) if params
                        else None)
-    metrics = simulate(_controller(case, options), task(case), plant=plant,
-                       duration=case.duration_s).metrics
+    try:
+        metrics = simulate(_controller(case, options), task(case), plant=plant,
+                           duration=case.duration_s).metrics
+    except Exception as exc:  # noqa: BLE001 - a case that fails is a row that says why
+        metrics = {"error": f"{type(exc).__name__}: {exc}"}
     # the metrics' speed, mu and severity are the resolved ones; the labels name the rest
     return {"case_id": case_id, **metrics, "controller": case.controller,
             "plant": case.plant, "controller_name": case.controller_name,
@@ -286,9 +317,10 @@ def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
 
 # --- the store -------------------------------------------------------------------------------
 
-def read_store(out: Path) -> list[dict[str, object]]:
-    """The finished rows; a half-written last line (killed mid-write) is dropped from the
-    file, so that appending goes on from a clean end."""
+def read_store(out: Path, repair: bool = False) -> list[dict[str, object]]:
+    """The finished rows, up to a half-written last line (killed mid-write), which `repair`
+    cuts from the file so that appending goes on from a clean end (only the sweep that is
+    about to append repairs; a reader never changes the file)."""
     path = out / STORE
     if not path.exists():
         return []
@@ -302,7 +334,7 @@ def read_store(out: Path) -> list[dict[str, object]]:
         except ValueError:
             break
         good += len(line)
-    if good < len(data):
+    if good < len(data) and repair:
         log.warning("%s: dropped a half-written last line", path)
         with open(path, "r+b") as fh:
             fh.truncate(good)
@@ -351,7 +383,7 @@ def _ray(todo: Sequence[tuple[Case, str]], workers: int, address: str | None
         # Each file an option names goes to the object store once, not with every case.
         paths = {json.loads(c.controller_options)[k] for c, _ in todo for k in FILE_OPTIONS
                  if k in json.loads(c.controller_options)}
-        blobs = {p: ray.put(Path(p).read_bytes()) for p in sorted(paths)}
+        blobs = {p: (_file_sha(p), ray.put(Path(p).read_bytes())) for p in sorted(paths)}
         remote = ray.remote(_ray_case).options(num_cpus=1)
         pending = [remote.remote(case, cid, blobs) for case, cid in todo]
         while pending:
@@ -362,21 +394,25 @@ def _ray(todo: Sequence[tuple[Case, str]], workers: int, address: str | None
             ray.shutdown()
 
 
-_MATERIALISED: dict[str, str] = {}  # per Ray worker: file option value -> local copy
+_MATERIALISED: dict[str, str] = {}  # per Ray worker: file content SHA-256 -> local copy
 
 
 def _ray_case(case: Case, case_id: str, blobs: Mapping[str, Any]) -> dict[str, object]:
-    """`run_case` on a Ray worker: the case's files from the object store, written once per
-    worker to a local temporary file."""
+    """`run_case` on a Ray worker: the files its options name from the object store, written
+    once per worker and content to a local temporary file."""
     import ray
 
-    for path, ref in blobs.items():
-        if path not in _MATERIALISED:
+    options = json.loads(case.controller_options)
+    files = {}
+    for path in (options[k] for k in FILE_OPTIONS if k in options):
+        sha, ref = blobs[path]
+        if sha not in _MATERIALISED:
             fd, local = tempfile.mkstemp(suffix=Path(path).suffix)
             with os.fdopen(fd, "wb") as fh:
                 fh.write(ray.get(ref))
-            _MATERIALISED[path] = local
-    return run_case(case, case_id, _MATERIALISED)
+            _MATERIALISED[sha] = local
+        files[path] = _MATERIALISED[sha]
+    return run_case(case, case_id, files)
 
 
 # --- the sweep -------------------------------------------------------------------------------
@@ -426,7 +462,9 @@ def sweep(cases: Sequence[Case], out: Path, *, backend: str = "local", workers: 
     keyed = [(c, c.key(code)) for c in cases]
     preflight(cases)
     out.mkdir(parents=True, exist_ok=True)
-    done = {r["case_id"] for r in read_store(out)}
+    done = {r["case_id"] for r in read_store(out, repair=True)}
+    ids = [k for _, k in keyed]
+    write_all_atomic({out / GRID_IDS: lambda tmp: Path(tmp).write_text(json.dumps(ids))})
     todo = [(c, k) for c, k in keyed if k not in done]
     t0 = time.perf_counter()
     runner = run_local(todo, workers) if backend == "local" else _ray(todo, workers, address)
@@ -436,31 +474,36 @@ def sweep(cases: Sequence[Case], out: Path, *, backend: str = "local", workers: 
             _append(fh, row)
             bar.update()
     seconds = time.perf_counter() - t0
-    write_outputs(out, {k for _, k in keyed})
+    write_outputs(out)
     return SweepSummary(len(keyed), len(keyed) - len(todo), len(todo), seconds)
 
 
 # --- outputs ---------------------------------------------------------------------------------
 
-def results_table(out: Path, keep: Iterable[str] | None = None) -> pd.DataFrame:
-    """The store as a tidy table, one row per case (only the `keep` case ids when given)."""
+def results_table(out: Path) -> pd.DataFrame:
+    """The store as a tidy table, one row per case of the folder's last grid (cases of other
+    grids or code versions stay in the store, out of the table)."""
     rows = read_store(out)
     require(len(rows) > 0, "--report", f"no finished cases in {str(out / STORE)!r}")
     df = pd.DataFrame(rows).drop_duplicates("case_id", keep="last")
-    if keep is not None:
-        df = df[df["case_id"].isin(set(keep))]
+    if (out / GRID_IDS).exists():
+        df = df[df["case_id"].isin(set(json.loads((out / GRID_IDS).read_text())))]
+    if "error" not in df:
+        df["error"] = None
     return df.reset_index(drop=True)
 
 
-def write_outputs(out: Path, keep: Iterable[str] | None = None) -> None:
-    """results.parquet, results.csv, summary.md and figures/*.png from the store."""
-    df = results_table(out, keep)
+def write_outputs(out: Path) -> None:
+    """results.parquet, results.csv, summary.md and figures/*.png from the store; the
+    summary counts failed cases, the figures show the others."""
+    table = results_table(out)
+    df = table[table["error"].isna()]
     figs = {"severity.png": severity_figure(df), "heatmap_rmse.png": heatmap_figure(df),
             "failures.png": failures_figure(df)}
     files: dict[Path, Callable[[str], None]] = {
-        out / "results.parquet": lambda tmp: df.to_parquet(tmp, index=False),
-        out / "results.csv": lambda tmp: df.to_csv(tmp, index=False),
-        out / "summary.md": lambda tmp: Path(tmp).write_text(summary_markdown(df)),
+        out / "results.parquet": lambda tmp: table.to_parquet(tmp, index=False),
+        out / "results.csv": lambda tmp: table.to_csv(tmp, index=False),
+        out / "summary.md": lambda tmp: Path(tmp).write_text(summary_markdown(table)),
     }
     (out / "figures").mkdir(exist_ok=True)
     for name, fig in figs.items():
@@ -472,11 +515,14 @@ def write_outputs(out: Path, keep: Iterable[str] | None = None) -> None:
 CONDITION = ["plant", "scenario", "speed_kmh", "mu", "severity"]
 
 
-def summary_markdown(df: pd.DataFrame) -> str:
-    """Per controller and condition: mean and spread (sd) over seeds, divergences, violations."""
+def summary_markdown(table: pd.DataFrame) -> str:
+    """Per controller and condition: mean and spread (sd) over seeds, divergences, violations;
+    then the cases that failed, with why."""
+    df, failed = table[table["error"].isna()], table[table["error"].notna()]
     g = df.groupby(["controller", *CONDITION], dropna=False)
-    lines = ["# Sweep summary", "", f"{len(df)} cases; errors in cm, mean +- sd over seeds.",
-             "", "| controller | plant | scenario | km/h | mu | severity | seeds | RMSE e_y | "
+    lines = ["# Sweep summary", "", f"{len(table)} cases ({len(failed)} failed); errors in cm, "
+             "mean +- sd over seeds.", "",
+             "| controller | plant | scenario | km/h | mu | severity | seeds | RMSE e_y | "
              "RMSE e_y CG | max e_y | diverged | violation steps |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for key, part in g:
@@ -489,6 +535,11 @@ def summary_markdown(df: pd.DataFrame) -> str:
         lines.append(f"| {c} | {plant} | {sid} | {v:.0f} | {mu:g} | {sev:.2f} | {len(part)} | "
                      f"{ms('rmse_e_y_m')} | {ms('rmse_e_y_cg_m')} | {ms('max_e_y_m')} | "
                      f"{int(part['diverged'].sum())} | {int(part['violation_steps'].sum())} |")
+    if len(failed):
+        lines += ["", "## Failed cases", "", "| case_id | controller | plant | scenario | error |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {r.case_id} | {r.controller} | {r.plant} | {r.scenario} | {r.error} |"
+                  for r in failed.itertuples()]
     return "\n".join(lines) + "\n"
 
 
@@ -497,16 +548,17 @@ def _mean(df: pd.DataFrame, by: list[str], col: str) -> pd.Series:
 
 
 def severity_figure(df: pd.DataFrame) -> Figure:
-    """RMSE e_y (preview, solid; CG, dotted) against severity, a panel per plant, speed and
-    mu, a line per controller (means over seeds); crosses: a diverged run."""
-    panels = list(df.groupby(["plant", "speed_kmh", "mu"]).groups)
+    """RMSE e_y (preview, solid; CG, dotted) against severity, a panel per plant, scenario,
+    speed and mu, a line per controller (means over seeds); crosses: a diverged run."""
+    panels = list(df.groupby(["plant", "scenario", "speed_kmh", "mu"]).groups)
     cols = min(3, len(panels))
     rows = -(-len(panels) // cols)
     fig = Figure(figsize=(5 * cols, 3.8 * rows), layout="constrained")
     axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
     controllers = sorted(df["controller"].unique())
-    for ax, (plant, v, mu) in zip(axes, panels, strict=False):
-        part = df[(df["plant"] == plant) & (df["speed_kmh"] == v) & (df["mu"] == mu)]
+    for ax, (plant, sid, v, mu) in zip(axes, panels, strict=False):
+        part = df[(df["plant"] == plant) & (df["scenario"] == sid) & (df["speed_kmh"] == v)
+                  & (df["mu"] == mu)]
         for k, c in enumerate(controllers):
             pc = part[part["controller"] == c]
             if pc.empty:
@@ -517,7 +569,7 @@ def severity_figure(df: pd.DataFrame) -> Figure:
                         label=f"{c} ({'preview' if ls == '-' else 'CG'})")
             div = pc[pc["diverged"].astype(bool)]
             ax.plot(div["severity"], 100 * div["rmse_e_y_m"], "x", color=f"C{k}", ms=8)
-        ax.set(title=f"{plant}: {v:.0f} km/h, mu {mu:g}", xlabel="severity",
+        ax.set(title=f"{plant}, {sid}: {v:.0f} km/h, mu {mu:g}", xlabel="severity",
                ylabel="RMSE e_y [cm]")
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=7)
