@@ -93,3 +93,10 @@ def test_presets_fix_their_options_and_carry_their_name():
     assert ctrl.name == "tube-dnn+feedforward" and ctrl.config.feedforward is True
     with pytest.raises(InvalidInputError, match="feedforward: fixed by the preset"):
         make_controller("std+feedforward", feedforward=False)
+
+
+def test_an_extra_controller_from_another_plant_is_refused_before_any_stage(tmp_path):
+    out = tmp_path / "run"
+    assert main(["reproduce", "--config", _quick_config(tmp_path, STUB, ["tube-dnn-paper"]),
+                 "--out", str(out)]) == 2
+    assert not (out / "stages").exists()

@@ -89,6 +89,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     if ablation and plant.name != DEFAULT_PLANT:
         raise InvalidInputError(f"--ablation: runs on the {DEFAULT_PLANT} plant only, "
                                 f"not {plant.name!r}")
+    _check_extra_controllers(config.controllers.extra, plant_record(plant)["name"])
     stages = out / "stages"
     code = code_fingerprint()
     seconds: dict[str, float] = {}
@@ -229,6 +230,22 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     files[out / "fig4.png"] = lambda tmp: fig4.savefig(tmp, dpi=120, format="png")
     write_all_atomic(files)
     return doc
+
+
+def _check_extra_controllers(extra: tuple[str, ...], plant: str) -> None:
+    """Build each extra controller before any stage runs: they run with their own defaults
+    (for a tube controller the packaged W file or model), so one measured on another plant,
+    or a bad name, fails now, not after the training."""
+    from tubempc.control import make_controller
+    from tubempc.control.interface import MeasuredOn
+
+    for name in extra:
+        ctrl = make_controller(name)
+        if isinstance(ctrl, MeasuredOn):
+            for source, measured in ctrl.measured_on().items():
+                if measured != plant:
+                    raise InvalidInputError(f"[controllers] extra {name!r}: {source} was "
+                                            f"measured on {measured!r}, not {plant!r}")
 
 
 def _text_writer(text: str) -> Callable[[str], None]:
