@@ -6,8 +6,10 @@ import json
 import math
 import os
 import tempfile
+import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from tubempc.errors import InvalidInputError
 
@@ -40,6 +42,17 @@ def check_output_file(path: str | os.PathLike[str], name: str,
                                     "write elsewhere")
     check_output_dir(p.parent, name)
     return p
+
+
+def read_toml(path: str | os.PathLike[str], source: str) -> dict[str, Any]:
+    """A TOML document; a missing or invalid file is refused naming `source`."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise InvalidInputError(f"{source}: no such file") from None
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{source}: not valid TOML ({exc})") from None
 
 
 def write_all_atomic(files: dict[Path, Callable[[str], None]]) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -17,6 +16,7 @@ from tubempc.control.bound import STATISTICS
 from tubempc.control.tube import LQRWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.errors import InvalidInputError, require
+from tubempc.experiments.artifacts import read_toml
 from tubempc.experiments.severity import CURVE_CONDITIONS, CURVE_SEVERITIES
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
@@ -219,14 +219,7 @@ def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceCo
 def load_config(path: str | os.PathLike[str]) -> ReproduceConfig:
     """Read a TOML configuration file."""
     source = f"config {str(path)!r}"
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise InvalidInputError(f"{source}: no such file") from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise InvalidInputError(f"{source}: not valid TOML ({exc})") from None
-    return config_from_dict(doc, source)
+    return config_from_dict(read_toml(path, source), source)
 
 
 def _toml_value(value: object) -> str:

@@ -26,7 +26,6 @@ import logging
 import multiprocessing
 import os
 import tempfile
-import tomllib
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -41,7 +40,7 @@ from tqdm import tqdm
 
 from tubempc.control import ConstraintSet, LQRWeights, MPCWeights, make_controller
 from tubempc.errors import InvalidInputError, require
-from tubempc.experiments.artifacts import write_all_atomic
+from tubempc.experiments.artifacts import read_toml, write_all_atomic
 from tubempc.experiments.stages import code_fingerprint
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.plants import make_plant
@@ -229,14 +228,7 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
 def load_grid(path: str | os.PathLike[str]) -> list[Case]:
     """The cases of a grid file."""
     source = f"grid {str(path)!r}"
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise InvalidInputError(f"{source}: no such file") from None
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(f"{source}: not valid TOML ({exc})") from None
-    return cases_from_grid(doc, source)
+    return cases_from_grid(read_toml(path, source), source)
 
 
 def task(case: Case):  # noqa: ANN201 - a Scenario
