@@ -14,8 +14,11 @@ from tubempc.control.interface import (
     register_controller,
     register_preset,
 )
+from tubempc.control.geometric import PurePursuit, Stanley, make_pure_pursuit, make_stanley
 from tubempc.control.lifting import Lifted, MPCWeights, lifted_matrices
 from tubempc.control.mpc import ConstraintSet, MPCConfig
+from tubempc.control.nmpc import NMPC, make_nmpc
+from tubempc.control.preview_lqr import PreviewLQR, make_preview_lqr
 from tubempc.control.qp import QPResult, QPStatus, solve_qp
 from tubempc.control.std_mpc import StdMPC, make_std_mpc
 from tubempc.control.tube import LQRWeights, Tube, build_tube
@@ -48,6 +51,15 @@ register_preset("tube-dnn+iterations", "tube-dnn", "Tube-DNN-MPC re-evaluating t
                 "along the new plan (consistent residual)", iterations=3)
 register_controller("tube-dnn-ltv", make_tube_dnn_ltv, "Tube-DNN-MPC planning with the "
                     "network's Jacobian, an LTV prediction (beyond the paper)")
+# Peers: the controllers a user would pick instead (docs/method.md, "Peers").
+register_controller("pure-pursuit", make_pure_pursuit, "peer: pure pursuit, look-ahead "
+                    "scheduled on speed, understeer compensation (Coulter 1992)")
+register_controller("stanley", make_stanley, "peer: Stanley front-axle law with yaw-rate "
+                    "damping and steady-state feedforward (Thrun et al. 2006)")
+register_controller("preview-lqr", make_preview_lqr, "peer: gain-scheduled LQR with "
+                    "curvature preview, unconstrained (Tomizuka 1976)")
+register_controller("nmpc", make_nmpc, "peer: nonlinear MPC, Magic Formula single-track "
+                    "model with actuator, IPOPT (extra 'nmpc')")
 
 __all__ = [
     "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback",
@@ -56,5 +68,8 @@ __all__ = [
     "QPResult", "QPStatus", "StdMPC", "Tube", "TubeDNNConfig", "TubeDNNMPC", "TubeMPC",
     "TubeMPCConfig", "build_condensed_qp", "build_tube", "controller_names", "lifted_matrices",
     "make_controller", "make_tube_dnn", "make_tube_mpc", "register_controller", "solve_qp",
-    "controller_summary", "register_preset",
+    "controller_summary", "register_preset", "NMPC", "PreviewLQR", "PurePursuit", "Stanley",
+    "PEERS",
 ]
+
+PEERS = ("pure-pursuit", "stanley", "preview-lqr", "nmpc")  # the peers of the reproduce report
