@@ -104,7 +104,7 @@ class PurePursuitConfig(GeometricConfig):
     """Look-ahead L_d = clip(k_v v_x, L_min, L_max); `understeer` adds K_us v_x^2 kappa."""
 
     k_v: float = 0.5  # [s] look-ahead time (chosen on the tuning scenarios)
-    L_min: float = 3.0  # [m] shortest look-ahead (chosen on the tuning scenarios)
+    L_min: float = 10.0  # [m] shortest look-ahead (chosen on the tuning scenarios)
     L_max: float = 60.0  # [m] longest look-ahead
     understeer: bool = True
 
@@ -120,7 +120,7 @@ class PurePursuitConfig(GeometricConfig):
 class StanleyConfig(GeometricConfig):
     """delta = psi_e + atan(k e_fa / (k_soft + v_x)) + k_yaw (r_path - r) [+ feedforward]."""
 
-    k: float = 2.0  # [1/s] cross-track gain (chosen on the tuning scenarios)
+    k: float = 4.0  # [1/s] cross-track gain (chosen on the tuning scenarios)
     k_soft: float = 1.0  # [m/s] softening at low speed (Thrun et al. 2006)
     k_yaw: float = 0.0  # [s] yaw-rate damping (chosen on the tuning scenarios)
     feedforward: bool = True  # add the steady-state steering L kappa + K_us v_x^2 kappa

@@ -47,7 +47,7 @@ class NMPCConfig:
     params: VehicleParams = field(default_factory=VehicleParams)
     weights: MPCWeights = field(default_factory=MPCWeights)
     constraints: ConstraintSet = field(default_factory=ConstraintSet)
-    r_scale: float = 1.0  # [-] on R_u and R_du (chosen on the tuning scenarios)
+    r_scale: float = 0.01  # [-] on R_u and R_du (chosen on the tuning scenarios)
     slack_linear: float = 1e4  # the QP's exact-penalty weights (`MPCConfig`)
     slack_quadratic: float = 1e2
     max_iter: int = 100  # IPOPT iterations per step

@@ -37,7 +37,7 @@ class PreviewLQRConfig:
     nominal: NominalSettings = field(default_factory=NominalSettings)
     params: VehicleParams = field(default_factory=VehicleParams)
     weights: MPCWeights = field(default_factory=MPCWeights)
-    r_scale: float = 1.0  # [-] on R_u and R_du (chosen on the tuning scenarios)
+    r_scale: float = 0.1  # [-] on R_u and R_du (chosen on the tuning scenarios)
     horizon: int = 10  # [-] previewed curvature samples (the MPC's N_p)
     speed_grid: float = SPEED_GRID  # [m/s] designs are cached at speeds rounded to this
 

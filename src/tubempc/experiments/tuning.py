@@ -2,6 +2,7 @@
 
 `python -m tubempc.experiments.tuning preview` prints the preview-time sweep of docs/method.md,
 `python -m tubempc.experiments.tuning tube` the sweep that chose the tube's statistic and LQR,
+`python -m tubempc.experiments.tuning peers` the peers' gain grids and their choice,
 `python -m tubempc.experiments.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
 training episodes on the residual's held-out error and on W_err.
 """
@@ -9,6 +10,7 @@ training episodes on the residual's held-out error and on W_err.
 from __future__ import annotations
 
 import concurrent.futures
+import itertools
 import multiprocessing
 import sys
 from collections.abc import Sequence
@@ -99,6 +101,59 @@ def _print_tube() -> None:
           else f"statistic {best['statistic']}, R {best['R']:g}")
 
 
+# The peers' gain grids of docs/method.md ("Peers"), in the order that breaks ties.
+PEER_GRIDS: dict[str, list[dict[str, object]]] = {
+    "pure-pursuit": [{"k_v": k, "L_min": L} for k, L in itertools.product(
+        (0.3, 0.5, 0.75, 1.0, 1.5), (3.0, 6.0, 10.0))],
+    "stanley": [{"k": k, "k_yaw": y, "feedforward": f} for k, y, f in itertools.product(
+        (0.5, 1.0, 2.0, 4.0, 8.0, 16.0), (0.0, 0.05, 0.15), (True, False))],
+    "preview-lqr": [{"r_scale": r} for r in (1.0, 0.3, 0.1, 0.03, 0.01, 0.003, 0.001)],
+    "nmpc": [{"r_scale": r} for r in (1.0, 0.1, 0.01)],
+}
+
+
+def _peer_row(peer: str, options: dict[str, object]) -> dict[str, object]:
+    m = [simulate(make_controller(peer, **options), sc).metrics
+         for sc in scenarios(tuning=True)]
+    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]  # type: ignore[arg-type]
+    return {"peer": peer, "options": options,
+            "diverged": sum(bool(r["diverged"]) for r in m),
+            "mean_worse_rmse_m": float(np.mean(worse)),
+            "rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[misc]
+            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[misc]
+            "violation_steps": int(sum(int(r["violation_steps"]) for r in m))}  # type: ignore[call-overload]
+
+
+def peer_sweep(peers: Sequence[str] = tuple(PEER_GRIDS), workers: int = 2
+               ) -> list[dict[str, object]]:
+    """Every peer's grid point over all tuning scenarios (means of the metrics)."""
+    grid = [(peer, options) for peer in peers for options in PEER_GRIDS[peer]]
+    ctx = multiprocessing.get_context("fork")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        return list(pool.map(_peer_row, *zip(*grid, strict=True)))
+
+
+def choose_peer(rows: Sequence[dict[str, object]], peer: str) -> dict[str, object]:
+    """The rule fixed before the sweep: fewest diverged tuning scenarios, then the lowest mean
+    of max(RMSE e_y preview, RMSE e_y CG); ties to the earlier grid point (min is stable)."""
+    return min((r for r in rows if r["peer"] == peer),
+               key=lambda r: (int(r["diverged"]), float(r["mean_worse_rmse_m"])))  # type: ignore[call-overload]
+
+
+def _print_peers() -> None:
+    rows = peer_sweep()
+    print("| peer | options | diverged | mean max(preview, CG) [cm] | RMSE e_y [cm] "
+          "| RMSE e_y CG [cm] | violation steps |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['peer']} | {r['options']} | {r['diverged']} "
+              f"| {100 * float(r['mean_worse_rmse_m']):.2f} "  # type: ignore[arg-type]
+              f"| {100 * float(r['rmse_e_y_m']):.2f} "  # type: ignore[arg-type]
+              f"| {100 * float(r['rmse_e_y_cg_m']):.2f} | {r['violation_steps']} |")  # type: ignore[arg-type]
+    for peer in PEER_GRIDS:
+        print(f"chosen for {peer}: {choose_peer(rows, peer)['options']}")
+
+
 def dataset_size_sweep(data_file: str, epochs: int = 100,
                        shares: Sequence[float] = (0.125, 0.25, 0.5, 1.0)
                        ) -> list[dict[str, float]]:
@@ -145,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args[0] == "datasize":
         _print_datasize(args[1:])
         return
-    {"preview": _print_preview, "tube": _print_tube}[args[0]]()
+    {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers}[args[0]]()
 
 
 if __name__ == "__main__":
