@@ -56,7 +56,7 @@ def run(quick: bool) -> dict[str, object]:
                                   f"{os.cpu_count()} CPUs, Python {platform.python_version()}",
                        "versions": {p: version(p) for p in
                                     ("tubempc", "numpy", "daqp", "torch", "cvxpy", "osqp",
-                                     "clarabel")}}
+                                     "clarabel", "casadi")}}
     return out
 
 
@@ -71,7 +71,7 @@ def table(r: dict) -> str:
     p = r["parts"]["tube-dnn"]
     lines = ["| per step | p50 [us] | p99 [us] | max [us] | steps | note |",
              "|---|---|---|---|---|---|"]
-    lines += [row(k, r["step"][k]) for k in ("std", "tube", "tube-dnn")]
+    lines += [row(k, s) for k, s in r["step"].items()]
     lines.append(f"| tube-dnn parts | forward {p['forward_p50_us']:.1f} | build "
                  f"{p['build_p50_us']:.1f} | solve {p['solve_p50_us']:.1f} | | p50 each |")
     lines.append(row("typical (cvxpy + OSQP + torch)", r["typical"],
@@ -86,6 +86,7 @@ def table(r: dict) -> str:
               f"| speedup vs typical (OSQP), p50 | {r['speedup_vs_typical']:.1f}x |",
               f"| speedup vs typical (Clarabel), p50 | {r['speedup_vs_typical_clarabel']:.1f}x |",
               f"| overhead vs floor, p50 | {r['overhead_vs_floor']:.2f}x |",
+              f"| speedup vs nmpc (CasADi + IPOPT), p50 | {r['speedup_vs_nmpc']:.0f}x |",
               f"| paper's {PAPER_MEAN_MS} ms mean / our mean | "
               f"{r['speedup_vs_paper_mean']:.0f}x |",
               "", "| throughput | value |", "|---|---|",

@@ -19,14 +19,15 @@ import daqp
 import numpy as np
 
 from benchmarks.typical import TypicalTubeDNN
-from tubempc.control import Observation, make_controller, tube_dnn
+from tubempc.control import Observation, controller_names, make_controller, tube_dnn
+from tubempc.control.interface import Preparable
 from tubempc.control.qp import DAQP_PRIMAL_TOL, DAQPWorkspace, solve_qp_stacked
 from tubempc.control.tube_dnn import TubeDNNMPC
 from tubempc.learning.residual import filter_horizon, horizon_features, mlp_forward32
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import EVALUATION_SCENARIOS, get_scenario
 
-CONTROLLERS = ("std", "tube", "tube-dnn")
+CONTROLLERS = ("std", "tube", "tube-dnn")  # the paper's three, and the parts of tube-dnn
 PAPER_MEAN_MS = 24.02  # the paper's Tube-DNN-MPC, mean time per step (Table III)
 TYPICAL_SOLVERS = ("OSQP", "CLARABEL")
 Episodes = list[list[Observation]]
@@ -48,11 +49,13 @@ class _Recorder:
 
 
 def record(name: str, max_steps: int | None) -> Episodes:
-    """The observations of controller `name` in closed loop on both evaluation scenarios."""
+    """The observations of controller `name` in closed loop on both evaluation scenarios (the
+    first `max_steps` of each)."""
     episodes = []
     for scenario in EVALUATION_SCENARIOS:
         rec = _Recorder(make_controller(name))
-        simulate(rec, get_scenario(scenario))  # type: ignore[arg-type]
+        duration = None if max_steps is None else max_steps * rec.nominal.Ts  # type: ignore[attr-defined]
+        simulate(rec, get_scenario(scenario), duration=duration)  # type: ignore[arg-type]
         episodes.append(rec.observations[:max_steps])
     return episodes
 
@@ -118,12 +121,15 @@ def _check(name: str, error: float, tolerance: float, what: str) -> dict[str, ob
 
 def measure(min_steps: int, max_steps_per_episode: int | None,
             paced_steps: int, pace_s: float) -> dict[str, object]:
-    """Step latency (`step`), Tube-DNN parts, typical, floor, paced latency and the checks."""
-    episodes = {name: record(name, max_steps_per_episode) for name in CONTROLLERS}
-    ctrls = {name: make_controller(name) for name in CONTROLLERS}
+    """Step latency (`step`, every registered controller), Tube-DNN parts, typical, floor,
+    paced latency and the checks."""
+    names = (*CONTROLLERS, *(n for n in controller_names() if n not in CONTROLLERS))
+    episodes = {name: record(name, max_steps_per_episode) for name in names}
+    ctrls = {name: make_controller(name) for name in names}
     for name, ctrl in ctrls.items():  # what `simulate` does before its loop
-        speeds = [o.v_x for ep in episodes[name] for o in ep]
-        ctrl.prepare(min(speeds) - 0.5, max(speeds) + 0.5)  # type: ignore[attr-defined]
+        if isinstance(ctrl, Preparable):
+            speeds = [o.v_x for ep in episodes[name] for o in ep]
+            ctrl.prepare(min(speeds) - 0.5, max(speeds) + 0.5)
     dnn: TubeDNNMPC = ctrls["tube-dnn"]  # type: ignore[assignment]
     dnn_eps = episodes["tube-dnn"]
     typical = {s: TypicalTubeDNN(dnn, s) for s in TYPICAL_SOLVERS}
@@ -205,7 +211,7 @@ def measure(min_steps: int, max_steps_per_episode: int | None,
         dnn.step(obs)
         paced.append(time.perf_counter() - t0)
 
-    step = {name: stats(contenders[name].times) for name in CONTROLLERS}
+    step = {name: stats(contenders[name].times) for name in names}
     floor = stats(contenders["floor"].times)
     typical_stats = {s: stats(contenders[f"typical-{s}"].times) for s in TYPICAL_SOLVERS}
     ours = step["tube-dnn"]["p50_us"]
@@ -224,6 +230,7 @@ def measure(min_steps: int, max_steps_per_episode: int | None,
         "speedup_vs_typical_clarabel": typical_stats["CLARABEL"]["p50_us"] / ours,
         "overhead_vs_floor": ours / floor["p50_us"],
         "speedup_vs_paper_mean": 1e3 * PAPER_MEAN_MS / step["tube-dnn"]["mean_us"],
+        "speedup_vs_nmpc": step["nmpc"]["p50_us"] / ours,
         "step_paced": {"tube-dnn": stats(paced), "sleep_ms": 1e3 * pace_s},
         "rounds": rounds,
         "checks": checks,

@@ -42,6 +42,10 @@ def test_quick_benchmark_checks_pass_and_json_is_complete(tmp_path):
         else:
             assert all(_positive(r[section][k]) for k in keys), section
     assert _positive(r["speedup_vs_typical"]) and _positive(r["overhead_vs_floor"])
+    from tubempc.control import controller_names  # every registered controller is timed
+    assert set(r["step"]) == set(controller_names())
+    assert all(_positive(s["p50_us"]) and _positive(s["p99_us"]) for s in r["step"].values())
+    assert _positive(r["speedup_vs_nmpc"])
     # the interior-point peer solves every step; the ADMM peer's failures (its iteration limit
     # on corridor-exhausted steps) are reported in the table, not asserted
     assert r["typical_clarabel"]["failures"] == 0 and r["typical"]["failures"] >= 0

@@ -21,10 +21,13 @@ OWN = "examples.own_controller:make_preview_lqr"
 
 
 def _quick_config(tmp_path, plant: str, extra: list[str]) -> str:
-    """The --quick configuration on `plant` with `extra` controllers beside the three."""
+    """The --quick configuration on `plant` with `extra` controllers beside the three (and no
+    peers)."""
     from tubempc.experiments.config import config_to_toml, quick_config
 
     text = config_to_toml(quick_config()).replace('plant = "two-track"', f'plant = "{plant}"')
+    text = "\n".join("peers = []" if line.startswith("peers = ") else line
+                      for line in text.splitlines())
     text = text.replace("extra = []", "extra = [" + ", ".join(f'"{e}"' for e in extra) + "]")
     path = tmp_path / "quick.toml"
     path.write_text(text)

@@ -4,7 +4,9 @@ import json
 
 import pytest
 
+from tubempc.control import PEERS
 from tubempc.errors import InvalidInputError
+from tubempc.experiments.severity import first_failure
 from tubempc.experiments.cli import main
 from tubempc.experiments.config import (
     ReproduceConfig,
@@ -50,13 +52,14 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
     curve_keys = {"severity", "rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m",
                   "rmse_e_phi_rad", "violation_steps", "diverged"}
     assert set(doc["severity_curves"]) == {"dlc-80-0.85", "dlc-100-0.3"}
+    everyone = {"std", "tube", "tube-dnn", *PEERS}
     for by in doc["severity_curves"].values():
-        assert set(by) == {"std", "tube", "tube-dnn"}
+        assert set(by) == everyone
         for points in by.values():
             assert [p["severity"] for p in points] == [0.8, 1.2]
             assert all(curve_keys <= set(p) for p in points)
     for sid in ("paper-80-0.85", "paper-100-0.3"):
-        assert set(doc["scenarios"][sid]) == {"std", "tube", "tube-dnn"}
+        assert set(doc["scenarios"][sid]) == everyone
         assert doc["paper"][sid] == doc["paper"][sid.replace("paper", "dlc")]
         assert sid in doc["reduction_vs_tube_pct"]
     assert (quick_run / "fig4.png").stat().st_size > 0
@@ -66,6 +69,19 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
         for e in by.values():
             assert 0.0 <= e["share_outside"] <= 1.0 and set(e["excess"]) >= {"e_y", "mu"}
     report = (quick_run / "report.md").read_text()
+    # the peers: under scenarios.<id>.<name>, in `peers` and their own table, not Table III's
+    peers = doc["peers"]
+    assert peers["controllers"] == ["std", "tube", "tube-dnn", *PEERS]
+    for sid, by in doc["scenarios"].items():
+        for name in PEERS:
+            assert METRIC_KEYS <= set(by[name])
+            assert peers["scenarios"][sid][name]["rmse_e_y_m"] == by[name]["rmse_e_y_m"]
+    for cond, by in peers["fails_at"].items():
+        assert set(by) == everyone
+        for name, sev in by.items():
+            assert sev == first_failure(doc["severity_curves"][cond][name])
+    table3 = report.split("## Table III: ")[1].split("\n## ")[0]
+    assert "`nmpc`" not in table3 and "## Peers" in report and "| `nmpc` |" in report
     assert "Table III" in report and "Table IV" in report and "(9.70)" in report
     assert load_config(quick_run / "config.toml") == quick_config()
 

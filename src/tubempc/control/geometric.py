@@ -35,7 +35,8 @@ BEHIND = 10.0  # [m] the local path also extends this far behind the preview poi
 def local_path(obs: Observation, L_pre: float, ds: float) -> np.ndarray:
     """(n, 4) points [x, y, heading, curvature] of the path in the vehicle frame (x forward,
     y left, CG at the origin) from the preview point's projection Q back `BEHIND` m and
-    forward over the previewed curvature (one sample per `ds` [m], then the last held).
+    forward over the previewed curvature (samples `ds` [m] apart, interpolated linearly,
+    extrapolated linearly behind Q and held beyond the last).
 
     Q = P - e_y n: P = (L_pre, 0) the preview point, n = (sin e_phi, cos e_phi) the path's
     left normal (the path's heading is -e_phi in this frame). Each PATH_STEP advances the
@@ -45,10 +46,11 @@ def local_path(obs: Observation, L_pre: float, ds: float) -> np.ndarray:
     rho = np.asarray(obs.rho, dtype=float)
     n_back = int(math.ceil(BEHIND / PATH_STEP))
     n_fwd = int(math.ceil(rho.size * ds / PATH_STEP)) + 1
-    # curvature of each step: behind Q the first sample, ahead the sample that covers it
+    # curvature at each step's middle
     s_fwd = PATH_STEP * (np.arange(n_fwd) + 0.5)
-    k_fwd = rho[np.minimum((s_fwd / ds).astype(int), rho.size - 1)]
-    k_back = np.full(n_back, rho[0])
+    k_fwd = np.interp(s_fwd, ds * np.arange(rho.size), rho)
+    slope = (rho[1] - rho[0]) / ds if rho.size > 1 else 0.0
+    k_back = rho[0] - slope * PATH_STEP * (np.arange(n_back) + 0.5)
     q = np.array([L_pre - e_y * math.sin(e_phi), -e_y * math.cos(e_phi)])
     fwd = _integrate(q, -e_phi, k_fwd, PATH_STEP)
     back = _integrate(q, -e_phi, k_back, -PATH_STEP)[::-1]

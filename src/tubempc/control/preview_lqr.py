@@ -114,6 +114,12 @@ class PreviewLQR:
     def reset(self) -> None:
         """Nothing to forget (the designs stay cached: they depend on the speed only)."""
 
+    def prepare(self, v_lo: float, v_hi: float) -> None:
+        """Design the gains of every grid speed in `v_lo`..`v_hi` [m/s] before the loop."""
+        grid = self.config.speed_grid
+        for key in range(grid_key(v_lo, grid), grid_key(v_hi, grid) + 1):
+            self.gain_at(key * grid)
+
     def gain_at(self, v_x: float) -> np.ndarray:
         """K (4 + 1 + horizon,) at the grid speed nearest v_x [m/s]."""
         key = grid_key(v_x, self.config.speed_grid)

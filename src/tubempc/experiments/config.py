@@ -12,6 +12,7 @@ import os
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from tubempc.control import PEERS
 from tubempc.control.bound import STATISTICS
 from tubempc.control.tube import LQRWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
@@ -62,18 +63,24 @@ class ControllerConfig:
     lqr_Q: tuple[float, float, float, float] = LQRWeights().Q
     lqr_R: float = LQRWeights().R
     alpha: float = DEFAULT_ALPHA  # Eq. (9), Table II
+    # the peers (docs/method.md, "Peers"): simulated beside the three, in the report's peers
+    # table and the severity curves, in results.json under scenarios.<id>.<name> and peers
+    peers: tuple[str, ...] = PEERS
     # more controllers simulated beside the three (registered names or module:factory), in
     # results.json under scenarios.<id>.<name>
     extra: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        require(isinstance(self.extra, tuple | list)
-                and all(isinstance(e, str) and e for e in self.extra), "extra",
-                f"must be a list of controller names, got {self.extra!r}")
-        object.__setattr__(self, "extra", tuple(self.extra))
-        require(len(set(self.extra)) == len(self.extra) and not set(self.extra)
-                & {"std", "tube", "tube-dnn"}, "extra",
-                f"must not repeat a name or name the three of the paper, got {self.extra!r}")
+        for name in ("peers", "extra"):
+            value = getattr(self, name)
+            require(isinstance(value, tuple | list)
+                    and all(isinstance(e, str) and e for e in value), name,
+                    f"must be a list of controller names, got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+        both = (*self.peers, *self.extra)
+        require(len(set(both)) == len(both) and not set(both) & {"std", "tube", "tube-dnn"},
+                "extra", f"peers and extra must not repeat a name or name the three of the "
+                f"paper, got {both!r}")
         require(self.statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
         object.__setattr__(self, "lqr_Q", tuple(self.lqr_Q))

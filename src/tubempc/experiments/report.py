@@ -72,10 +72,11 @@ def _cell(value: object, scale: float, paper: float | None) -> str:
     return ours if paper is None else f"{ours} ({paper * scale:.2f})"
 
 
-def _scenario_table(sid: str, ours: dict, paper: dict) -> list[str]:
+def _scenario_table(sid: str, ours: dict, paper: dict, peers: Sequence[str]) -> list[str]:
     sc = get_scenario(sid)
     title = TABLE_NAMES.get(sid, sid)
-    columns = [*CONTROLLERS, *(c for c in ours if c not in CONTROLLERS)]  # extra ones last
+    # extra ones last; the peers have their own table
+    columns = [*CONTROLLERS, *(c for c in ours if c not in CONTROLLERS and c not in peers)]
     lines = [f"## {title}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu} (`{sid}`)", "",
              "Ours (paper's value in brackets; rows without brackets are ours only).", "",
              "| Metric | " + " | ".join(TITLES.get(c, f"`{c}`") for c in columns) + " |",
@@ -117,8 +118,9 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
              "The same pipeline on the other plants: `tubempc reproduce --plant NAME`; the "
              "committed runs are docs/reproduction/ (`two-track`) and "
              "docs/reproduction-commonroad-std/ (CommonRoad's single-track drift model).", ""]
+    peers = doc["peers"]["controllers"][len(CONTROLLERS):]
     for sid in doc["scenarios"]:
-        lines += _scenario_table(sid, doc["scenarios"][sid], doc["paper"].get(sid, {}))
+        lines += _scenario_table(sid, doc["scenarios"][sid], doc["paper"].get(sid, {}), peers)
     lines += ["## Headline: lateral RMSE of Tube-DNN-MPC relative to Tube-MPC", "",
               "| scenario | ours | paper |", "|---|---:|---:|"]
     for sid, red in doc["reduction_vs_tube_pct"].items():
@@ -128,6 +130,7 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     lines += ["", "`tube-dnn` above is the paper-faithful controller (also available as "
               "`tube-dnn-paper`)" + _default_note(doc) + ".", ""]
     lines += _claims(doc)
+    lines += _peers_markdown(doc)
     lines += _severity_markdown(doc)
     lines += _envelope_markdown(doc)
     lines += _evidence(doc)
@@ -139,6 +142,45 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
               f"Peak memory {doc['peak_rss_mb']:.0f} MB. Versions: "
               + ", ".join(f"{k} {v}" for k, v in doc["versions"].items()) + ".", ""]
     return "\n".join(lines)
+
+
+def _peers_markdown(doc: dict) -> list[str]:
+    """The peers beside the paper's three on every scenario, and where each fails first."""
+    peers = doc["peers"]
+    names = peers["controllers"]
+    lines = ["## Peers: the controllers a user would pick instead", "",
+             "Pure pursuit, Stanley, a preview LQR and a nonlinear MPC (docs/method.md, "
+             "\"Peers\"; gains chosen on the tuning scenarios by the rule written there) on the "
+             "same plant and scenarios as the paper's three. Errors in cm; `viol.`: steps outside "
+             "the corridor or yaw-rate bound; `d`: the run diverged.", ""]
+    for sid, by in peers["scenarios"].items():
+        sc = get_scenario(sid)
+        lines += [f"### `{sid}` ({sc.speed_kmh:.0f} km/h, mu {sc.mu})", "",
+                  "| controller | RMSE e_y | max e_y | RMSE CG | max CG | viol. | fallbacks "
+                  "| p50 [ms] | p99 [ms] |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for name in names:
+            if name not in by:
+                continue
+            m = by[name]
+            lines.append(f"| {TITLES.get(name, f'`{name}`')}{' d' if m['diverged'] else ''} "
+                         f"| {100 * m['rmse_e_y_m']:.2f} | {100 * m['max_e_y_m']:.2f} "
+                         f"| {100 * m['rmse_e_y_cg_m']:.2f} | {100 * m['max_e_y_cg_m']:.2f} "
+                         f"| {m['violation_steps']} | {m['fallback_steps']} "
+                         f"| {m['step_time_p50_ms']:.3f} | {m['step_time_p99_ms']:.3f} |")
+        lines.append("")
+    fails = peers["fails_at"]
+    if fails:
+        conds = list(fails)
+        lines += ["Where each first fails on the severity curves (a hard-constraint violation "
+                  "or a divergence; `-`: not in the range):", "",
+                  "| controller | " + " | ".join(f"`{c}`" for c in conds) + " |",
+                  "|---|" + "---:|" * len(conds)]
+        for name in names:
+            cells = [fails[c].get(name) for c in conds]
+            lines.append(f"| {TITLES.get(name, f'`{name}`')} | " + " | ".join(
+                "-" if v is None else f"{v:.2f}" for v in cells) + " |")
+        lines.append("")
+    return lines
 
 
 def _severity_markdown(doc: dict) -> list[str]:

@@ -89,7 +89,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     if ablation and plant.name != DEFAULT_PLANT:
         raise InvalidInputError(f"--ablation: runs on the {DEFAULT_PLANT} plant only, "
                                 f"not {plant.name!r}")
-    _check_extra_controllers(config.controllers.extra, plant_record(plant)["name"])
+    _check_extra_controllers((*config.controllers.peers, *config.controllers.extra),
+                             plant_record(plant)["name"])
     stages = out / "stages"
     code = code_fingerprint()
     seconds: dict[str, float] = {}
@@ -145,7 +146,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                  "lqr": ctrl_cfg.lqr},
         "tube-dnn": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
                      "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha}}
-    controllers = (*CONTROLLERS, *ctrl_cfg.extra)  # the extra ones with their own defaults
+    # the peers and the extra ones with their own defaults
+    controllers = (*CONTROLLERS, *ctrl_cfg.peers, *ctrl_cfg.extra)
     results: dict[str, dict[str, SimResult]] = {}
     for n, (scenario, ctrl) in enumerate((s_, c_) for s_ in config.scenarios
                                          for c_ in controllers):
@@ -193,6 +195,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         "statistic": ctrl_cfg.statistic,
         "plant": plant_record(plant),
         "severity_curves": curve_doc,
+        "peers": peers_summary(results, curve_doc, ctrl_cfg.peers),
         "envelope": dataset.meta["envelope"],
         "envelope_exceedance": {sc: {c: envelope_exceedance(r.log, box) for c, r in by.items()}
                                 for sc, by in results.items()},
@@ -232,10 +235,30 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     return doc
 
 
+PEER_KEYS = ("rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m", "rmse_e_phi_rad",
+             "violation_steps", "diverged", "fallback_steps", "step_time_p50_ms",
+             "step_time_p99_ms")
+
+
+def peers_summary(results: dict[str, dict[str, SimResult]], curves: dict[str, dict[str, list]],
+                  peers: tuple[str, ...]) -> dict[str, object]:
+    """results.json `peers`: the peers beside the paper's three, per scenario (PEER_KEYS), and
+    per severity condition the lowest severity at which each fails (None: never)."""
+    from tubempc.experiments.severity import first_failure
+
+    shown = (*CONTROLLERS, *peers)
+    return {"controllers": list(shown),
+            "scenarios": {sc: {c: {k: by[c].metrics.get(k) for k in PEER_KEYS}
+                               for c in shown if c in by} for sc, by in results.items()},
+            "fails_at": {cond: {c: first_failure(points) for c, points in by.items()
+                                if c in shown} for cond, by in curves.items()}}
+
+
 def _check_extra_controllers(extra: tuple[str, ...], plant: str) -> None:
-    """Build each extra controller before any stage runs: they run with their own defaults
-    (for a tube controller the packaged W file or model), so one measured on another plant,
-    or a bad name, fails now, not after the training."""
+    """Build each peer and extra controller before any stage runs: they run with their own
+    defaults (for a tube controller the packaged W file or model), so one measured on another
+    plant, a bad name or a missing extra (CasADi for `nmpc`) fails now, not after the
+    training."""
     from tubempc.control import make_controller
     from tubempc.control.interface import MeasuredOn
 
@@ -244,7 +267,7 @@ def _check_extra_controllers(extra: tuple[str, ...], plant: str) -> None:
         if isinstance(ctrl, MeasuredOn):
             for source, measured in ctrl.measured_on().items():
                 if measured != plant:
-                    raise InvalidInputError(f"[controllers] extra {name!r}: {source} was "
+                    raise InvalidInputError(f"[controllers] {name!r}: {source} was "
                                             f"measured on {measured!r}, not {plant!r}")
 
 
