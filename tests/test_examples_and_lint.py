@@ -18,3 +18,12 @@ def test_ruff_check_is_clean():
     proc = subprocess.run([sys.executable, "-m", "ruff", "check", "src", "tests", "examples"],
                           cwd=ROOT, capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_example_grids_parse():
+    """Every grid under examples/grids is a valid sweep grid (names, options, axes)."""
+    from tubempc.experiments.artifacts import read_toml
+    from tubempc.experiments.sweep import cases_from_grid
+
+    for grid in sorted((ROOT / "examples" / "grids").glob("*.toml")):
+        assert cases_from_grid(read_toml(grid, str(grid)), str(grid)), grid

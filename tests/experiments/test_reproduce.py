@@ -6,7 +6,6 @@ import pytest
 
 from tubempc.control import PEERS
 from tubempc.errors import InvalidInputError
-from tubempc.experiments.severity import first_failure
 from tubempc.experiments.cli import main
 from tubempc.experiments.config import (
     ReproduceConfig,
@@ -15,6 +14,7 @@ from tubempc.experiments.config import (
     load_config,
     quick_config,
 )
+from tubempc.experiments.severity import first_failure
 
 METRIC_KEYS = {"controller", "scenario", "speed_kmh", "mu", "rmse_e_y_m", "max_e_y_m",
                "rmse_e_y_cg_m", "max_e_y_cg_m", "rmse_e_phi_rad", "step_time_mean_ms",

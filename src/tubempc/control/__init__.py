@@ -2,6 +2,7 @@
 
 from tubempc.control.condensed import CondensedQP, MPCSolution, build_condensed_qp
 from tubempc.control.constraint_rows import QPBounds
+from tubempc.control.geometric import PurePursuit, Stanley, make_pure_pursuit, make_stanley
 from tubempc.control.interface import (
     Command,
     Controller,
@@ -14,7 +15,6 @@ from tubempc.control.interface import (
     register_controller,
     register_preset,
 )
-from tubempc.control.geometric import PurePursuit, Stanley, make_pure_pursuit, make_stanley
 from tubempc.control.lifting import Lifted, MPCWeights, lifted_matrices
 from tubempc.control.mpc import ConstraintSet, MPCConfig
 from tubempc.control.nmpc import NMPC, make_nmpc

@@ -31,7 +31,7 @@ from tubempc.control.lifting import MPCWeights
 from tubempc.control.mpc import YAW_RATE_SCALE, ConstraintSet
 from tubempc.control.qp import QPStatus
 from tubempc.errors import InvalidInputError, require
-from tubempc.vehicle.nominal import N_X, NominalSettings, TrackingState
+from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import GRAVITY, VehicleParams, check_positive
 
 N_Z = N_X + 1  # NMPC state: the tracking state and the actual road-wheel angle
@@ -85,8 +85,8 @@ def _casadi() -> Any:
 
 def single_track_rhs(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre: Any,
                      p: VehicleParams) -> Any:
-    """dz/dt of z = [e_y, e_phi, v_y, r, delta] (module docstring); works on CasADi symbols
-    and, with `ca = numpy`-like math, on floats."""
+    """dz/dt of z = [e_y, e_phi, v_y, r, delta] (module docstring) for the input u, speed v_x
+    [m/s], friction mu, curvature rho [1/m] and preview distance L_pre [m]; `ca` is CasADi."""
     e_y, e_phi, v_y, r, delta = z[0], z[1], z[2], z[3], z[4]
     L = p.l_f + p.l_r
     Fz_f, Fz_r = p.m * GRAVITY * p.l_r / L, p.m * GRAVITY * p.l_f / L
@@ -101,6 +101,16 @@ def single_track_rhs(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre
                       (F_f * ca.cos(delta) + F_r) / p.m - v_x * r,
                       (p.l_f * F_f * ca.cos(delta) - p.l_r * F_r) / p.I_z,
                       (u - delta) / p.steer_tau)
+
+
+def _rk4(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre: Any, p: VehicleParams,
+         h: float) -> Any:
+    """One classical Runge-Kutta step of length h [s] of `single_track_rhs`, u and rho held."""
+    k1 = single_track_rhs(ca, z, u, v_x, mu, rho, L_pre, p)
+    k2 = single_track_rhs(ca, z + 0.5 * h * k1, u, v_x, mu, rho, L_pre, p)
+    k3 = single_track_rhs(ca, z + 0.5 * h * k2, u, v_x, mu, rho, L_pre, p)
+    k4 = single_track_rhs(ca, z + h * k3, u, v_x, mu, rho, L_pre, p)
+    return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def _magic_formula(ca: Any, alpha: Any, K: float, D: Any, C: float, E: float) -> Any:
@@ -149,12 +159,7 @@ class NMPC:
         for i in range(N):
             z = Z[:, i]
             for _ in range(SUBSTEPS):  # RK4, u and rho held
-                f = lambda zz: single_track_rhs(ca, zz, U[i], v_x, mu, rho[i], L_pre, p)  # noqa: E731
-                k1 = f(z)
-                k2 = f(z + 0.5 * h * k1)
-                k3 = f(z + 0.5 * h * k2)
-                k4 = f(z + h * k3)
-                z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                z = _rk4(ca, z, U[i], v_x, mu, rho[i], L_pre, p, h)
             g.append(Z[:, i + 1] - z)
             lbg += [0.0] * N_Z
             ubg += [0.0] * N_Z
