@@ -31,6 +31,7 @@ CONTROLLERS = ("std", "tube", "tube-dnn")  # the paper's three, and the parts of
 PAPER_MEAN_MS = 24.02  # the paper's Tube-DNN-MPC, mean time per step (Table III)
 TYPICAL_SOLVERS = ("OSQP", "CLARABEL")
 Episodes = list[list[Observation]]
+_XI_ARG = 11  # position of the feature buffer among residual_sequence_kernel's arguments
 
 
 class _Recorder:
@@ -103,7 +104,7 @@ def _captured(calls: list[tuple]) -> Iterator[None]:
     def kernel(*args):  # noqa: ANN202 - the kernel's signature
         w_f = real_kernel(*args)
         copied = tuple(np.array(a) if isinstance(a, np.ndarray) else a for a in args)
-        calls.append(("residual", copied, w_f.copy()))  # copied[-1]: the features it built
+        calls.append(("residual", copied, w_f.copy()))  # copied[_XI_ARG]: the features built
         return w_f
 
     DAQPWorkspace.solve, tube_dnn.residual_sequence_kernel = solve, kernel  # type: ignore[method-assign]
@@ -157,7 +158,7 @@ def measure(min_steps: int, max_steps_per_episode: int | None,
             floor_models[id(ws)] = m
     cold = np.zeros(problems[0][3].size, dtype=np.int32)
     weights, biases = dnn.config.model.kernel_layers
-    floor_inputs = [(r[1][-1], floor_models[id(p[1])], p[2], p[3], p[4])
+    floor_inputs = [(r[1][_XI_ARG], floor_models[id(p[1])], p[2], p[3], p[4])
                     for r, p in zip(residuals, problems, strict=True)]
 
     def floor_pass(times: list[float]) -> None:

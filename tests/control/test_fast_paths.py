@@ -9,12 +9,17 @@ from tubempc.control import Observation, make_controller
 from tubempc.control.bound import bound_from_samples
 from tubempc.control.qp import DAQP_INF, DAQPWorkspace, QPStatus, solve_qp_stacked
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
+from tubempc.learning.config import TrainingConfig, TrainingHistory
+from tubempc.learning.features import Feature, n_features
+from tubempc.learning.inference import ModelInfo, ResidualModel
 from tubempc.learning.residual import (
+    ActuatorPreview,
     filter_horizon,
     horizon_features,
     mlp_forward32,
     residual_sequence_kernel,
 )
+from tubempc.learning.standardiser import Standardiser
 from tubempc.vehicle import VehicleParams
 from tubempc.vehicle.nominal import NominalSettings
 
@@ -132,11 +137,60 @@ def test_residual_kernel_equals_features_forward_and_filter(small_model_file):
         got = residual_sequence_kernel(
             x, np.zeros((0, 4)) if px is None else px, np.zeros(0) if pu is None else pu, age,
             0.02, 25.0, 0.6, np.zeros((0, 4)) if prev is None else prev, 0.9, weights, biases,
-            xi32)
+            xi32, 0.0, np.zeros(0), 0.0, 0.0)
         # numba's and NumPy's BLAS may round the float32 products differently: a few ulps
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
         np.testing.assert_array_equal(xi32, horizon_features(x, px, pu, age, 0.02, 25.0, 0.6,
                                                              10).astype(np.float32))
+
+
+def random_model(features: str, seed: int = 0) -> ResidualModel:
+    """An untrained model of the feature set (random weights of realistic scale)."""
+    rng = np.random.default_rng(seed)
+    n_in, hidden = n_features(features), (16, 16)
+    sizes = (n_in, *hidden, 4)
+    layers = tuple((rng.normal(size=(o, i)) / np.sqrt(i), rng.normal(size=o) * 0.1)
+                   for i, o in zip(sizes[:-1], sizes[1:], strict=True))
+    info = ModelInfo(TrainingConfig(hidden=hidden, features=features),
+                     TrainingHistory((1.0,), (1.0,)), NominalSettings(),
+                     VehicleParams().fingerprint(), "test")
+    scale = np.array([0.1, 0.02, 0.2, 0.05, 0.02, 25.0, 0.6, 0.02, 0.005, 0.005])[:n_in]
+    return ResidualModel(layers, Standardiser(np.zeros(n_in), scale),
+                         Standardiser(np.zeros(4), np.full(4, 0.01)), info)
+
+
+def test_residual_kernel_with_the_mismatch_features_equals_the_plain_path():
+    """The `mismatch` features: the kernel's actual angle (propagated through the actuator law
+    with the plan's inputs, the rate limit binding on a large step) and curvatures equal
+    horizon_features', and so does the filtered forward."""
+    model = random_model("mismatch")
+    weights, biases = model.kernel_layers
+    rng = np.random.default_rng(7)
+    plan_x, plan_u = rng.normal(size=(11, 4)) * 0.1, rng.normal(size=10) * 0.05
+    plan_u[3] = 0.4  # a step the rate limit (0.03 rad per step) cuts
+    x, previous = rng.normal(size=4) * 0.1, rng.normal(size=(10, 4)) * 0.01
+    rho = rng.normal(size=10) * 0.01
+    act = ActuatorPreview.of(0.01, rho, 0.05, 0.05, 0.6)
+    xi32 = np.empty((10, 10), dtype=np.float32)
+    for age, plan, prev in ((1, True, None), (3, True, previous), (1, False, previous)):
+        px, pu = (plan_x, plan_u) if plan else (None, None)
+        xi = horizon_features(x, px, pu, age, 0.02, 25.0, 0.6, 10, act)
+        expected = filter_horizon(prev, model.predict32(xi), 0.9)
+        got = residual_sequence_kernel(
+            x, np.zeros((0, 4)) if px is None else px, np.zeros(0) if pu is None else pu, age,
+            0.02, 25.0, 0.6, np.zeros((0, 4)) if prev is None else prev, 0.9, weights, biases,
+            xi32, act.delta, rho, act.lag, act.rate_step)
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
+        np.testing.assert_array_equal(xi32, xi.astype(np.float32))
+    # the actuator law by hand: first-order lag per step, clipped at the rate limit
+    xi = horizon_features(x, plan_x, plan_u, 0, 0.02, 25.0, 0.6, 10, act)
+    delta = 0.01
+    for i in range(10):
+        assert xi[i, Feature.DELTA_ACTUAL] == pytest.approx(delta, abs=1e-15)
+        delta += float(np.clip((1 - np.exp(-1.0)) * (plan_u[i] - delta), -0.03, 0.03))
+    assert xi[4, Feature.DELTA_ACTUAL] < 0.1  # one rate-limited step toward the 0.4 command
+    np.testing.assert_array_equal(xi[:, Feature.RHO], rho)
+    np.testing.assert_array_equal(xi[:, Feature.RHO_NEXT], [*rho[1:], rho[-1]])
 
 
 def test_compiled_forward_equals_predict32(small_model_file):

@@ -49,14 +49,21 @@ def test_dataset_file_round_trip_and_refusals(small_dataset, tmp_path):
     (tmp_path / "cut.npz").write_bytes(path.read_bytes()[:1000])
     with pytest.raises(InvalidInputError, match="not a readable dataset"):
         load_dataset(tmp_path / "cut.npz", NOMINAL, PARAMS)
-    altered = {k: getattr(small_dataset, k) for k in ("xi", "w", "rho", "episode", "plan_x",
-                                                       "plan_u")}
+    from tubempc.training.dataset import ARRAYS
+
+    altered = {k: getattr(small_dataset, k) for k in ARRAYS}
     altered["w"] = altered["w"] * 1.01
     import json
     np.savez_compressed(tmp_path / "alt.npz", **altered,
                         meta=np.array(json.dumps(small_dataset.meta)))
     with pytest.raises(InvalidInputError, match="content hash mismatch"):
         load_dataset(tmp_path / "alt.npz", NOMINAL, PARAMS)
+    # a file of the previous format (no actual steering angle) is refused with the reason
+    old = {k: altered[k] for k in ARRAYS if k not in ("delta", "rho_next")}
+    np.savez_compressed(tmp_path / "old.npz", **old, meta=np.array(json.dumps(
+        dict(small_dataset.meta, format="tubempc-dataset-1"))))
+    with pytest.raises(InvalidInputError, match="old.npz.*actual steering angle: collect again"):
+        load_dataset(tmp_path / "old.npz", NOMINAL, PARAMS)
     with pytest.raises(InvalidInputError, match="t_pre"):
         load_dataset(path, NominalSettings(t_pre=0.3), PARAMS)
 

@@ -26,11 +26,16 @@ from tubempc.control.mpc import SpeedPoint
 from tubempc.control.qp import QPStatus
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
 from tubempc.errors import InvalidInputError, require
-from tubempc.learning.features import N_FEATURES, Feature
+from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.learning.model_file import check_compatible, load_model
-from tubempc.learning.residual import filter_horizon, horizon_features, residual_sequence_kernel
+from tubempc.learning.residual import (
+    ActuatorPreview,
+    filter_horizon,
+    horizon_features,
+    residual_sequence_kernel,
+)
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -77,8 +82,12 @@ class TubeDNNMPC(TubeMPC):
         super().__init__(config)
         self.config: TubeDNNConfig = config
         self._w_f: np.ndarray | None = None
-        self._xi32 = np.empty((config.weights.N_p, N_FEATURES), dtype=np.float32)
+        self._xi32 = np.empty((config.weights.N_p, config.model.n_features), dtype=np.float32)
         self._layers = config.model.kernel_layers
+        p = config.params  # the actuator law of the `mismatch` features (learning.residual)
+        self._mismatch = config.model.info.config.features == "mismatch"
+        self._lag = 1.0 - math.exp(-config.nominal.Ts / p.steer_tau)
+        self._rate_step = p.delta_rate_max * config.nominal.Ts
 
     def measured_on(self) -> dict[str, str]:
         """The plants W_err and the network's training data came from."""
@@ -98,12 +107,27 @@ class TubeDNNMPC(TubeMPC):
         if not (x.shape == (N_X,) and math.isfinite(x @ x + u_prev + v_x + mu)):
             raise InvalidInputError(f"observation: x (4,), u_prev, v_x and mu must be finite, "
                                     f"got x={obs.x!r}, u_prev={u_prev}, v_x={v_x}, mu={mu}")
+        delta, rho = 0.0, _NO_PLAN_U
+        if self._mismatch:
+            delta, rho = float(obs.delta), np.asarray(obs.rho, dtype=np.float64)
+            if not (math.isfinite(delta) and rho.shape == (self.horizon,)
+                    and np.isfinite(rho).all()):
+                raise InvalidInputError(f"observation: delta and rho ({self.horizon},) must "
+                                        f"be finite, got delta={obs.delta!r}")
         self._w_f = residual_sequence_kernel(  # = the plain composition (tested)
             x, _EMPTY_ROWS if plan is None else plan.x_pred, _NO_PLAN_U if plan is None
             else plan.u, self._plan_age + 1, u_prev, v_x, mu,
             _EMPTY_ROWS if self._w_f is None else self._w_f, self.config.alpha, *self._layers,
-            self._xi32)
+            self._xi32, delta, rho, self._lag, self._rate_step)
         return self._w_f
+
+    def actuator_preview(self, obs: Observation) -> ActuatorPreview | None:
+        """What the `mismatch` features need from the observation (None for the paper's)."""
+        if not self._mismatch:
+            return None
+        p = self.config.params
+        return ActuatorPreview.of(obs.delta, obs.rho, self.config.nominal.Ts, p.steer_tau,
+                                  p.delta_rate_max)
 
     def step(self, obs: Observation) -> Command:
         """One Tube-DNN-MPC step: the paper's (the residual along the shifted plan, one solve),
@@ -125,7 +149,7 @@ class TubeDNNMPC(TubeMPC):
         sol = None
         for _ in range(cfg.iterations):
             xi = horizon_features(obs.x, ref_x, ref_u, age, obs.u_prev, obs.v_x, obs.mu,
-                                  cfg.weights.N_p)
+                                  cfg.weights.N_p, self.actuator_preview(obs))
             w_f = filter_horizon(previous, cfg.model.predict32(xi), cfg.alpha)
             new = self.solve_with(point, obs, xi, w_f, bounds)
             if new.status != QPStatus.SOLVED:
@@ -160,6 +184,9 @@ class LinearisedTubeDNNMPC(TubeDNNMPC):
     def __init__(self, config: TubeDNNConfig) -> None:
         require(config.solver == "daqp", "solver", "the linearised (LTV) QP is solved with "
                 "daqp only")
+        require(config.model.info.config.features == "paper", "model_file",
+                "the linearised (LTV) QP takes the paper's features only (with the actual "
+                "angle as a feature, dw/du runs through the actuator, not modelled here)")
         super().__init__(config)
 
     def step(self, obs: Observation) -> Command:

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 from tubempc._version import __version__
 from tubempc.errors import InvalidInputError
+from tubempc.learning.features import FEATURE_SETS
 from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import scenarios
 
@@ -199,7 +200,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if recorded != make_plant(args.plant).name:
         raise InvalidInputError(f"--data: {args.data!r} was collected on plant {recorded!r}, "
                                 f"not {args.plant!r} (--plant)")
-    config = TrainingConfig(epochs=args.epochs, seed=args.seed)
+    config = TrainingConfig(epochs=args.epochs, seed=args.seed, patience=args.patience,
+                            features=args.features)
     model, report = train_model(ds, config, nominal, params)
     write_all_atomic({out: lambda tmp: save_model(tmp, model)})
     print(training_report_table(report))
@@ -362,6 +364,12 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--out", required=True, help="the model file to write (.safetensors)")
     trn.add_argument("--epochs", type=_int_arg("--epochs", 1), default=1000)
     trn.add_argument("--seed", type=_int_arg("--seed", 0), default=0)
+    trn.add_argument("--patience", type=_int_arg("--patience", 0), default=0,
+                     help="stop after this many epochs without a better validation loss "
+                          "(0: never; default: %(default)s)")
+    trn.add_argument("--features", choices=tuple(FEATURE_SETS), default="paper",
+                     help="network inputs: the paper's Eq. 7, or with the actual steering "
+                          "angle and the previewed curvature (default: %(default)s)")
     trn.set_defaults(func=_cmd_train)
     rep = sub.add_parser("reproduce", help="the paper's experiments end to end (cached)")
     rep.add_argument("--out", default="reproduction", help="output folder (default: %(default)s)")

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tubempc.errors import InvalidInputError, require
+from tubempc.learning.features import check_feature_set
 
 SEED_MAX = 2**63 - 1
 
@@ -27,6 +28,7 @@ class TrainingConfig:
     epochs: int = 1000  # N_epoch
     seed: int = 0  # seeds weight initialisation and shuffling
     patience: int = 0  # stop after this many epochs without a new best validation loss (0: off)
+    features: str = "paper"  # the input set (`learning.features.FEATURE_SETS`); Eq. (7): paper
 
     def __post_init__(self) -> None:
         require(isinstance(self.hidden, tuple | list) and len(self.hidden) >= 1
@@ -44,6 +46,7 @@ class TrainingConfig:
                 f"must be a non-negative integer, got {self.patience!r}")
         require(_is_int(self.seed) and 0 <= self.seed <= SEED_MAX, "seed",
                 f"must be an integer in [0, 2**63 - 1], got {self.seed!r}")
+        check_feature_set(self.features)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import numpy as np
 
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.config import TrainingConfig, TrainingHistory
-from tubempc.learning.features import N_FEATURES, N_RESIDUAL
+from tubempc.learning.features import N_RESIDUAL, n_features
 from tubempc.learning.standardiser import Standardiser
 from tubempc.vehicle.nominal import NominalSettings
 
@@ -68,16 +68,17 @@ class ResidualModel:
     """
 
     layers: tuple[Layer, ...]  # hidden layers (ReLU) then the linear output layer
-    xi_scaler: Standardiser  # (7,) statistics of the training inputs
+    xi_scaler: Standardiser  # (n_features,) statistics of the training inputs
     w_scaler: Standardiser  # (4,) statistics of the training targets
     info: ModelInfo
     _folded64: tuple[Layer, ...] = field(init=False, repr=False)  # (W^T (in, out), b)
     _folded32: tuple[Layer, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        layers = _check_layers(self.layers, self.info.config.hidden)
-        require(self.xi_scaler.mean.shape == (N_FEATURES,), "xi_scaler",
-                f"must have {N_FEATURES} columns, got {self.xi_scaler.mean.shape}")
+        n_in = n_features(self.info.config.features)
+        layers = _check_layers(self.layers, self.info.config.hidden, n_in)
+        require(self.xi_scaler.mean.shape == (n_in,), "xi_scaler",
+                f"must have {n_in} columns, got {self.xi_scaler.mean.shape}")
         require(self.w_scaler.mean.shape == (N_RESIDUAL,), "w_scaler",
                 f"must have {N_RESIDUAL} columns, got {self.w_scaler.mean.shape}")
         folded = list(layers)
@@ -89,16 +90,22 @@ class ResidualModel:
         object.__setattr__(self, "_folded64", _transposed(folded, np.float64))
         object.__setattr__(self, "_folded32", _transposed(folded, np.float32))
 
+    @property
+    def n_features(self) -> int:
+        """Columns of xi: 7 for the paper's features, 10 for `mismatch`."""
+        return self.xi_scaler.mean.shape[0]
+
     def predict(self, xi: np.ndarray) -> np.ndarray:
-        """Residual w_hat_DNN [state units], (n, 4) for xi (n, 7) or (4,) for xi (7,); float64."""
-        x = _check_xi(xi)
-        out = _forward(x.reshape(-1, N_FEATURES), self._folded64)
+        """Residual w_hat_DNN [state units], (n, 4) for xi (n, k) or (4,) for xi (k,),
+        k = `n_features`; float64."""
+        x = _check_xi(xi, self.n_features)
+        out = _forward(x.reshape(-1, self.n_features), self._folded64)
         return out if x.ndim == 2 else out[0]
 
     def predict32(self, xi: np.ndarray) -> np.ndarray:
         """As `predict` but computed in float32 (relative error ~1e-6); returned as float64."""
-        x = _check_xi(xi)
-        out = _forward(x.astype(np.float32).reshape(-1, N_FEATURES), self._folded32)
+        x = _check_xi(xi, self.n_features)
+        out = _forward(x.astype(np.float32).reshape(-1, self.n_features), self._folded32)
         out = out.astype(np.float64)
         return out if x.ndim == 2 else out[0]
 
@@ -110,19 +117,21 @@ class ResidualModel:
 
     def jacobian(self, xi: np.ndarray, inputs: Sequence[int] | None = None,
                  float32: bool = False) -> np.ndarray:
-        """d w_hat / d xi, (n, 4, k) for xi (n, 7) or (4, k) for xi (7,), k = len(inputs)
-        (default all 7 inputs); float64, or float32 arithmetic (relative error ~1e-6) if asked.
+        """d w_hat / d xi, (n, 4, k) for xi (n, n_features) or (4, k) for one row,
+        k = len(inputs) (default all inputs); float64, or float32 arithmetic (relative error
+        ~1e-6) if asked.
 
         Exact where no hidden pre-activation is zero: W_L D_{L-1} ... D_1 W_1 with the
         standardisation folded in and D_l = diag(a_l > 0); at a_l = 0 the slope 0 is taken.
         """
-        x = _check_xi(xi)
+        nf = self.n_features
+        x = _check_xi(xi, nf)
         layers = self._folded32 if float32 else self._folded64
-        cols = list(range(N_FEATURES)) if inputs is None else list(inputs)
-        h = x.reshape(-1, N_FEATURES).astype(layers[0][0].dtype)
+        cols = list(range(nf)) if inputs is None else list(inputs)
+        h = x.reshape(-1, nf).astype(layers[0][0].dtype)
         n, k = h.shape[0], len(cols)
-        seed = np.eye(N_FEATURES, dtype=h.dtype)[:, cols]
-        J = np.broadcast_to(seed[:, None, :], (N_FEATURES, n, k))
+        seed = np.eye(nf, dtype=h.dtype)[:, cols]
+        J = np.broadcast_to(seed[:, None, :], (nf, n, k))
         last = len(layers) - 1
         for i, (Wt, b) in enumerate(layers):  # J: (units, n, k), one GEMM per layer
             a = h @ Wt + b
@@ -153,8 +162,9 @@ def _w_err_array(value: object) -> np.ndarray:
     return w_err
 
 
-def _check_layers(layers: Sequence[Layer], hidden: tuple[int, ...]) -> tuple[Layer, ...]:
-    sizes = (N_FEATURES, *hidden, N_RESIDUAL)
+def _check_layers(layers: Sequence[Layer], hidden: tuple[int, ...], n_in: int
+                  ) -> tuple[Layer, ...]:
+    sizes = (n_in, *hidden, N_RESIDUAL)
     require(len(layers) == len(sizes) - 1, "layers",
             f"expected {len(sizes) - 1} layers for hidden sizes {hidden}, got {len(layers)}")
     out = []
@@ -185,11 +195,10 @@ def _transposed(layers: Sequence[Layer], dtype: type) -> tuple[Layer, ...]:
     return tuple(out)
 
 
-def _check_xi(xi: np.ndarray) -> np.ndarray:
+def _check_xi(xi: np.ndarray, n: int) -> np.ndarray:
     x = np.asarray(xi, dtype=np.float64)
-    if x.ndim not in (1, 2) or x.shape[-1] != N_FEATURES:  # messages formatted on failure only
-        raise InvalidInputError(f"xi: must have shape ({N_FEATURES},) or (n, {N_FEATURES}), "
-                                f"got {x.shape}")
+    if x.ndim not in (1, 2) or x.shape[-1] != n:  # messages formatted on failure only
+        raise InvalidInputError(f"xi: must have shape ({n},) or (m, {n}), got {x.shape}")
     if not np.isfinite(x).all():
         raise InvalidInputError("xi: must be finite")
     return x

@@ -4,7 +4,8 @@ Tensors (float64): `layers.{i}.weight` (out, in), `layers.{i}.bias` (out,) for i
 layer last), `xi_mean`, `xi_std` (7,), `w_mean`, `w_std` (4,). The header's metadata holds one
 key, `tubempc`, whose value is a JSON object with exactly these keys:
     format_version    int, FORMAT_VERSION
-    feature_names     FEATURE_NAMES, the columns of xi (Eq. 7)
+    feature_names     the columns of xi: FEATURE_SETS[hyperparameters.features] (Eq. 7 for
+                      `paper`; files without `features` in the hyperparameters are `paper`)
     residual_names    RESIDUAL_NAMES, the components of w
     hyperparameters   TrainingConfig fields {hidden, lr, batch_size, epochs, seed}
     training          {train_loss: [...], val_loss: [...]} per epoch (TrainingHistory)
@@ -32,7 +33,7 @@ from safetensors.numpy import save_file
 
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.config import TrainingConfig, TrainingHistory
-from tubempc.learning.features import FEATURE_NAMES, RESIDUAL_NAMES
+from tubempc.learning.features import FEATURE_SETS, RESIDUAL_NAMES
 from tubempc.learning.inference import ModelInfo, ResidualModel
 from tubempc.learning.standardiser import Standardiser
 from tubempc.vehicle.nominal import NominalSettings
@@ -59,7 +60,7 @@ def save_model(path: str | os.PathLike[str], model: ResidualModel) -> None:
     info = model.info
     header = {
         "format_version": FORMAT_VERSION,
-        "feature_names": list(FEATURE_NAMES),
+        "feature_names": list(FEATURE_SETS[info.config.features]),
         "residual_names": list(RESIDUAL_NAMES),
         "hyperparameters": dataclasses.asdict(info.config),
         "training": {"train_loss": list(info.history.train_loss),
@@ -119,13 +120,16 @@ def _parse_metadata(metadata: dict[str, str] | None) -> ModelInfo:
     require(not unknown, "metadata", f"unknown keys {unknown}")
     require(header["format_version"] == FORMAT_VERSION, "metadata",
             f"format version {header['format_version']!r}, expected {FORMAT_VERSION}")
-    require(header["feature_names"] == list(FEATURE_NAMES), "metadata",
-            f"feature names {header['feature_names']!r}, expected {list(FEATURE_NAMES)}")
     require(header["residual_names"] == list(RESIDUAL_NAMES), "metadata",
             f"residual names {header['residual_names']!r}, expected {list(RESIDUAL_NAMES)}")
     try:
+        config = TrainingConfig(**_object(header, "hyperparameters"))
+        expected = list(FEATURE_SETS[config.features])
+        require(header["feature_names"] == expected, "metadata",
+                f"feature names {header['feature_names']!r}, expected {expected} for the "
+                f"feature set {config.features!r}")
         return ModelInfo(
-            config=TrainingConfig(**_object(header, "hyperparameters")),
+            config=config,
             history=TrainingHistory(**_object(header, "training")),
             settings=NominalSettings(**_object(header, "nominal_settings")),
             params_hash=header["params_hash"],

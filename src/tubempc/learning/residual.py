@@ -10,9 +10,18 @@ at time k+i is an exponential average of its successive predictions,
     W_f(k)[i] = alpha W_f(k-1)[i+1] + (1 - alpha) W_hat(k)[i],
 with W_f(k-1)[N_p] := W_f(k-1)[N_p-1] (the slot entering the horizon starts from its neighbour)
 and W_f(-1) = 0 (the filter at rest when the controller starts).
+
+The `mismatch` features (learning.features) add per slot the actual road-wheel angle, propagated
+from the measured one through the plant's actuator law over each step with the slot's input,
+delta_{i+1} = delta_i + clip(lag (u_i - delta_i), -rate_step, rate_step),
+lag = 1 - exp(-Ts / tau) (exact without the rate limit), rate_step = rate_max Ts, and the
+previewed curvature rho_i, rho_{i+1} (the last held).
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -21,11 +30,31 @@ from tubempc.learning.features import N_FEATURES, Feature
 from tubempc.vehicle.nominal import N_X
 
 
+@dataclass(frozen=True)
+class ActuatorPreview:
+    """What the `mismatch` features need beyond the paper's: the measured actual angle, the
+    previewed curvature and the actuator law (module docstring)."""
+
+    delta: float  # [rad] actual road-wheel angle now
+    rho: np.ndarray  # (N_p,) [1/m] previewed curvature
+    lag: float  # [-] 1 - exp(-Ts / tau)
+    rate_step: float  # [rad] largest change of the angle per step
+
+    @staticmethod
+    def of(delta: float, rho: np.ndarray, Ts: float, tau: float, rate_max: float
+           ) -> ActuatorPreview:
+        """From the sample time Ts [s], actuator time constant tau [s], rate limit [rad/s]."""
+        return ActuatorPreview(float(delta), np.asarray(rho, dtype=np.float64),
+                               1.0 - math.exp(-Ts / tau), rate_max * Ts)
+
+
 def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarray | None,
-                     age: int, u_prev: float, v_x: float, mu: float, N_p: int) -> np.ndarray:
+                     age: int, u_prev: float, v_x: float, mu: float, N_p: int,
+                     actuator: ActuatorPreview | None = None) -> np.ndarray:
     """xi (N_p, 7) along the plan made `age` >= 0 steps ago (plan_x (N_p+1, 4), plan_u (N_c,));
-    without a plan (None) the measured state x (4,) and u_prev [rad] are held."""
-    xi = np.empty((N_p, N_FEATURES))
+    without a plan (None) the measured state x (4,) and u_prev [rad] are held. With `actuator`
+    the `mismatch` features: xi (N_p, 10)."""
+    xi = np.empty((N_p, N_FEATURES if actuator is None else len(Feature)))
     if plan_x is None or plan_u is None:
         xi[:, :N_X] = x
         xi[:, Feature.DELTA_F] = u_prev
@@ -39,6 +68,15 @@ def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarra
         xi[len(inputs):, Feature.DELTA_F] = plan_u[-1]
     xi[:, Feature.V_X] = v_x
     xi[:, Feature.MU] = mu
+    if actuator is not None:
+        delta = actuator.delta
+        for i in range(N_p):
+            xi[i, Feature.DELTA_ACTUAL] = delta
+            step = actuator.lag * (xi[i, Feature.DELTA_F] - delta)
+            delta += min(max(step, -actuator.rate_step), actuator.rate_step)
+        xi[:, Feature.RHO] = actuator.rho
+        xi[:-1, Feature.RHO_NEXT] = actuator.rho[1:]
+        xi[-1, Feature.RHO_NEXT] = actuator.rho[-1]
     return xi
 
 
@@ -74,10 +112,13 @@ def mlp_forward32(h: np.ndarray, weights: tuple[np.ndarray, ...], biases: tuple[
 def residual_sequence_kernel(x: np.ndarray, plan_x: np.ndarray, plan_u: np.ndarray, age: int,
                              u_prev: float, v_x: float, mu: float, previous: np.ndarray,
                              alpha: float, weights: tuple[np.ndarray, ...],
-                             biases: tuple[np.ndarray, ...], xi: np.ndarray) -> np.ndarray:
+                             biases: tuple[np.ndarray, ...], xi: np.ndarray, delta: float,
+                             rho: np.ndarray, lag: float, rate_step: float) -> np.ndarray:
     """The compiled hot path of filter_horizon(previous, predict32(horizon_features(...)),
     alpha) (equal, tested): plan_x (0, 4) and plan_u (0,) mean no plan, previous (0, 4) a
-    filter at rest; xi (N_p, 7) float32 is the caller's buffer for the features."""
+    filter at rest; xi (N_p, 7) float32 is the caller's buffer for the features, or
+    (N_p, 10) for the `mismatch` ones, which use delta, rho, lag and rate_step
+    (`ActuatorPreview`; ignored otherwise)."""
     N_p = xi.shape[0]
     for i in range(N_p):
         if plan_x.shape[0] == 0:
@@ -91,6 +132,14 @@ def residual_sequence_kernel(x: np.ndarray, plan_x: np.ndarray, plan_u: np.ndarr
             xi[i, Feature.DELTA_F] = plan_u[min(age + i, plan_u.shape[0] - 1)]
         xi[i, Feature.V_X] = v_x
         xi[i, Feature.MU] = mu
+    if xi.shape[1] > N_FEATURES:
+        for i in range(N_p):
+            xi[i, Feature.DELTA_ACTUAL] = delta
+            u = u_prev if plan_u.shape[0] == 0 else plan_u[min(age + i, plan_u.shape[0] - 1)]
+            step = lag * (u - delta)
+            delta += min(max(step, -rate_step), rate_step)
+            xi[i, Feature.RHO] = rho[i]
+            xi[i, Feature.RHO_NEXT] = rho[min(i + 1, N_p - 1)]
     w_hat = mlp_forward32(xi, weights, biases)
     w_f = np.empty((N_p, N_X))
     for i in range(N_p):

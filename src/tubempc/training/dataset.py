@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from tubempc.errors import InvalidInputError, require
-from tubempc.learning.features import FEATURE_NAMES, N_FEATURES, Feature
+from tubempc.learning.features import FEATURE_NAMES, N_FEATURES, Feature, check_feature_set
 from tubempc.training.collect import (
     Envelope,
     EpisodeData,
@@ -32,8 +32,8 @@ from tubempc.training.collect import (
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
-FORMAT = "tubempc-dataset-1"
-ARRAYS = ("xi", "w", "rho", "episode", "plan_x", "plan_u")
+FORMAT = "tubempc-dataset-2"  # 2: the actual steering angle and the next step's curvature
+ARRAYS = ("xi", "w", "rho", "episode", "plan_x", "plan_u", "delta", "rho_next")
 SPLIT_SHARES = (0.8, 0.1, 0.1)  # train, validation, test (by episode)
 SPLITS = ("train", "val", "test")
 LEGACY_PLANT = "two-track"  # the plant of files that name none (the only one before names)
@@ -49,7 +49,16 @@ class Dataset:
     episode: np.ndarray  # (n,) int episode index; rows of an episode are consecutive in time
     plan_x: np.ndarray  # (n, N_p+1, 4) float32 nominal prediction of the controller at step k
     plan_u: np.ndarray  # (n, N_c) float32 [rad] its planned inputs
+    delta: np.ndarray  # (n,) [rad] actual road-wheel angle at the step's start
+    rho_next: np.ndarray  # (n,) [1/m] curvature at the next step's preview point
     meta: dict[str, object]  # seed, envelope, settings, fingerprint, splits, hash, version
+
+    def features(self, feature_set: str) -> np.ndarray:
+        """The network's inputs (n, k) in `feature_set` (`learning.features.FEATURE_SETS`):
+        xi, and for `mismatch` also delta, rho, rho_next."""
+        if check_feature_set(feature_set) == "paper":
+            return self.xi
+        return np.column_stack((self.xi, self.delta, self.rho, self.rho_next))
 
     @property
     def content_hash(self) -> str:
@@ -96,7 +105,8 @@ def episode_rows(data: EpisodeData, nominal: NominalSettings, params: VehiclePar
     return {"xi": xi, "w": w, "rho": data.rho[:n],
             "episode": np.full(n, data.spec.index, dtype=np.int64),
             "plan_x": data.plan_x[:n].astype(np.float32),
-            "plan_u": data.plan_u[:n].astype(np.float32)}
+            "plan_u": data.plan_u[:n].astype(np.float32),
+            "delta": data.delta[:n], "rho_next": data.rho[1:n + 1]}
 
 
 def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed: int = 0,
@@ -192,12 +202,14 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
         raise InvalidInputError(f"{source}: no such file")
     try:
         with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in ARRAYS}
             meta = json.loads(str(f["meta"]))
+            known = isinstance(meta, dict) and meta.get("format") == FORMAT
+            arrays = {k: f[k] for k in ARRAYS} if known else {}
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
         raise InvalidInputError(f"{source}: not a readable dataset ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise InvalidInputError(f"{source}: not a {FORMAT} file")
+    if not known:
+        raise InvalidInputError(f"{source}: not a {FORMAT} file (files of older versions lack "
+                                "the actual steering angle: collect again)")
     if _hash_arrays(arrays) != meta.get("content_hash"):
         raise InvalidInputError(f"{source}: content hash mismatch (file altered or corrupt)")
     for key in ("Ts", "t_pre", "preview_kinematics"):

@@ -19,7 +19,7 @@ from tqdm.auto import trange
 
 from tubempc.errors import NumericalError, require
 from tubempc.learning.config import TrainingConfig, TrainingHistory
-from tubempc.learning.features import N_FEATURES, N_RESIDUAL
+from tubempc.learning.features import N_RESIDUAL, n_features
 from tubempc.learning.inference import Layer, ModelInfo, ResidualModel
 from tubempc.learning.standardiser import Standardiser, fit_standardiser
 from tubempc.vehicle.nominal import NominalSettings
@@ -48,9 +48,10 @@ class TrainedModel:
         return ResidualModel(self.layers, self.xi_scaler, self.w_scaler, info)
 
 
-def build_mlp(hidden: tuple[int, ...]) -> torch.nn.Sequential:
-    """The Table II network 7 -> hidden... -> 4 with ReLU, torch default initialisation."""
-    sizes = (N_FEATURES, *hidden, N_RESIDUAL)
+def build_mlp(hidden: tuple[int, ...], n_in: int = n_features("paper")) -> torch.nn.Sequential:
+    """The Table II network n_in (7) -> hidden... -> 4 with ReLU, torch default
+    initialisation."""
+    sizes = (n_in, *hidden, N_RESIDUAL)
     modules: list[torch.nn.Module] = []
     for n_in, n_out in zip(sizes[:-2], sizes[1:-1], strict=True):
         modules += [torch.nn.Linear(n_in, n_out), torch.nn.ReLU()]
@@ -74,8 +75,9 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
     (initialisation under a forked, seeded global RNG; shuffling by its own generator) for a given
     torch thread count, which is left to the caller.
     """
-    xi_train, w_train = _check_pair(xi_train, w_train, "train", min_rows=2)
-    xi_val, w_val = _check_pair(xi_val, w_val, "val", min_rows=1)
+    n_in = n_features(config.features)
+    xi_train, w_train = _check_pair(xi_train, w_train, "train", 2, n_in)
+    xi_val, w_val = _check_pair(xi_val, w_val, "val", 1, n_in)
     xi_scaler = fit_standardiser(xi_train, "xi_train")
     w_scaler = fit_standardiser(w_train, "w_train")
     X, Y = _tensor(xi_scaler.apply(xi_train)), _tensor(w_scaler.apply(w_train))
@@ -85,7 +87,7 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
     bar = trange(config.epochs, desc="residual MLP", unit="epoch", disable=not progress)
     with torch.random.fork_rng(devices=[]), bar, _subnormals_flushed():
         torch.manual_seed(config.seed)
-        model = build_mlp(config.hidden)
+        model = build_mlp(config.hidden, n_in)
         optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
         shuffle = torch.Generator().manual_seed(config.seed)
         train_loss: list[float] = []
@@ -139,11 +141,11 @@ def _subnormals_flushed() -> Iterator[None]:
         torch.set_flush_denormal(False)
 
 
-def _check_pair(xi: np.ndarray, w: np.ndarray, name: str, min_rows: int
+def _check_pair(xi: np.ndarray, w: np.ndarray, name: str, min_rows: int, n_in: int
                 ) -> tuple[np.ndarray, np.ndarray]:
     xi, w = np.asarray(xi, dtype=np.float64), np.asarray(w, dtype=np.float64)
-    require(xi.ndim == 2 and xi.shape[1] == N_FEATURES and xi.shape[0] >= min_rows,
-            f"xi_{name}", f"must have shape (n >= {min_rows}, {N_FEATURES}), got {xi.shape}")
+    require(xi.ndim == 2 and xi.shape[1] == n_in and xi.shape[0] >= min_rows,
+            f"xi_{name}", f"must have shape (n >= {min_rows}, {n_in}), got {xi.shape}")
     require(w.shape == (xi.shape[0], N_RESIDUAL), f"w_{name}",
             f"must have shape ({xi.shape[0]}, {N_RESIDUAL}), got {w.shape}")
     require(bool(np.isfinite(xi).all()), f"xi_{name}", "must be finite")

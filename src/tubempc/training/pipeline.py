@@ -51,8 +51,9 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
     from tubempc.training.network import train_residual_model
 
     rows = {s: ds.rows(s) for s in ("train", "val")}
-    trained = train_residual_model(ds.xi[rows["train"]], ds.w[rows["train"]],
-                                   ds.xi[rows["val"]], ds.w[rows["val"]], config, progress)
+    xi = ds.features(config.features)
+    trained = train_residual_model(xi[rows["train"]], ds.w[rows["train"]],
+                                   xi[rows["val"]], ds.w[rows["val"]], config, progress)
     labelled = trained.residual_model(nominal, params, ds.content_hash,
                                       plant=str(ds.meta["plant"]["name"]))  # type: ignore[index]
     return assess_model(labelled, ds, nominal, params, alpha=alpha, statistic=statistic,
@@ -68,16 +69,17 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
     them: its `w_err` is W_err at `statistic`, every statistic is in its provenance under
     `W_ERR_KEY`. Re-labelling a trained model for another alpha is this call alone."""
     rows = {s: ds.rows(s) for s in ("train", "val", "test")}
-    errors_val = residual_errors(model, ds, rows["val"], alpha, N_p)
+    errors_val = residual_errors(model, ds, rows["val"], alpha, N_p, params)
     w_err = estimate_w_err(errors_val, nominal, params, {
         "what": "statistics of |w_{k+i} - W_f(k)[i]| per horizon step i on validation "
                 "episodes, features along the recorded plans, filtered as in the loop",
         "alpha": alpha, "data_hash": ds.content_hash}, model.info.plant)
-    errors_test = residual_errors(model, ds, rows["test"], alpha, N_p)
-    beta = least_squares_fit(ds.xi[rows["train"]], ds.w[rows["train"]])
+    errors_test = residual_errors(model, ds, rows["test"], alpha, N_p, params)
+    xi = ds.features(model.info.config.features)
+    beta = least_squares_fit(xi[rows["train"]], ds.w[rows["train"]])
     rmse = {split: {"zero": _rmse(ds.w[m]),
-                    "least_squares": _rmse(ds.w[m] - least_squares_predict(beta, ds.xi[m])),
-                    "network": _rmse(ds.w[m] - model.predict(ds.xi[m]))}
+                    "least_squares": _rmse(ds.w[m] - least_squares_predict(beta, xi[m])),
+                    "network": _rmse(ds.w[m] - model.predict(xi[m]))}
             for split, m in rows.items() if split != "train"}
     open_loop = {"nominal": _rmse(open_loop_error(None, ds, rows["test"], nominal, params, N_p)),
                  "network": _rmse(open_loop_error(model, ds, rows["test"], nominal, params,

@@ -11,7 +11,7 @@ from tubempc.control.bound import DisturbanceBound, bound_from_samples
 from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import check_alpha
-from tubempc.learning.residual import filter_horizon, horizon_features
+from tubempc.learning.residual import ActuatorPreview, filter_horizon, horizon_features
 from tubempc.training.dataset import Dataset
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -19,13 +19,17 @@ from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
 
 
 def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, alpha: float,
-                    N_p: int) -> np.ndarray:
+                    N_p: int, params: VehicleParams = VehicleParams()) -> np.ndarray:
     """w_{k+i} - W_f(k)[i] on the episodes of the `rows` mask, emulating the loop on the
     recorded plans: from k = 0 with the filter at rest, features along the latest solved plan
     shifted by its age (none at the start or once it has run out, as in the controller);
     `model` None: the zero predictor (the raw w). (m, N_p, 4) for the m steps whose whole
-    horizon lies inside their episode."""
+    horizon lies inside their episode. The `mismatch` features take the recorded actual angle
+    at k and the recorded preview-point curvatures of k..k+N_p-1 (the last held) for the
+    previewed ones."""
     check_alpha(alpha)
+    mismatch = model is not None and model.info.config.features == "mismatch"
+    Ts = float(ds.meta["nominal"]["Ts"])  # type: ignore[index]
     out = []
     for ep in np.unique(ds.episode[rows]):
         idx = np.flatnonzero(ds.episode == ep)
@@ -41,9 +45,14 @@ def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, 
                 if plan is not None and age > plan[1].shape[0]:
                     plan = None  # the plan has run out and was dropped (CondensedMPC)
                 u_prev = xi[k - 1, Feature.DELTA_F] if k > 0 else 0.0  # applied command
+                actuator = None
+                if mismatch:
+                    rho = ds.rho[idx[np.minimum(np.arange(k, k + N_p), len(idx) - 1)]]
+                    actuator = ActuatorPreview.of(ds.delta[idx[k]], rho, Ts, params.steer_tau,
+                                                  params.delta_rate_max)
                 feats = horizon_features(xi[k, :N_X], None if plan is None else plan[0],
                                          None if plan is None else plan[1], age, u_prev,
-                                         xi[k, Feature.V_X], xi[k, Feature.MU], N_p)
+                                         xi[k, Feature.V_X], xi[k, Feature.MU], N_p, actuator)
                 W_f = filter_horizon(prev, model.predict32(feats), alpha)
                 prev = W_f
             if np.isfinite(ds.plan_x[idx[k]]).all():  # solved at k (fallback plans have NaN)
@@ -73,6 +82,7 @@ def open_loop_error(model: ResidualModel | None, ds: Dataset, rows: np.ndarray,
     states (`model` None: the nominal model alone), every N_p-th step of the `rows` episodes;
     (m, 4)."""
     out = []
+    feats = None if model is None else ds.features(model.info.config.features)
     for ep in np.unique(ds.episode[rows]):
         idx = np.flatnonzero(ds.episode == ep)
         xi, rho = ds.xi[idx], ds.rho[idx]
@@ -82,8 +92,8 @@ def open_loop_error(model: ResidualModel | None, ds: Dataset, rows: np.ndarray,
                 m = nominal.model(grid_speed(float(xi[i, Feature.V_X]), speed_grid),
                                   params)
                 x_next = m.A_d @ x + m.B_d[:, 0] * xi[i, Feature.DELTA_F] + m.E_d[:, 0] * rho[i]
-                if model is not None:
-                    x_next += model.predict(np.concatenate((x, xi[i, N_X:])))
+                if model is not None:  # the recorded inputs beyond the state
+                    x_next += model.predict(np.concatenate((x, feats[idx[i], N_X:])))
                 x = x_next
             out.append(xi[k + N_p, :N_X] - x)
     return np.array(out).reshape(-1, N_X)
