@@ -3,6 +3,9 @@
 `python -m tubempc.experiments.tuning preview` prints the preview-time sweep of docs/method.md,
 `python -m tubempc.experiments.tuning tube` the sweep that chose the tube's statistic and LQR,
 `python -m tubempc.experiments.tuning peers` the peers' gain grids and their choice,
+`python -m tubempc.experiments.tuning features DATA.npz OUTDIR [PAPER_MODEL]` trains the
+`mismatch` feature set (and the paper's, unless its model is given) and applies the rule of
+docs/method.md ("Features that explain the mismatch"),
 `python -m tubempc.experiments.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
 training episodes on the residual's held-out error and on W_err.
 """
@@ -14,6 +17,7 @@ import itertools
 import multiprocessing
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -21,7 +25,7 @@ from tubempc.control import make_controller
 from tubempc.control.bound import STATISTICS
 from tubempc.control.tube import LQRWeights
 from tubempc.sim.closed_loop import simulate
-from tubempc.sim.scenarios import scenarios
+from tubempc.sim.scenarios import get_scenario, scenarios
 from tubempc.vehicle.nominal import NominalSettings
 
 PREVIEW_TIMES = (0.1, 0.15, 0.2, 0.25, 0.3, 0.5, 0.8)
@@ -154,13 +158,79 @@ def _print_peers() -> None:
         print(f"chosen for {peer}: {choose_peer(rows, peer)['options']}")
 
 
+def _dnn_means(model_file: str, scenario_ids: Sequence[str]) -> dict[str, float]:
+    m = [simulate(make_controller("tube-dnn", model_file=model_file), get_scenario(s)).metrics
+         for s in scenario_ids]
+    return {"rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[misc]
+            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[misc]
+            "diverged": sum(bool(r["diverged"]) for r in m),
+            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),  # type: ignore[call-overload]
+            "per_scenario": {s: {"rmse_e_y_m": r["rmse_e_y_m"], "rmse_e_y_cg_m":
+                                 r["rmse_e_y_cg_m"], "violation_steps": r["violation_steps"],
+                                 "diverged": r["diverged"]}
+                             for s, r in zip(scenario_ids, m, strict=True)}}  # type: ignore[dict-item]
+
+
+def feature_set_comparison(data_file: str, out_dir: str, paper_model: str | None = None
+                           ) -> dict[str, object]:
+    """Train the `mismatch` set (and the paper's unless `paper_model` is given) on `data_file`
+    with the reproduction's settings, the tuning-scenario means of the Tube-DNN-MPC with each,
+    the rule's decision, then (after it) the evaluation scenarios."""
+    from pathlib import Path
+
+    from tubempc.experiments.config import ReproduceConfig
+    from tubempc.learning.model_file import load_model, save_model
+    from tubempc.sim.scenarios import EVALUATION_SCENARIOS, MATCHED_SCENARIOS
+    from tubempc.training.dataset import load_dataset
+    from tubempc.training.pipeline import train_model
+    from tubempc.vehicle.params import VehicleParams
+
+    cfg = ReproduceConfig()
+    nominal, params = NominalSettings(), VehicleParams()
+    ds = load_dataset(data_file, nominal, params)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {"paper": paper_model}
+    for features in ("paper", "mismatch"):
+        if files.get(features) is None:
+            model, _ = train_model(ds, replace(cfg.train, features=features), nominal, params,
+                                   alpha=cfg.controllers.alpha,
+                                   statistic=cfg.controllers.statistic)
+            path = out / f"{features}.safetensors"
+            save_model(path, model)
+            files[features] = str(path)
+    rows: dict[str, dict[str, object]] = {}
+    tuning = [s.id for s in scenarios(tuning=True)]
+    for features, path in files.items():
+        model = load_model(path, nominal, params)  # type: ignore[arg-type]
+        h = model.info.history
+        w = model.info.w_err
+        rows[features] = {"best_epoch": h.best_epoch, "best_val_loss": min(h.val_loss),
+                          "train_loss_at_best": h.train_loss[h.best_epoch],
+                          "test_rmse": model.info.provenance["rmse"]["test"]["network"],
+                          "w_err_i0": w[0].tolist(), "w_err_iN": w[-1].tolist(),
+                          "tuning": _dnn_means(path, tuning)}  # type: ignore[arg-type]
+    p, q = rows["paper"]["tuning"], rows["mismatch"]["tuning"]
+    adopt = (q["rmse_e_y_m"] < p["rmse_e_y_m"] and q["rmse_e_y_cg_m"] < p["rmse_e_y_cg_m"]  # type: ignore[index]
+             and q["diverged"] <= p["diverged"])  # type: ignore[index]
+    evaluation = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS)
+    for features, path in files.items():  # after the decision
+        rows[features]["evaluation"] = _dnn_means(path, evaluation)  # type: ignore[arg-type]
+    return {"files": files, "rows": rows, "adopt_mismatch": adopt}
+
+
+def _print_features(argv: Sequence[str]) -> None:
+    import json
+
+    doc = feature_set_comparison(argv[0], argv[1], argv[2] if len(argv) > 2 else None)
+    print(json.dumps(doc, indent=1))
+
+
 def dataset_size_sweep(data_file: str, epochs: int = 100,
                        shares: Sequence[float] = (0.125, 0.25, 0.5, 1.0)
                        ) -> list[dict[str, float]]:
     """Train on the first share of the training episodes (validation and test fixed): held-out
     one-step RMSE of e_y and v_y, best epoch, and W_err (q90) of e_y at i = 0 and N_p - 1."""
-    from dataclasses import replace
-
     from tubempc.learning.config import TrainingConfig
     from tubempc.training.dataset import load_dataset
     from tubempc.training.pipeline import train_model
@@ -199,6 +269,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv) or ["preview"]
     if args[0] == "datasize":
         _print_datasize(args[1:])
+        return
+    if args[0] == "features":
+        _print_features(args[1:])
         return
     {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers}[args[0]]()
 
