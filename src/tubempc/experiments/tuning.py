@@ -6,6 +6,8 @@
 `python -m tubempc.experiments.tuning features DATA.npz OUTDIR [PAPER_MODEL]` trains the
 `mismatch` feature set (and the paper's, unless its model is given) and applies the rule of
 docs/method.md ("Features that explain the mismatch"),
+`python -m tubempc.experiments.tuning joint DATA.npz OUTDIR PAPER_MODEL MISMATCH_MODEL` the joint
+choice of feature set, alpha and feedforward by the rule of the same section,
 `python -m tubempc.experiments.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
 training episodes on the residual's held-out error and on W_err.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import itertools
+import math
 import multiprocessing
 import sys
 from collections.abc import Sequence
@@ -158,8 +161,10 @@ def _print_peers() -> None:
         print(f"chosen for {peer}: {choose_peer(rows, peer)['options']}")
 
 
-def _dnn_means(model_file: str, scenario_ids: Sequence[str]) -> dict[str, float]:
-    m = [simulate(make_controller("tube-dnn", model_file=model_file), get_scenario(s)).metrics
+def _dnn_means(model_file: str, scenario_ids: Sequence[str], controller: str = "tube-dnn",
+               **options: object) -> dict[str, object]:
+    opts = {} if controller.startswith("std") else {"model_file": model_file}
+    m = [simulate(make_controller(controller, **opts, **options), get_scenario(s)).metrics
          for s in scenario_ids]
     return {"rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[misc]
             "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[misc]
@@ -219,6 +224,64 @@ def feature_set_comparison(data_file: str, out_dir: str, paper_model: str | None
     return {"files": files, "rows": rows, "adopt_mismatch": adopt}
 
 
+JOINT_GRID = [(f, a, ff) for f in ("paper", "mismatch") for a in (0.9, 0.5, 0.0)
+              for ff in (False, True)]  # the grid of docs/method.md, in its order
+
+
+def joint_choice(data_file: str, out_dir: str, paper_model: str, mismatch_model: str
+                 ) -> dict[str, object]:
+    """The rule of docs/method.md ("Features, alpha and feedforward chosen jointly") on the
+    tuning scenarios, then (after the choice) every candidate on the evaluation scenarios."""
+    from pathlib import Path
+
+    from tubempc.experiments.config import ReproduceConfig
+    from tubempc.learning.model_file import load_model, save_model
+    from tubempc.sim.scenarios import EVALUATION_SCENARIOS, MATCHED_SCENARIOS
+    from tubempc.training.dataset import load_dataset
+    from tubempc.training.pipeline import assess_model
+    from tubempc.vehicle.params import VehicleParams
+
+    cfg = ReproduceConfig()
+    nominal, params = NominalSettings(), VehicleParams()
+    ds = load_dataset(data_file, nominal, params)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    trained = {"paper": paper_model, "mismatch": mismatch_model}
+    files: dict[tuple[str, float], str] = {}
+    for features, alpha in {(f, a) for f, a, _ in JOINT_GRID}:
+        model = load_model(trained[features], nominal, params)
+        if not math.isclose(float(model.info.provenance["alpha"]), alpha):
+            model, _ = assess_model(model, ds, nominal, params, alpha=alpha,
+                                    statistic=cfg.controllers.statistic)
+        path = out / f"{features}-alpha{alpha}.safetensors"
+        save_model(path, model)
+        files[(features, alpha)] = str(path)
+    tuning = [s.id for s in scenarios(tuning=True)]
+    std = {ff: _dnn_means("", tuning, "std", feedforward=ff) for ff in (False, True)}
+    rows = []
+    for features, alpha, ff in JOINT_GRID:
+        m = _dnn_means(files[(features, alpha)], tuning, feedforward=ff)
+        ok = m["diverged"] == 0 and m["rmse_e_y_cg_m"] <= std[ff]["rmse_e_y_cg_m"]  # type: ignore[operator]
+        rows.append({"features": features, "alpha": alpha, "feedforward": ff,
+                     "qualifies": ok, "tuning": m})
+    qualified = [r for r in rows if r["qualifies"]]
+    chosen = min(qualified, key=lambda r: r["tuning"]["rmse_e_y_m"]) if qualified else None  # type: ignore[index]
+    evaluation = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS)
+    for r in rows:  # after the choice
+        r["evaluation"] = _dnn_means(files[(str(r["features"]), float(r["alpha"]))],  # type: ignore[arg-type]
+                                     evaluation, feedforward=r["feedforward"])
+    return {"std_tuning": std, "rows": rows,
+            "chosen": None if chosen is None else {k: chosen[k] for k in
+                                                   ("features", "alpha", "feedforward")}}
+
+
+def _print_joint(argv: Sequence[str]) -> None:
+    import json
+
+    doc = joint_choice(*argv[:4])
+    print(json.dumps(doc, indent=1, default=str))
+
+
 def _print_features(argv: Sequence[str]) -> None:
     import json
 
@@ -272,6 +335,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     if args[0] == "features":
         _print_features(args[1:])
+        return
+    if args[0] == "joint":
+        _print_joint(args[1:])
         return
     {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers}[args[0]]()
 
