@@ -137,7 +137,7 @@ def test_residual_kernel_equals_features_forward_and_filter(small_model_file):
         got = residual_sequence_kernel(
             x, np.zeros((0, 4)) if px is None else px, np.zeros(0) if pu is None else pu, age,
             0.02, 25.0, 0.6, np.zeros((0, 4)) if prev is None else prev, 0.9, weights, biases,
-            xi32, 0.0, np.zeros(0), 0.0, 0.0)
+            xi32, 0.0, np.zeros(0), 1.0, 1.0, 1.0)
         # numba's and NumPy's BLAS may round the float32 products differently: a few ulps
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
         np.testing.assert_array_equal(xi32, horizon_features(x, px, pu, age, 0.02, 25.0, 0.6,
@@ -170,7 +170,7 @@ def test_residual_kernel_with_the_mismatch_features_equals_the_plain_path():
     plan_u[3] = 0.4  # a step the rate limit (0.03 rad per step) cuts
     x, previous = rng.normal(size=4) * 0.1, rng.normal(size=(10, 4)) * 0.01
     rho = rng.normal(size=10) * 0.01
-    act = ActuatorPreview.of(0.01, rho, 0.05, 0.05, 0.6)
+    act = ActuatorPreview(0.01, rho, 0.05, 0.05, 0.6)
     xi32 = np.empty((10, 10), dtype=np.float32)
     for age, plan, prev in ((1, True, None), (3, True, previous), (1, False, previous)):
         px, pu = (plan_x, plan_u) if plan else (None, None)
@@ -179,18 +179,34 @@ def test_residual_kernel_with_the_mismatch_features_equals_the_plain_path():
         got = residual_sequence_kernel(
             x, np.zeros((0, 4)) if px is None else px, np.zeros(0) if pu is None else pu, age,
             0.02, 25.0, 0.6, np.zeros((0, 4)) if prev is None else prev, 0.9, weights, biases,
-            xi32, act.delta, rho, act.lag, act.rate_step)
+            xi32, act.delta, rho, act.Ts, act.tau, act.rate_max)
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
         np.testing.assert_array_equal(xi32, xi.astype(np.float32))
-    # the actuator law by hand: first-order lag per step, clipped at the rate limit
-    xi = horizon_features(x, plan_x, plan_u, 0, 0.02, 25.0, 0.6, 10, act)
-    delta = 0.01
-    for i in range(10):
-        assert xi[i, Feature.DELTA_ACTUAL] == pytest.approx(delta, abs=1e-15)
-        delta += float(np.clip((1 - np.exp(-1.0)) * (plan_u[i] - delta), -0.03, 0.03))
-    assert xi[4, Feature.DELTA_ACTUAL] < 0.1  # one rate-limited step toward the 0.4 command
     np.testing.assert_array_equal(xi[:, Feature.RHO], rho)
     np.testing.assert_array_equal(xi[:, Feature.RHO_NEXT], [*rho[1:], rho[-1]])
+
+
+def test_actuator_propagation_equals_the_plants_actuator():
+    """The horizon's actual angle against the two-track plant's own actuator state (its 1-ms
+    RK4, the command held per 50-ms step), through small steps (the lag alone), steps where
+    the rate limit binds for part of the step and steps where it binds throughout: within
+    1e-6 rad (the plant integrates the clipped rate numerically; clipping the lag's step
+    instead errs by 2e-3 rad here)."""
+    from tubempc.vehicle.plant import Plant, PlantState, initial_plant_state
+
+    p = VehicleParams()
+    plant = Plant(p)
+    commands = np.array([0.005, 0.02, 0.06, 0.10, 0.2, 0.2, 0.15, 0.0, -0.04, -0.05])
+    state = initial_plant_state(0.0, 0.0, 0.0, 22.0, p)
+    plant_delta = []
+    for u in commands:
+        plant_delta.append(float(state[PlantState.DELTA]))
+        state = plant.step(state, float(u), 0.0, 0.85, 0.05).state
+    act = ActuatorPreview(0.0, np.zeros(10), 0.05, p.steer_tau, p.delta_rate_max)
+    xi = horizon_features(np.zeros(4), np.zeros((11, 4)), commands, 0, 0.0, 22.0, 0.85, 10, act)
+    np.testing.assert_allclose(xi[:, Feature.DELTA_ACTUAL], plant_delta, atol=1e-6)
+    moved = np.abs(np.diff(plant_delta))
+    assert moved.max() == pytest.approx(p.delta_rate_max * 0.05, rel=1e-3)  # the limit bound
 
 
 def test_compiled_forward_equals_predict32(small_model_file):

@@ -98,7 +98,7 @@ def test_tube_dnn_runs_with_the_mismatch_model_on_both_paths(mismatch_model):
     (features with the actuator preview, float32 forward, filter) at every step; the
     linearised variant refuses the set by name."""
     from tubempc.control.interface import Observation
-    from tubempc.learning.residual import filter_horizon, horizon_features
+    from tubempc.learning.residual import actuator_step, filter_horizon, horizon_features
 
     path, model = mismatch_model[0], mismatch_model[1]
     ctrl = make_controller("tube-dnn", model_file=path)
@@ -118,8 +118,18 @@ def test_tube_dnn_runs_with_the_mismatch_model_on_both_paths(mismatch_model):
         want = filter_horizon(previous, model.predict32(xi), ctrl.config.alpha)
         got = ctrl.residual_sequence(obs)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-10)
+        # slot 0 holds the measured angle, slot 1 the angle after slot 0's command
         assert xi[0, Feature.DELTA_ACTUAL] == row["delta"]
+        assert xi[1, Feature.DELTA_ACTUAL] == actuator_step(
+            row["delta"], xi[0, Feature.DELTA_F], 0.05, PARAMS.steer_tau, PARAMS.delta_rate_max)
         ctrl.solve_tube(obs, got)
         previous, plan = got, ctrl._plan  # noqa: SLF001
     with pytest.raises(InvalidInputError, match="paper's features only"):
         make_controller("tube-dnn-ltv", model_file=path)
+    with pytest.raises(InvalidInputError, match="model_file.*paper's features"):
+        make_controller("tube-dnn-paper", model_file=path)
+    bad = Observation(np.zeros(4), 22.0, 0.85, np.zeros(3), 0.0, 0.0)  # a short preview
+    for c in (ctrl, make_controller("tube-dnn", model_file=path, iterations=2)):
+        c.prepare(21.5, 22.5)
+        with pytest.raises(InvalidInputError, match="delta and rho"):
+            c.step(bad)

@@ -9,8 +9,9 @@ on any plant the loop drives.
   L_d = clip(k_v v_x, L_min, L_max), kappa = 2 sin(alpha) / L_d, with understeer compensation
   delta = atan(L kappa) + K_us v_x^2 kappa (K_us the understeer gradient of the nominal axles).
 - `Stanley` (Thrun et al. 2006, J. Field Robotics 23(9), Sec. 9.2; Hoffmann et al. 2007, ACC):
-  delta = psi_e + atan(k e_fa / (k_soft + v_x)) + k_yaw (r_path - r), psi_e the heading error
-  and e_fa the cross-track error of the front axle, r_path = v_x kappa its path's yaw rate;
+  delta = psi_e - atan(k e_fa / (k_soft + v_x)) + k_yaw (r_path - r), psi_e the path's heading
+  minus the car's and e_fa the front axle's offset from the path (positive to the left),
+  r_path = v_x kappa the path's yaw rate there;
   optionally (`feedforward`) plus the steady-state steering L kappa + K_us v_x^2 kappa.
 
 Gains were chosen on the tuning scenarios by the rule in docs/method.md ("Peers").
@@ -120,7 +121,7 @@ class PurePursuitConfig(GeometricConfig):
 
 @dataclass(frozen=True, kw_only=True)
 class StanleyConfig(GeometricConfig):
-    """delta = psi_e + atan(k e_fa / (k_soft + v_x)) + k_yaw (r_path - r) [+ feedforward]."""
+    """delta = psi_e - atan(k e_fa / (k_soft + v_x)) + k_yaw (r_path - r) [+ feedforward]."""
 
     k: float = 4.0  # [1/s] cross-track gain (chosen on the tuning scenarios)
     k_soft: float = 1.0  # [m/s] softening at low speed (Thrun et al. 2006)
@@ -152,10 +153,12 @@ class _Geometric:
 
     def _path(self, obs: Observation) -> np.ndarray:
         v_x = float(obs.v_x)
-        if not (math.isfinite(v_x) and v_x > 0 and np.isfinite(obs.x).all()
-                and np.isfinite(obs.rho).all()):
-            raise InvalidInputError(f"observation: x, v_x > 0 and rho must be finite, got "
-                                    f"x={obs.x!r}, v_x={obs.v_x!r}")
+        x, rho = np.asarray(obs.x, dtype=float), np.asarray(obs.rho, dtype=float)
+        if not (math.isfinite(v_x) and v_x > 0 and x.shape == (TrackingState.R + 1,)
+                and rho.ndim == 1 and rho.size >= 1 and np.isfinite(x).all()
+                and np.isfinite(rho).all()):
+            raise InvalidInputError(f"observation: x (4,), v_x > 0 and rho (n >= 1,) must be "
+                                    f"finite, got x={obs.x!r}, v_x={obs.v_x!r}")
         return local_path(obs, self.nominal.t_pre * v_x, v_x * self.nominal.Ts)
 
     def _steady(self, kappa: float, v_x: float) -> float:

@@ -12,8 +12,10 @@ on a nonlinear single-track model with
 - the first-order steering actuator delta' = (u - delta) / tau as a state (the plant reports
   the actual angle), u the commanded angle.
 Multiple shooting, one RK4 step of 2 sub-steps per Ts; the state bounds are soft with the QP's
-exact-penalty slack; solved by IPOPT (CasADi, the optional extra `nmpc`) warm-started from the
-shifted previous solution. A solve that fails falls back like the QP controllers (the shifted
+exact-penalty slack (one per constrained state over the whole horizon, weights
+slack_linear s + slack_quadratic s^2 / 2, `control.constraint_rows`); solved by IPOPT (CasADi,
+the optional extra `nmpc`) warm-started from the shifted previous solution (the last step's
+multipliers as they are). A solve that fails falls back like the QP controllers (the shifted
 plan, then the held command) and its status is counted the same way.
 """
 
@@ -62,6 +64,9 @@ class NMPCConfig:
         require(isinstance(self.max_iter, int | np.integer) and not isinstance(self.max_iter, bool)
                 and self.max_iter >= 1, "max_iter",
                 f"must be an integer >= 1, got {self.max_iter!r}")
+        require(self.weights.N_c == self.weights.N_p, "weights",
+                f"the NMPC plans N_c = N_p inputs, got N_p = {self.weights.N_p}, "
+                f"N_c = {self.weights.N_c}")
 
     @classmethod
     def from_options(cls, **options: object) -> NMPCConfig:
@@ -79,7 +84,8 @@ def _casadi() -> Any:
         import casadi
     except ImportError:
         raise InvalidInputError("nmpc: needs CasADi; install the extra: pip install "
-                                "'tubempc[nmpc]'") from None
+                                "'tubempc[nmpc]' (or leave 'nmpc' out of [controllers] "
+                                "peers)") from None
     return casadi
 
 
@@ -146,14 +152,15 @@ class NMPC:
         N, Ts, w = cfg.weights.N_p, cfg.nominal.Ts, cfg.weights
         Z = ca.SX.sym("Z", N_Z, N + 1)
         U = ca.SX.sym("U", N)
-        S = ca.SX.sym("S", 2, N)  # slacks of |e_y| and |r|, normalised
+        S = ca.SX.sym("S", 2)  # slacks of |e_y| and |r| over the horizon, normalised
         par = ca.SX.sym("par", N_Z + 4 + N)  # z0, u_prev, v_x, mu, L_pre, rho
         z0, u_prev, v_x, mu, L_pre = (par[:N_Z], par[N_Z], par[N_Z + 1], par[N_Z + 2],
                                       par[N_Z + 3])
         rho = par[N_Z + 4:]
         h = Ts / SUBSTEPS
         r_bound = cfg.constraints.yaw_rate_factor * mu * GRAVITY / v_x
-        cost, g, lbg, ubg = 0, [Z[:, 0] - z0], [0.0] * N_Z, [0.0] * N_Z
+        cost = cfg.slack_linear * ca.sum1(S) + 0.5 * cfg.slack_quadratic * ca.sumsqr(S)
+        g, lbg, ubg = [Z[:, 0] - z0], [0.0] * N_Z, [0.0] * N_Z
         u_last = u_prev
         R_u, R_du = cfg.r_scale * w.R_u, cfg.r_scale * w.R_du
         for i in range(N):
@@ -165,14 +172,12 @@ class NMPC:
             ubg += [0.0] * N_Z
             nxt = Z[:, i + 1]
             cost += (w.Q0[0] * nxt[0] ** 2 + w.Q0[1] * nxt[1] ** 2 + w.Q0[2] * nxt[2] ** 2
-                     + R_u * U[i] ** 2 + R_du * (U[i] - u_last) ** 2
-                     + cfg.slack_linear * ca.sum1(S[:, i])
-                     + cfg.slack_quadratic * ca.sumsqr(S[:, i]))
+                     + R_u * U[i] ** 2 + R_du * (U[i] - u_last) ** 2)
             # soft |e_y| <= corridor, |r| <= r_bound (slack normalised as in the QP)
             corridor = cfg.constraints.corridor
-            g += [nxt[0] - corridor * S[0, i], nxt[0] + corridor * S[0, i],
-                  nxt[3] - YAW_RATE_SCALE * S[1, i] - r_bound,
-                  nxt[3] + YAW_RATE_SCALE * S[1, i] + r_bound, U[i] - u_last]
+            g += [nxt[0] - corridor * S[0], nxt[0] + corridor * S[0],
+                  nxt[3] - YAW_RATE_SCALE * S[1] - r_bound,
+                  nxt[3] + YAW_RATE_SCALE * S[1] + r_bound, U[i] - u_last]
             lbg += [-ca.inf, -corridor, -ca.inf, 0.0, -p.delta_rate_max * Ts]
             ubg += [corridor, ca.inf, 0.0, ca.inf, p.delta_rate_max * Ts]
             u_last = U[i]
@@ -197,10 +202,11 @@ class NMPC:
         x = np.asarray(obs.x, dtype=float)
         rho = np.asarray(obs.rho, dtype=float)
         N = self.horizon
-        if not (x.shape == (N_X,) and rho.shape == (N,) and v_x > 0
+        if not (x.shape == (N_X,) and rho.shape == (N,) and v_x > 0 and float(obs.mu) > 0
                 and np.isfinite(np.concatenate((x, rho, [v_x, u_prev, delta, obs.mu]))).all()):
-            raise InvalidInputError(f"observation: x (4,), rho ({N},), v_x > 0, u_prev, delta "
-                                    f"and mu must be finite, got x={obs.x!r}, v_x={obs.v_x!r}")
+            raise InvalidInputError(f"observation: x (4,), rho ({N},), v_x > 0, mu > 0, u_prev "
+                                    f"and delta must be finite, got x={obs.x!r}, "
+                                    f"v_x={obs.v_x!r}, mu={obs.mu!r}")
         z0 = np.append(x, delta)
         par = np.concatenate((z0, [u_prev, v_x, float(obs.mu), self.nominal.t_pre * v_x], rho))
         n_z = self._sizes[0]
@@ -236,14 +242,14 @@ class NMPC:
         if self._guess is None:
             Z = np.tile(z0, (N + 1, 1))
             U = np.full(N, u_prev)
-            S = np.zeros(2 * N)
+            S = np.zeros(2)
         else:
             old = self._guess
             Zo = old[:n_z].reshape(N + 1, N_Z)
             Z = np.vstack((z0, Zo[2:], Zo[-1:]))
             Uo = old[n_z:n_z + N]
             U = np.append(Uo[1:], Uo[-1])
-            S = np.append(old[n_z + N:].reshape(N, 2)[1:], np.zeros((1, 2)))
+            S = old[n_z + N:]
         return np.concatenate((Z.ravel(), U, S.ravel()))
 
     def _fall_back(self, obs: Observation, solve_time: float, iterations: int) -> Command:

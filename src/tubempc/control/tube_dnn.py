@@ -84,10 +84,7 @@ class TubeDNNMPC(TubeMPC):
         self._w_f: np.ndarray | None = None
         self._xi32 = np.empty((config.weights.N_p, config.model.n_features), dtype=np.float32)
         self._layers = config.model.kernel_layers
-        p = config.params  # the actuator law of the `mismatch` features (learning.residual)
         self._mismatch = config.model.info.config.features == "mismatch"
-        self._lag = 1.0 - math.exp(-config.nominal.Ts / p.steer_tau)
-        self._rate_step = p.delta_rate_max * config.nominal.Ts
 
     def measured_on(self) -> dict[str, str]:
         """The plants W_err and the network's training data came from."""
@@ -107,27 +104,28 @@ class TubeDNNMPC(TubeMPC):
         if not (x.shape == (N_X,) and math.isfinite(x @ x + u_prev + v_x + mu)):
             raise InvalidInputError(f"observation: x (4,), u_prev, v_x and mu must be finite, "
                                     f"got x={obs.x!r}, u_prev={u_prev}, v_x={v_x}, mu={mu}")
-        delta, rho = 0.0, _NO_PLAN_U
-        if self._mismatch:
-            delta, rho = float(obs.delta), np.asarray(obs.rho, dtype=np.float64)
-            if not (math.isfinite(delta) and rho.shape == (self.horizon,)
-                    and np.isfinite(rho).all()):
-                raise InvalidInputError(f"observation: delta and rho ({self.horizon},) must "
-                                        f"be finite, got delta={obs.delta!r}")
+        act = self.actuator_preview(obs)
         self._w_f = residual_sequence_kernel(  # = the plain composition (tested)
             x, _EMPTY_ROWS if plan is None else plan.x_pred, _NO_PLAN_U if plan is None
             else plan.u, self._plan_age + 1, u_prev, v_x, mu,
             _EMPTY_ROWS if self._w_f is None else self._w_f, self.config.alpha, *self._layers,
-            self._xi32, delta, rho, self._lag, self._rate_step)
+            self._xi32, *((0.0, _NO_PLAN_U, 1.0, 1.0, 1.0) if act is None else
+                          (act.delta, act.rho, act.Ts, act.tau, act.rate_max)))
         return self._w_f
 
     def actuator_preview(self, obs: Observation) -> ActuatorPreview | None:
-        """What the `mismatch` features need from the observation (None for the paper's)."""
+        """What the `mismatch` features need from the observation (None for the paper's);
+        a non-finite angle or curvature, or a preview of the wrong length, is refused."""
         if not self._mismatch:
             return None
+        delta, rho = float(obs.delta), np.asarray(obs.rho, dtype=np.float64)
+        if not (math.isfinite(delta) and rho.shape == (self.horizon,)
+                and np.isfinite(rho).all()):
+            raise InvalidInputError(f"observation: delta and rho ({self.horizon},) must be "
+                                    f"finite, got delta={obs.delta!r}")
         p = self.config.params
-        return ActuatorPreview.of(obs.delta, obs.rho, self.config.nominal.Ts, p.steer_tau,
-                                  p.delta_rate_max)
+        return ActuatorPreview(delta, rho, self.config.nominal.Ts, p.steer_tau,
+                               p.delta_rate_max)
 
     def step(self, obs: Observation) -> Command:
         """One Tube-DNN-MPC step: the paper's (the residual along the shifted plan, one solve),
@@ -255,12 +253,15 @@ def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | Non
                         **options: object) -> PaperTubeDNNMPC:
     """`make_tube_dnn` with the paper's structure pinned: one solve with the residual fixed,
     no feedforward, the paper's preview kinematics; the options of
-    `BEYOND_THE_PAPER` and other kinematics are refused by name."""
+    `BEYOND_THE_PAPER`, other kinematics and a model of other features are refused by
+    name."""
     for name in BEYOND_THE_PAPER:
         require(name not in options, name, "is not an option of the paper's Tube-DNN-MPC "
                 "(use 'tube-dnn')")
     nominal = options.get("nominal", NominalSettings())
     require(isinstance(nominal, NominalSettings) and nominal.preview_kinematics == "paper",
             "nominal", "the paper's Tube-DNN-MPC uses the paper's preview kinematics")
-    return PaperTubeDNNMPC(_config(model_file, alpha, {**options, "iterations": 1,
-                                                       "feedforward": False}))
+    config = _config(model_file, alpha, {**options, "iterations": 1, "feedforward": False})
+    require(config.model.info.config.features == "paper", "model_file",
+            "the paper's Tube-DNN-MPC takes a model of the paper's features (Eq. 7)")
+    return PaperTubeDNNMPC(config)

@@ -79,8 +79,8 @@ class ControllerConfig:
             object.__setattr__(self, name, tuple(value))
         both = (*self.peers, *self.extra)
         require(len(set(both)) == len(both) and not set(both) & {"std", "tube", "tube-dnn"},
-                "extra", f"peers and extra must not repeat a name or name the three of the "
-                f"paper, got {both!r}")
+                "peers, extra", f"must not repeat a name or name the three of the paper, got "
+                f"peers {self.peers!r}, extra {self.extra!r}")
         require(self.statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
         object.__setattr__(self, "lqr_Q", tuple(self.lqr_Q))

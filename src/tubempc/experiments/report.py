@@ -172,13 +172,13 @@ def _peers_markdown(doc: dict) -> list[str]:
     if fails:
         conds = list(fails)
         lines += ["Where each first fails on the severity curves (a hard-constraint violation "
-                  "or a divergence; `-`: not in the range):", "",
+                  "or a divergence; `never`: not in the range):", "",
                   "| controller | " + " | ".join(f"`{c}`" for c in conds) + " |",
                   "|---|" + "---:|" * len(conds)]
         for name in names:
-            cells = [fails[c].get(name) for c in conds]
-            lines.append(f"| {TITLES.get(name, f'`{name}`')} | " + " | ".join(
-                "-" if v is None else f"{v:.2f}" for v in cells) + " |")
+            cells = ["not run" if name not in fails[c] else "never" if fails[c][name] is None
+                     else f"{fails[c][name]:.2f}" for c in conds]
+            lines.append(f"| {TITLES.get(name, f'`{name}`')} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
 

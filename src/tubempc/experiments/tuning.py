@@ -250,7 +250,7 @@ def joint_choice(data_file: str, out_dir: str, paper_model: str, mismatch_model:
     files: dict[tuple[str, float], str] = {}
     for features, alpha in {(f, a) for f, a, _ in JOINT_GRID}:
         model = load_model(trained[features], nominal, params)
-        if not math.isclose(float(model.info.provenance["alpha"]), alpha):
+        if not math.isclose(float(model.info.provenance.get("alpha", math.nan)), alpha):
             model, _ = assess_model(model, ds, nominal, params, alpha=alpha,
                                     statistic=cfg.controllers.statistic)
         path = out / f"{features}-alpha{alpha}.safetensors"

@@ -1,13 +1,15 @@
 """A trained residual model as one `.safetensors` file: tensors plus a JSON header (no pickle).
 
 Tensors (float64): `layers.{i}.weight` (out, in), `layers.{i}.bias` (out,) for i = 0..L (output
-layer last), `xi_mean`, `xi_std` (7,), `w_mean`, `w_std` (4,). The header's metadata holds one
+layer last), `xi_mean`, `xi_std` (7,, or 10, for the `mismatch` features), `w_mean`, `w_std`
+(4,). The header's metadata holds one
 key, `tubempc`, whose value is a JSON object with exactly these keys:
     format_version    int, FORMAT_VERSION
     feature_names     the columns of xi: FEATURE_SETS[hyperparameters.features] (Eq. 7 for
                       `paper`; files without `features` in the hyperparameters are `paper`)
     residual_names    RESIDUAL_NAMES, the components of w
-    hyperparameters   TrainingConfig fields {hidden, lr, batch_size, epochs, seed}
+    hyperparameters   TrainingConfig fields {hidden, lr, batch_size, epochs, seed, patience,
+                      features} (files without the last two: 0 and "paper")
     training          {train_loss: [...], val_loss: [...]} per epoch (TrainingHistory)
     nominal_settings  NominalSettings fields {Ts, t_pre, preview_kinematics}
     params_hash       `VehicleParams.fingerprint()` of the nominal model

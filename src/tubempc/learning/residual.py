@@ -12,10 +12,9 @@ with W_f(k-1)[N_p] := W_f(k-1)[N_p-1] (the slot entering the horizon starts from
 and W_f(-1) = 0 (the filter at rest when the controller starts).
 
 The `mismatch` features (learning.features) add per slot the actual road-wheel angle, propagated
-from the measured one through the plant's actuator law over each step with the slot's input,
-delta_{i+1} = delta_i + clip(lag (u_i - delta_i), -rate_step, rate_step),
-lag = 1 - exp(-Ts / tau) (exact without the rate limit), rate_step = rate_max Ts, and the
-previewed curvature rho_i, rho_{i+1} (the last held).
+from the measured one through the plant's actuator law delta' = clip((u - delta) / tau,
+-rate_max, rate_max) over each step with the slot's input, solved exactly (`actuator_step`),
+and the previewed curvature rho_i, rho_{i+1} (the last held).
 """
 
 from __future__ import annotations
@@ -37,15 +36,23 @@ class ActuatorPreview:
 
     delta: float  # [rad] actual road-wheel angle now
     rho: np.ndarray  # (N_p,) [1/m] previewed curvature
-    lag: float  # [-] 1 - exp(-Ts / tau)
-    rate_step: float  # [rad] largest change of the angle per step
+    Ts: float  # [s] step
+    tau: float  # [s] actuator time constant
+    rate_max: float  # [rad/s] actuator rate limit
 
-    @staticmethod
-    def of(delta: float, rho: np.ndarray, Ts: float, tau: float, rate_max: float
-           ) -> ActuatorPreview:
-        """From the sample time Ts [s], actuator time constant tau [s], rate limit [rad/s]."""
-        return ActuatorPreview(float(delta), np.asarray(rho, dtype=np.float64),
-                               1.0 - math.exp(-Ts / tau), rate_max * Ts)
+
+@njit(cache=True)
+def actuator_step(delta: float, u: float, Ts: float, tau: float, rate_max: float) -> float:
+    """The angle [rad] after Ts [s] under delta' = clip((u - delta) / tau, +-rate_max) with the
+    command u held: rate-limited until |u - delta| = rate_max tau, the lag after that."""
+    e = u - delta
+    a = abs(e)
+    if a <= rate_max * tau:  # the limit never binds: the first-order lag alone
+        return delta + e * (1.0 - math.exp(-Ts / tau))
+    t1 = (a - rate_max * tau) / rate_max  # [s] when the limit stops binding
+    if t1 >= Ts:
+        return delta + math.copysign(rate_max * Ts, e)
+    return delta + math.copysign(a - rate_max * tau * math.exp(-(Ts - t1) / tau), e)
 
 
 def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarray | None,
@@ -72,8 +79,8 @@ def horizon_features(x: np.ndarray, plan_x: np.ndarray | None, plan_u: np.ndarra
         delta = actuator.delta
         for i in range(N_p):
             xi[i, Feature.DELTA_ACTUAL] = delta
-            step = actuator.lag * (xi[i, Feature.DELTA_F] - delta)
-            delta += min(max(step, -actuator.rate_step), actuator.rate_step)
+            delta = actuator_step(delta, xi[i, Feature.DELTA_F], actuator.Ts, actuator.tau,
+                                  actuator.rate_max)
         xi[:, Feature.RHO] = actuator.rho
         xi[:-1, Feature.RHO_NEXT] = actuator.rho[1:]
         xi[-1, Feature.RHO_NEXT] = actuator.rho[-1]
@@ -113,11 +120,12 @@ def residual_sequence_kernel(x: np.ndarray, plan_x: np.ndarray, plan_u: np.ndarr
                              u_prev: float, v_x: float, mu: float, previous: np.ndarray,
                              alpha: float, weights: tuple[np.ndarray, ...],
                              biases: tuple[np.ndarray, ...], xi: np.ndarray, delta: float,
-                             rho: np.ndarray, lag: float, rate_step: float) -> np.ndarray:
+                             rho: np.ndarray, Ts: float, tau: float, rate_max: float
+                             ) -> np.ndarray:
     """The compiled hot path of filter_horizon(previous, predict32(horizon_features(...)),
     alpha) (equal, tested): plan_x (0, 4) and plan_u (0,) mean no plan, previous (0, 4) a
     filter at rest; xi (N_p, 7) float32 is the caller's buffer for the features, or
-    (N_p, 10) for the `mismatch` ones, which use delta, rho, lag and rate_step
+    (N_p, 10) for the `mismatch` ones, which use delta, rho, Ts, tau and rate_max
     (`ActuatorPreview`; ignored otherwise)."""
     N_p = xi.shape[0]
     for i in range(N_p):
@@ -136,8 +144,7 @@ def residual_sequence_kernel(x: np.ndarray, plan_x: np.ndarray, plan_u: np.ndarr
         for i in range(N_p):
             xi[i, Feature.DELTA_ACTUAL] = delta
             u = u_prev if plan_u.shape[0] == 0 else plan_u[min(age + i, plan_u.shape[0] - 1)]
-            step = lag * (u - delta)
-            delta += min(max(step, -rate_step), rate_step)
+            delta = actuator_step(delta, u, Ts, tau, rate_max)
             xi[i, Feature.RHO] = rho[i]
             xi[i, Feature.RHO_NEXT] = rho[min(i + 1, N_p - 1)]
     w_hat = mlp_forward32(xi, weights, biases)

@@ -48,8 +48,8 @@ def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, 
                 actuator = None
                 if mismatch:
                     rho = ds.rho[idx[np.minimum(np.arange(k, k + N_p), len(idx) - 1)]]
-                    actuator = ActuatorPreview.of(ds.delta[idx[k]], rho, Ts, params.steer_tau,
-                                                  params.delta_rate_max)
+                    actuator = ActuatorPreview(float(ds.delta[idx[k]]), rho, Ts,
+                                               params.steer_tau, params.delta_rate_max)
                 feats = horizon_features(xi[k, :N_X], None if plan is None else plan[0],
                                          None if plan is None else plan[1], age, u_prev,
                                          xi[k, Feature.V_X], xi[k, Feature.MU], N_p, actuator)
