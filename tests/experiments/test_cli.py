@@ -150,3 +150,18 @@ def test_argparse_keeps_the_projects_message(argv, message, capsys, tmp_path, mo
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+@pytest.mark.parametrize("command, shown", [
+    ("collect", ("--episodes EPISODES  (default: 500)", "--seed SEED          (default: 0)")),
+    ("train", ("(default: 1000)", "(default:\n                        paper)")),
+    ("simulate", ("(default: two-track)",)),
+])
+def test_help_gives_the_defaults(command, shown, capsys):
+    """Hardening (`--help` gave no defaults): every option with a default says it."""
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for text in shown:
+        assert text in out, (text, out)

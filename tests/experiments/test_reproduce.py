@@ -86,10 +86,30 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
     assert load_config(quick_run / "config.toml") == quick_config()
 
 
-def test_second_run_reuses_every_stage(quick_run, capsys):
-    assert main(["reproduce", "--quick", "--out", str(quick_run)]) == 0
+def test_second_run_reuses_every_stage(quick_run, caplog):
+    """Hardening (a cached stage printed its original compute time as if it ran now): a reused
+    stage says it was reused and whose seconds those are."""
+    import logging
+
+    with caplog.at_level(logging.INFO):
+        assert main(["reproduce", "--quick", "--out", str(quick_run)]) == 0
     doc = json.loads((quick_run / "results.json").read_text())
     assert set(doc["cached_stages"]) == {"collect", "bound", "train", "simulate", "severity"}
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("stage train:")]
+    assert lines and all("up to date (reused; it took" in m and "when computed" in m
+                         for m in lines)
+
+
+def test_quick_report_opens_with_a_smoke_test_banner(quick_run):
+    """Hardening (the quick run's report had no banner and its numbers contradict the full
+    run's): a run smaller than the full one says so first, naming what is smaller; the full
+    configuration gets no banner."""
+    from tubempc.experiments.report import smaller_than_full
+
+    head = report_text(quick_run).split("\n## ")[0]
+    assert "**Smoke test, not results**: episodes 12 (full: 1000)" in head
+    assert "epochs 4 (full: 1000)" in head
+    assert smaller_than_full(ReproduceConfig()) == []
 
 
 def test_a_failing_stage_leaves_no_artefact_and_the_next_run_completes(tmp_path, monkeypatch):

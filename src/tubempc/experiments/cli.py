@@ -395,8 +395,23 @@ def build_parser() -> argparse.ArgumentParser:
     for command in (sim, bnd, col, trn, rep):  # reproduce: the config's plant unless given
         command.add_argument("--plant", default=None if command is rep else DEFAULT_PLANT,
                              help="plant name (see 'tubempc plants') or module:factory "
-                                  f"(default: {DEFAULT_PLANT})")
+                                  + ("(default: the configuration's, else two-track)"
+                                     if command is rep else f"(default: {DEFAULT_PLANT})"))
+    _show_defaults(parser)
     return parser
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Every option of every sub-command says its default in --help (those whose help does not
+    already), unless it has none (None, a flag's False)."""
+    for action in parser._actions:  # noqa: SLF001 - argparse keeps them there
+        if isinstance(action, argparse._SubParsersAction):  # noqa: SLF001
+            for command in action.choices.values():
+                _show_defaults(command)
+        elif (action.option_strings and action.default is not None
+              and action.default is not False and action.default != argparse.SUPPRESS
+              and "default" not in (action.help or "")):
+            action.help = f"{action.help or ''} (default: %(default)s)".strip()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

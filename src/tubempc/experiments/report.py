@@ -107,9 +107,23 @@ def _claims(doc: dict) -> list[str]:
     return lines
 
 
+def smaller_than_full(config: ReproduceConfig) -> list[str]:
+    """What of `config` is smaller than the full reproduction's (e.g. `--quick`)."""
+    full = ReproduceConfig()
+    return [f"{label} {ours} (full: {theirs})" for label, ours, theirs in (
+        ("episodes", config.data.episodes, full.data.episodes),
+        ("W_phys episodes", config.data.w_phys_episodes, full.data.w_phys_episodes),
+        ("epochs", config.train.epochs, full.train.epochs)) if ours < theirs]
+
+
 def report_markdown(doc: dict, config: ReproduceConfig) -> str:
-    """The whole report.md."""
+    """The whole report.md; a run smaller than the full one opens with a banner saying so."""
+    smaller = smaller_than_full(config)
+    banner = [f"> **Smoke test, not results**: {', '.join(smaller)}. These numbers check that "
+              "the pipeline runs; the full run (`tubempc reproduce`, committed in "
+              "docs/reproduction/) is the one to read.", ""] if smaller else []
     lines = ["# Reproduction of Tables III-IV (He and Zheng, Learning-Augmented Tube MPC)", "",
+             *banner,
              f"Plant: `{config.plant}` (`tubempc plants`; docs/method.md); training at most "
              f"{config.train.epochs} epochs (early stopping after {config.train.patience} "
              "without a better validation loss; the best epoch is kept) on "

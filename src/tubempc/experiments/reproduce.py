@@ -101,7 +101,10 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         seconds[name] = seconds.get(name, 0.0) + s
         if was_cached:
             cached.append(name)
-        log.info("stage %s: %s (%.1f s)", name, "up to date" if was_cached else "done", s)
+        if was_cached:  # its seconds are the original run's, not now's
+            log.info("stage %s: up to date (reused; it took %.1f s when computed)", name, s)
+        else:
+            log.info("stage %s: done (%.1f s)", name, s)
 
     log.info("stage 1/5: collect %d episodes on %s", data_cfg.episodes, plant.name)
     data_path, s, c = cached_stage(stages, "collect",
