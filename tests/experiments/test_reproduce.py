@@ -147,3 +147,22 @@ def test_config_round_trip_and_refusals(tmp_path, capsys):
     bad.write_text("[data]\nepisodes = 2\n")
     assert main(["reproduce", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "episodes" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text, named", [
+    ("scenarios = 5", "scenarios: must be a list of scenario ids, got 5"),
+    ('scenarios = "dlc-80-0.85"', "scenarios: must be a list of scenario ids"),  # not 'd'
+    ('scenarios = [["a"]]', "scenarios: must be a list of scenario ids"),
+    ("[controllers]\nlqr_Q = 5", "[controllers] lqr_Q: must be a list of 4 numbers"),
+    ('[controllers]\nlqr_Q = [1, 2, "x", 4]', "[controllers] lqr_Q: must be a list of 4"),
+    ('[controllers]\npeers = "nmpc"', "[controllers] peers: must be a list"),
+])
+def test_config_values_of_the_wrong_type_are_refused_by_name(tmp_path, capsys, text, named):
+    """Hardening (config values of the wrong type reached a TypeError, exit 1, or a string was
+    iterated character by character): exit 2, one line naming the file and the key."""
+    path = tmp_path / "bad.toml"
+    path.write_text(text + "\n")
+    assert main(["reproduce", "--config", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(path) in err and named in err, err
+    assert not (tmp_path / "out").exists()

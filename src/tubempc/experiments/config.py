@@ -83,6 +83,10 @@ class ControllerConfig:
                 f"peers {self.peers!r}, extra {self.extra!r}")
         require(self.statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
+        require(isinstance(self.lqr_Q, tuple | list) and len(self.lqr_Q) == 4
+                and all(isinstance(q, int | float) and not isinstance(q, bool)
+                        for q in self.lqr_Q), "lqr_Q",
+                f"must be a list of 4 numbers, got {self.lqr_Q!r}")
         object.__setattr__(self, "lqr_Q", tuple(self.lqr_Q))
         LQRWeights(self.lqr_Q, self.lqr_R)
         check_alpha(self.alpha)
@@ -172,6 +176,9 @@ class ReproduceConfig:
         if ":" not in self.plant:  # a module:factory is imported when it is used
             require(self.plant in plant_names(), "plant",
                     f"unknown {self.plant!r}; known: {', '.join(plant_names())}")
+        require(isinstance(self.scenarios, tuple | list)
+                and all(isinstance(s, str) for s in self.scenarios), "scenarios",
+                f"must be a list of scenario ids, got {self.scenarios!r}")
         object.__setattr__(self, "scenarios", tuple(self.scenarios))
         require(len(self.scenarios) >= 1, "scenarios", "needs at least one scenario")
         for sid in self.scenarios:
@@ -220,7 +227,10 @@ def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceCo
             raise InvalidInputError(f"{source}: [{key}] {exc}") from None
         except TypeError as exc:
             raise InvalidInputError(f"{source}: [{key}] {exc}") from None
-    return ReproduceConfig(**parts)
+    try:
+        return ReproduceConfig(**parts)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{source}: {exc}") from None
 
 
 def load_config(path: str | os.PathLike[str]) -> ReproduceConfig:
