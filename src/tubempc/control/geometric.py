@@ -20,11 +20,11 @@ Gains were chosen on the tuning scenarios by the rule in docs/method.md ("Peers"
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from tubempc.control.interface import Command, Observation
+from tubempc.control.interface import Command, FromOptions, Observation
 from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.nominal import NominalSettings, TrackingState
 from tubempc.vehicle.params import VehicleParams, check_positive
@@ -74,7 +74,7 @@ def understeer_gradient(params: VehicleParams) -> float:
 
 
 @dataclass(frozen=True, kw_only=True)
-class GeometricConfig:
+class GeometricConfig(FromOptions):
     """What both trackers share: the nominal settings the loop measures with (Ts, t_pre), the
     vehicle they steer (wheelbase, K_us, steering limit) and the preview they read [steps]."""
 
@@ -90,16 +90,6 @@ class GeometricConfig:
         require(isinstance(self.horizon, int | np.integer) and not isinstance(self.horizon, bool)
                 and self.horizon >= 1, "horizon", f"must be an integer >= 1, got "
                 f"{self.horizon!r}")
-
-    @classmethod
-    def from_options(cls, **options: object) -> GeometricConfig:
-        """A config from keyword options; unknown names are refused by name."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise InvalidInputError(f"{unknown[0]}: unknown option; known: "
-                                    f"{', '.join(sorted(known))}")
-        return cls(**options)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, kw_only=True)

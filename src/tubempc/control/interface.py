@@ -18,7 +18,7 @@ import importlib
 import os
 import sys
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -122,6 +122,21 @@ class MeasuredOn(Protocol):
 
     def measured_on(self) -> Mapping[str, str]:
         """Plant name (`sim.plants` registry) per artefact (a file, for messages)."""
+
+
+class FromOptions:
+    """For a config dataclass: `from_options(**options)`, unknown names refused by name (the
+    controllers' factories take their config's fields as options)."""
+
+    @classmethod
+    def from_options(cls, **options: object) -> Any:
+        """A config from keyword options; unknown names are refused by name."""
+        known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise InvalidInputError(f"{unknown[0]}: unknown option; known: "
+                                    f"{', '.join(sorted(known))}")
+        return cls(**options)
 
 
 ControllerFactory = Callable[..., Controller]

@@ -4,14 +4,14 @@ step's bounds and the fallbacks when the QP is not solved."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tubempc.control.condensed import CondensedQP, MPCSolution, build_condensed_qp
 from tubempc.control.constraint_rows import QPBounds
-from tubempc.control.interface import Command, Diagnostics, Fallback, Observation
+from tubempc.control.interface import Command, Diagnostics, Fallback, FromOptions, Observation
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.qp import SOLVERS, QPStatus
 from tubempc.errors import InvalidInputError, require
@@ -43,7 +43,7 @@ class ConstraintSet:
 
 
 @dataclass(frozen=True)
-class MPCConfig:
+class MPCConfig(FromOptions):
     """Everything a condensed-QP controller is built from; defaults are Table I and ours."""
 
     weights: MPCWeights = field(default_factory=MPCWeights)
@@ -61,15 +61,6 @@ class MPCConfig:
         require(isinstance(self.feedforward, bool), "feedforward",
                 f"must be true or false, got {self.feedforward!r}")
         require(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}, got {self.solver!r}")
-
-    @classmethod
-    def from_options(cls, **options: object) -> MPCConfig:
-        """A config from keyword options; unknown names are refused by name."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        require(not unknown, unknown[0] if unknown else "", f"unknown option; known: "
-                f"{', '.join(sorted(known))}")
-        return cls(**options)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, eq=False)

@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from tubempc.control.interface import Command, Diagnostics, Fallback, Observation
+from tubempc.control.interface import Command, Diagnostics, Fallback, FromOptions, Observation
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.mpc import YAW_RATE_SCALE, ConstraintSet
 from tubempc.control.qp import QPStatus
@@ -42,7 +42,7 @@ _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
 @dataclass(frozen=True, kw_only=True)
-class NMPCConfig:
+class NMPCConfig(FromOptions):
     """The Std MPC's task and weights (`r_scale` on R_u and R_du), IPOPT's iteration limit."""
 
     nominal: NominalSettings = field(default_factory=NominalSettings)
@@ -67,16 +67,6 @@ class NMPCConfig:
         require(self.weights.N_c == self.weights.N_p, "weights",
                 f"the NMPC plans N_c = N_p inputs, got N_p = {self.weights.N_p}, "
                 f"N_c = {self.weights.N_c}")
-
-    @classmethod
-    def from_options(cls, **options: object) -> NMPCConfig:
-        """A config from keyword options; unknown names are refused by name."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise InvalidInputError(f"{unknown[0]}: unknown option; known: "
-                                    f"{', '.join(sorted(known))}")
-        return cls(**options)  # type: ignore[arg-type]
 
 
 def _casadi() -> Any:

@@ -14,12 +14,12 @@ no constraints beyond the actuator's clip.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
 
-from tubempc.control.interface import Command, Observation
+from tubempc.control.interface import Command, FromOptions, Observation
 from tubempc.control.lifting import MPCWeights
 from tubempc.errors import InvalidInputError, NumericalError, require
 from tubempc.vehicle.nominal import N_X, NominalSettings
@@ -30,7 +30,7 @@ N_Y_WEIGHTED = 3  # y = [e_y, e_phi, v_y] (Eq. 17), the first three states
 
 
 @dataclass(frozen=True, kw_only=True)
-class PreviewLQRConfig:
+class PreviewLQRConfig(FromOptions):
     """The nominal model, the Std MPC's weights (`weights.Q0`, `R_u`, `R_du`) times `r_scale`
     on both input weights, and the preview length `horizon` [steps]."""
 
@@ -51,16 +51,6 @@ class PreviewLQRConfig:
         require(isinstance(self.horizon, int | np.integer) and not isinstance(self.horizon, bool)
                 and self.horizon >= 1, "horizon",
                 f"must be an integer >= 1, got {self.horizon!r}")
-
-    @classmethod
-    def from_options(cls, **options: object) -> PreviewLQRConfig:
-        """A config from keyword options; unknown names are refused by name."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise InvalidInputError(f"{unknown[0]}: unknown option; known: "
-                                    f"{', '.join(sorted(known))}")
-        return cls(**options)  # type: ignore[arg-type]
 
 
 def augmented_system(A: np.ndarray, B: np.ndarray, E: np.ndarray, N: int
