@@ -13,3 +13,21 @@ def require(condition: bool, name: str, message: str) -> None:
     """Raise `InvalidInputError` naming `name` unless `condition` holds."""
     if not condition:
         raise InvalidInputError(f"{name}: {message}")
+
+
+def plain(value: object) -> object:
+    """`value` as a Python scalar when it is a NumPy scalar or 0-d array (np.int64(90) -> 90,
+    np.float32(0.5) -> 0.5, np.bool_(True) -> True); anything else unchanged. Applied where the
+    Python API takes numbers, so that a NumPy number is as valid as a Python one."""
+    if type(value).__module__ == "numpy" and getattr(value, "ndim", None) == 0:
+        return value.item()  # type: ignore[attr-defined]
+    return value
+
+
+def check_path(value: object, name: str) -> str:
+    """Validate a file name given to the Python API (a str or os.PathLike), as a str."""
+    import os
+
+    require(isinstance(value, str | os.PathLike), name,
+            f"must be a file name (str or path), got {value!r}")
+    return os.fspath(value)  # type: ignore[arg-type]

@@ -50,8 +50,17 @@ def _synthetic_log():
         "slack": [0.0, 0.0, 0.2, math.nan],
         "fallback": [0, 0, 0, int(Fallback.SHIFTED_PLAN)],
         "qp_status": [0, 0, 0, int(QPStatus.INFEASIBLE)],
-        "tightening_floored": [False, False, True, False],
+        "tightening_floored": [False, False, True, False], "mu": [0.5] * 4,
     })
+
+
+def test_violations_counted_at_the_road_mu_of_each_step():
+    log = _synthetic_log()
+    log["mu"] = [0.5, 1.5, 0.5, 1.5]  # yaw bounds 0.245, 0.736, 0.245, 0.736 rad/s
+    m = episode_metrics(log, controller="std", scenario="x", speed_kmh=72.0, mu=0.5,
+                        corridor=0.5, yaw_rate_factor=1.0)
+    assert m["violation_steps"] == 1  # only step 2 (|e_y| 0.6); |r| 0.3 and 0.5 fit at 1.5
+    assert m["peak_a_y_over_mu_g"] == pytest.approx(2.0 / (0.5 * 9.81))
 
 
 def test_metrics_against_hand_computation():

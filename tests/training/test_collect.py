@@ -31,6 +31,34 @@ def test_episodes_are_drawn_from_the_seed_and_hold_out_the_evaluation_tasks():
                         and abs(sc.mu - mu) < EXCLUSION_MU)
 
 
+def test_friction_profiles_hold_out_the_drop_scenarios_and_leave_the_constant_tasks():
+    """A share of the episodes get a profile from their own stream: the tasks without one are
+    those of profile_share 0, and no profile changes to a mu near an evaluation condition."""
+    env = Envelope(speed_kmh=(75.0, 105.0), kinds=("dlc",))
+    with_profiles = sample_episodes(env, 300, 4)
+    plain = sample_episodes(Envelope(speed_kmh=(75.0, 105.0), kinds=("dlc",),
+                                     profile_share=0.0), 300, 4)
+    changed = [s for s in with_profiles if s.scenario.friction is not None]
+    assert 0.15 < len(changed) / 300 < 0.35
+    assert {s.scenario.friction.kind for s in changed} == {"step", "patch", "ramp"}
+    for a, b in zip(with_profiles, plain, strict=True):
+        assert a.scenario.with_friction(None) == b.scenario
+    for spec in changed:
+        f, sc = spec.scenario.friction, spec.scenario
+        assert 0.3 * sc.path().length <= f.station_m <= 0.7 * sc.path().length
+        for v, mu in ((80.0, 0.3), (100.0, 0.3), (80.0, 0.85), (100.0, 0.85)):
+            assert not (abs(sc.speed_kmh - v) < EXCLUSION_SPEED_KMH
+                        and abs(f.mu - mu) < EXCLUSION_MU)
+
+
+def test_an_episode_on_a_profile_records_the_road_mu_per_step():
+    spec = next(s for s in sample_episodes(Envelope(), 40, 1) if s.scenario.friction
+                is not None and s.scenario.friction.kind == "step")
+    data = run_episodes([spec], 1, progress=False)[0]
+    assert data.mu[0] == spec.scenario.mu
+    assert data.lost_control or data.mu[-1] == spec.scenario.friction.mu
+
+
 def test_steady_gain_matches_the_linear_model_in_steady_state():
     """Independent check: a_y = v r of the nominal model's steady state under constant
     steering (solve A_c x + B_c delta = 0 for v_y, r with the error states dropped); rtol 1e-9."""
@@ -54,7 +82,8 @@ def test_mismatch_recovers_a_known_disturbance_of_the_nominal_model():
     for k in range(T - 1):
         x[k + 1] = m.A_d @ x[k] + m.B_d[:, 0] * u[k] + m.E_d[:, 0] * rho[k] + w[k]
     spec = sample_episodes(Envelope(), 1, 0)[0]
-    data = EpisodeData(spec, x, u, u, v, rho, np.zeros((T, 11, 4)), np.zeros((T, 10)), False)
+    data = EpisodeData(spec, x, np.full(T, spec.scenario.mu), u, u, v, rho,
+                       np.zeros((T, 11, 4)), np.zeros((T, 10)), False)
     np.testing.assert_allclose(one_step_mismatch(data, nominal, params), w[:-1], atol=1e-12)
 
 

@@ -59,6 +59,15 @@ class MPCSolution:
                    response[layout.pred_x].reshape(rows.N_p + 1, N_X), res.z[rows.s],
                    res.status, res.iterations, res.active, res.solve_time_s)
 
+    @classmethod
+    def unsolved(cls, layout: FusedLayout) -> MPCSolution:
+        """No solution (NaN plan, status FAILED): a step whose QP could not be posed (e.g. the
+        network's residual was not finite)."""
+        r = layout.rows
+        return cls(np.full(r.N_c, np.nan), np.full(r.N_c, np.nan),
+                   np.full((r.N_p + 1, N_X), np.nan), np.full(r.n_c, np.nan), QPStatus.FAILED,
+                   0, np.zeros(r.m, dtype=bool), 0.0)
+
 
 @dataclass(frozen=True, eq=False)
 class CondensedQP:

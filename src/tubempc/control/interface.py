@@ -4,7 +4,7 @@ A controller is stateful over an episode (previous plan, filter states, nominal 
 that state itself, and clears it with `reset()`. Per step: `step(Observation) -> Command`.
 `Controller` is the loop's whole contract: a class with `name`, `nominal`, `horizon`, `reset`
 and `step` runs in `simulate`, the metrics, `reproduce` and the sweeps (see
-`examples/own_controller.py`). Two optional capabilities, found by `isinstance`:
+`examples/own_controller.py`). Three optional capabilities, found by `isinstance`:
 `Preparable.prepare(v_lo, v_hi)` builds per-speed data before the first step, and
 `HasTube.tube_at(v_x)` exposes a tube controller's reachable sets (containment metrics, plots),
 and `MeasuredOn.measured_on()` names the plants its measured artefacts (W files, models) came
@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 from tubempc.control.qp import QPStatus
-from tubempc.errors import InvalidInputError
+from tubempc.errors import InvalidInputError, plain
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -38,10 +38,12 @@ class Observation:
 
     x: np.ndarray  # (4,) measured tracking state [e_y (m), e_phi (rad), v_y (m/s), r (rad/s)]
     v_x: float  # [m/s] measured longitudinal speed
-    mu: float  # [-] road friction (known to the controller, as in the paper)
+    mu: float  # [-] road friction as the controller knows it (`sim.friction`: the true mu
+    # under the car, as in the paper, the mu at the start, or an online estimate)
     rho: np.ndarray  # (N_p,) [1/m] path curvature previewed over the horizon
     u_prev: float  # [rad] steering command applied at the previous step
     delta: float  # [rad] actual road-wheel angle the plant reports (lags u_prev: actuator)
+    mu_sigma: float = 0.0  # [-] standard deviation of `mu` (0: known exactly or assumed so)
 
 
 class Fallback(enum.IntEnum):
@@ -195,7 +197,11 @@ def _named(controller: Controller, name: str) -> Controller:
 
 def make_controller(name: str, **options: object) -> Controller:
     """A new controller registered as `name`, or made by the factory `module:function` (a
-    user's controller, imported on demand), built with `options`."""
+    user's controller, imported on demand), built with `options` (NumPy numbers among them
+    become Python ones)."""
+    if not isinstance(name, str):
+        raise InvalidInputError(f"controller: must be a name (str), got {name!r}")
+    options = {key: plain(value) for key, value in options.items()}
     if ":" in name:
         return load_factory(name, "controller")(**options)
     if name not in _REGISTRY:

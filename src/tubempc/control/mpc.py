@@ -15,7 +15,7 @@ from tubempc.control.interface import Command, Diagnostics, Fallback, FromOption
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.qp import SOLVERS, QPStatus
 from tubempc.errors import InvalidInputError, require
-from tubempc.vehicle.nominal import NominalSettings, TrackingState
+from tubempc.vehicle.nominal import N_X, NominalSettings, TrackingState
 from tubempc.vehicle.params import GRAVITY, VehicleParams, check_positive
 from tubempc.vehicle.speed_grid import SPEED_GRID, grid_key
 
@@ -57,6 +57,11 @@ class MPCConfig(FromOptions):
     feedforward: bool = False  # beyond the paper: u, e_phi, v_y relative to the steady state
 
     def __post_init__(self) -> None:
+        for name, kind in (("weights", MPCWeights), ("constraints", ConstraintSet),
+                           ("nominal", NominalSettings), ("params", VehicleParams)):
+            value = getattr(self, name)
+            require(isinstance(value, kind), name,
+                    f"must be a {kind.__name__}, got {type(value).__name__}")
         check_positive(self.speed_grid, "speed_grid")
         require(isinstance(self.feedforward, bool), "feedforward",
                 f"must be true or false, got {self.feedforward!r}")
@@ -195,6 +200,22 @@ class CondensedMPC:
                            int(np.count_nonzero(sol.active)),
                            slack, fallback, x_pred, floored, u_plan)
         return Command(steering, diag)
+
+
+def check_observation(obs: Observation, horizon: int) -> None:
+    """Refuse, naming the field, an observation whose x (4,), v_x, mu, rho (horizon,) or u_prev
+    is misshapen or not finite (NaN or inf); cheap when it is valid (once per step)."""
+    x = np.asarray(obs.x, dtype=np.float64)
+    rho = np.asarray(obs.rho, dtype=np.float64)
+    if x.shape != (N_X,) or rho.shape != (horizon,):
+        raise InvalidInputError(f"observation: x must have shape ({N_X},) and rho "
+                                f"({horizon},), got {x.shape} and {rho.shape}")
+    if math.isfinite(float(x @ x) + float(rho @ rho) + obs.v_x + obs.mu + obs.u_prev):
+        return
+    for name, value in (("x", x), ("v_x", obs.v_x), ("mu", obs.mu), ("rho", rho),
+                        ("u_prev", obs.u_prev)):
+        if not np.isfinite(value).all():
+            raise InvalidInputError(f"observation: {name} must be finite (no NaN or inf)")
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:

@@ -21,6 +21,7 @@ plan, then the held command) and its status is counted the same way.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ from tubempc.vehicle.params import GRAVITY, VehicleParams, check_positive
 N_Z = N_X + 1  # NMPC state: the tracking state and the actual road-wheel angle
 SUBSTEPS = 2  # RK4 sub-steps per control interval
 _ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,8 +90,8 @@ def single_track_rhs(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre
     Fz_f, Fz_r = p.m * GRAVITY * p.l_r / L, p.m * GRAVITY * p.l_f / L
     a_f = ca.atan((v_y + p.l_f * r) / v_x) - delta
     a_r = ca.atan((v_y - p.l_r * r) / v_x)
-    F_f = _magic_formula(ca, a_f, -p.C_f, mu * Fz_f, p.mf_C_y, p.mf_E_y)
-    F_r = _magic_formula(ca, a_r, -p.C_r, mu * Fz_r, p.mf_C_y, p.mf_E_y)
+    F_f = axle_lateral_force(ca, a_f, -p.C_f, mu * Fz_f, p.mf_C_y, p.mf_E_y)
+    F_r = axle_lateral_force(ca, a_r, -p.C_r, mu * Fz_r, p.mf_C_y, p.mf_E_y)
     v_p = v_y + L_pre * r  # lateral velocity of the preview point (body frame)
     s_dot = (v_x * ca.cos(e_phi) - v_p * ca.sin(e_phi)) / (1 - rho * e_y)
     return ca.vertcat(v_x * ca.sin(e_phi) + v_p * ca.cos(e_phi),
@@ -109,8 +111,10 @@ def _rk4(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre: Any, p: Ve
     return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _magic_formula(ca: Any, alpha: Any, K: float, D: Any, C: float, E: float) -> Any:
-    """Axle lateral force [N]: -D sin(C atan(B a - E (B a - atan(B a)))), B = K / (C D)."""
+def axle_lateral_force(ca: Any, alpha: Any, K: float, D: Any, C: float, E: float) -> Any:
+    """Axle lateral force [N]: -D sin(C atan(B a - E (B a - atan(B a)))), B = K / (C D), at
+    slip angle a [rad] (positive: the axle's velocity points left of the wheel), stiffness K
+    [N/rad], peak D [N]; `ca` is CasADi or NumPy (both broadcast)."""
     Ba = K / (C * D) * alpha
     return -D * ca.sin(C * ca.atan(Ba - E * (Ba - ca.atan(Ba))))
 
@@ -206,7 +210,11 @@ class NMPC:
         if self._lam_x is not None:
             kwargs.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
         t0 = time.perf_counter()
-        sol = self._solver(**kwargs)
+        try:
+            sol = self._solver(**kwargs)
+        except RuntimeError as exc:  # a solver error is a failed solve, not an exception
+            _log.debug("IPOPT raised %r", exc)
+            return self._fall_back(obs, time.perf_counter() - t0, 0)
         solve_time = time.perf_counter() - t0
         stats = self._solver.stats()
         solved = bool(stats.get("success")) or stats.get("return_status") in _ACCEPTED

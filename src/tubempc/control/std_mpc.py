@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from tubempc.control.interface import Command, Fallback, Observation
-from tubempc.control.mpc import CondensedMPC, MPCConfig
+from tubempc.control.mpc import CondensedMPC, MPCConfig, check_observation
 
 
 class StdMPC(CondensedMPC):
@@ -13,6 +13,7 @@ class StdMPC(CondensedMPC):
 
     def step(self, obs: Observation) -> Command:
         """Solve the condensed QP at the measured state; hold the last command on failure."""
+        check_observation(obs, self.horizon)
         point = self.point_at(obs.v_x)
         sol = point.qp.solve(obs.x, obs.u_prev, None, obs.rho, self.bounds(obs, point),
                              self.config.solver)

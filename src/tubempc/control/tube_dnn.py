@@ -22,10 +22,10 @@ from tubempc.control.condensed import MPCSolution
 from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.interface import Command, Fallback, Observation
 from tubempc.control.ltv import solve_ltv
-from tubempc.control.mpc import SpeedPoint
+from tubempc.control.mpc import SpeedPoint, check_observation
 from tubempc.control.qp import QPStatus
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
-from tubempc.errors import InvalidInputError, require
+from tubempc.errors import InvalidInputError, check_path, require
 from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
@@ -96,21 +96,22 @@ class TubeDNNMPC(TubeMPC):
         super().reset()
         self._w_f = None
 
-    def residual_sequence(self, obs: Observation) -> np.ndarray:
-        """W_f(k) (N_p, 4): the filtered network residual along the shifted previous plan."""
+    def residual_sequence(self, obs: Observation) -> np.ndarray | None:
+        """W_f(k) (N_p, 4): the filtered network residual along the shifted previous plan;
+        None if the network's output is not finite (NaN or inf: a fault), and then the filter
+        is put at rest."""
+        check_observation(obs, self.horizon)
         plan = self._plan
         x = np.asarray(obs.x, dtype=np.float64)
         u_prev, v_x, mu = float(obs.u_prev), float(obs.v_x), float(obs.mu)
-        if not (x.shape == (N_X,) and math.isfinite(x @ x + u_prev + v_x + mu)):
-            raise InvalidInputError(f"observation: x (4,), u_prev, v_x and mu must be finite, "
-                                    f"got x={obs.x!r}, u_prev={u_prev}, v_x={v_x}, mu={mu}")
         act = self.actuator_preview(obs)
-        self._w_f = residual_sequence_kernel(  # = the plain composition (tested)
+        w_f = residual_sequence_kernel(  # = the plain composition (tested)
             x, _EMPTY_ROWS if plan is None else plan.x_pred, _NO_PLAN_U if plan is None
             else plan.u, self._plan_age + 1, u_prev, v_x, mu,
             _EMPTY_ROWS if self._w_f is None else self._w_f, self.config.alpha, *self._layers,
             self._xi32, *((0.0, _NO_PLAN_U, 1.0, 1.0, 1.0) if act is None else
                           (act.delta, act.rho, act.Ts, act.tau, act.rate_max)))
+        self._w_f = w_f if np.isfinite(w_f).all() else None
         return self._w_f
 
     def actuator_preview(self, obs: Observation) -> ActuatorPreview | None:
@@ -129,15 +130,22 @@ class TubeDNNMPC(TubeMPC):
 
     def step(self, obs: Observation) -> Command:
         """One Tube-DNN-MPC step: the paper's (the residual along the shifted plan, one solve),
-        or with `iterations` > 1 the consistent residual."""
+        or with `iterations` > 1 the consistent residual. A non-finite network output poses
+        no QP: the step falls back (`fall_back`, status FAILED)."""
         if self.config.iterations == 1:  # the paper's step
-            return self.solve_tube(obs, self.residual_sequence(obs))
+            w_f = self.residual_sequence(obs)
+            if w_f is None:
+                point = self.point_at(obs.v_x)
+                return self.fall_back(obs, point, MPCSolution.unsolved(point.qp.layout))
+            return self.solve_tube(obs, w_f)
         return self.iterate(obs)
 
     def iterate(self, obs: Observation) -> Command:
         """Up to `iterations` solves: the network re-evaluated along each new plan (features
         from the shifted previous plan first), the filter from the same W_f(k-1), until the
-        planned inputs move less than `tolerance`; the last solved iterate is applied."""
+        planned inputs move less than `tolerance`; the last solved iterate is applied (a
+        non-finite network output ends the iterations as a failed solve does)."""
+        check_observation(obs, self.horizon)
         cfg = self.config
         point = self.point_at(obs.v_x)
         bounds = self.bounds(obs, point)
@@ -149,7 +157,9 @@ class TubeDNNMPC(TubeMPC):
             xi = horizon_features(obs.x, ref_x, ref_u, age, obs.u_prev, obs.v_x, obs.mu,
                                   cfg.weights.N_p, self.actuator_preview(obs))
             w_f = filter_horizon(previous, cfg.model.predict32(xi), cfg.alpha)
-            new = self.solve_with(point, obs, xi, w_f, bounds)
+            healthy = bool(np.isfinite(w_f).all())  # the network's output: no NaN or inf
+            new = (self.solve_with(point, obs, xi, w_f, bounds) if healthy
+                   else MPCSolution.unsolved(point.qp.layout))
             if new.status != QPStatus.SOLVED:
                 break  # keep the last solved iterate (or fall back if there is none)
             moved = math.inf if sol is None else float(np.abs(new.u - sol.u).max())
@@ -158,12 +168,8 @@ class TubeDNNMPC(TubeMPC):
                 break
             ref_x, ref_u, age = new.x_pred, new.u, 0  # features along the new plan
         if sol is None:
-            self._w_f = w_f
-            K = point.tube.K  # type: ignore[union-attr]
-            feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max,
-                                     self.params.delta_max))
-            return self.solve_or_fall_back(new, obs, feedback, Fallback.FEEDBACK, K,
-                                           bounds.floored)
+            self._w_f = w_f if healthy else None  # a faulty output: the filter restarts
+            return self.fall_back(obs, point, new)
         return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
                                        bounds.floored)
 
@@ -198,6 +204,8 @@ class LinearisedTubeDNNMPC(TubeDNNMPC):
         A_i = A_d + (1 - alpha) dw/dx, B_i = B_d + (1 - alpha) dw/du."""
         gain = 1.0 - self.config.alpha
         J = self.config.model.jacobian(xi, _PLANNED_INPUTS, float32=True)  # (N_p, 4, 5)
+        if not np.isfinite(J).all():  # an overflowing network: no QP to pose
+            return MPCSolution.unsolved(point.qp.layout)
         J_x, J_u = gain * J[:, :, :N_X], gain * J[:, :, N_X]
         Lf = point.qp.lifted
         A_seq = Lf.Acal[:N_X] + J_x  # Acal's first block is A_d
@@ -229,11 +237,16 @@ def make_tube_dnn_ltv(model_file: str | Path | None = None, alpha: float | None 
 
 def _config(model_file: str | Path | None, alpha: float | None,
             options: dict[str, object]) -> TubeDNNConfig:
-    path = default_model_path() if model_file is None else Path(model_file)
+    path = (default_model_path() if model_file is None
+            else Path(check_path(model_file, "model_file")))
     # The settings the model must match (unknown option names are refused by from_options).
     nominal = options.get("nominal", NominalSettings())
     params = options.get("params", VehicleParams())
-    model = load_model(path, nominal, params)  # type: ignore[arg-type]
+    require(isinstance(nominal, NominalSettings), "nominal",
+            f"must be a NominalSettings, got {type(nominal).__name__}")
+    require(isinstance(params, VehicleParams), "params",
+            f"must be a VehicleParams, got {type(params).__name__}")
+    model = load_model(path, nominal, params)
     bound = w_err_of(model, f"model file {str(path)!r}")
     if alpha is None:
         alpha = float(bound.provenance.get("alpha", DEFAULT_ALPHA))  # type: ignore[arg-type]

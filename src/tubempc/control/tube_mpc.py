@@ -20,12 +20,19 @@ from tubempc.control.bound import (
     default_w_phys_path,
     load_bound,
 )
+from tubempc.control.condensed import MPCSolution
 from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.interface import Command, Fallback, Observation
-from tubempc.control.mpc import CONSTRAINED_STATES, CondensedMPC, MPCConfig, SpeedPoint
+from tubempc.control.mpc import (
+    CONSTRAINED_STATES,
+    CondensedMPC,
+    MPCConfig,
+    SpeedPoint,
+    check_observation,
+)
 from tubempc.control.qp import QPStatus
 from tubempc.control.tube import LQRWeights, Tube, build_tube
-from tubempc.errors import require
+from tubempc.errors import check_path, require
 
 DEFAULT_STATISTIC = "q90"  # chosen on the tuning scenarios (docs/method.md)
 
@@ -42,6 +49,10 @@ class TubeMPCConfig(MPCConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        require(isinstance(self.bound, DisturbanceBound), "bound",
+                f"must be a DisturbanceBound, got {type(self.bound).__name__}")
+        require(isinstance(self.lqr, LQRWeights), "lqr",
+                f"must be LQRWeights, got {type(self.lqr).__name__}")
         require(self.statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
         require(0.0 < self.min_authority < 1.0, "min_authority",
@@ -105,24 +116,31 @@ class TubeMPC(CondensedMPC):
 
     def step(self, obs: Observation) -> Command:
         """One Tube-MPC step (no residual)."""
+        check_observation(obs, self.horizon)
         return self.solve_tube(obs, None)
 
     def solve_tube(self, obs: Observation, w: np.ndarray | None) -> Command:
         """Solve the tightened QP from x_bar_k = x_k with the residual sequence `w` (N_p, 4)
-        or None; on failure the shifted plan plus K (x_k - x_bar_{k|k-1}), then u = K x_k."""
+        or None; on failure `fall_back`."""
         point = self.point_at(obs.v_x)
         bounds = self.bounds(obs, point)
         sol = point.qp.solve(obs.x, obs.u_prev, w, obs.rho, bounds, self.config.solver)
         if sol.status == QPStatus.SOLVED:  # the feedback fallback is not needed
             return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
                                            bounds.floored)
+        return self.fall_back(obs, point, sol)
+
+    def fall_back(self, obs: Observation, point: SpeedPoint, sol: MPCSolution) -> Command:
+        """The command of a step without a solution `sol` (its status recorded): the shifted
+        plan plus K (x_k - x_bar_{k|k-1}) while one lasts, then u = K x_k, clipped."""
         K = point.tube.K  # type: ignore[union-attr]
         feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max, self.params.delta_max))
-        return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, K, bounds.floored)
+        return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, K, point.floored)
 
 
 def make_tube_mpc(w_phys_file: str | Path | None = None, **options: object) -> TubeMPC:
     """Factory for the registry: W_phys from `w_phys_file` (default: the packaged file);
     other options are `TubeMPCConfig` fields (e.g. `statistic`, `lqr`)."""
-    path = default_w_phys_path() if w_phys_file is None else Path(w_phys_file)
+    path = (default_w_phys_path() if w_phys_file is None
+            else Path(check_path(w_phys_file, "w_phys_file")))
     return TubeMPC(TubeMPCConfig.from_options(bound=load_bound(path), **options))

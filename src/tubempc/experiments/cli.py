@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -16,6 +19,7 @@ from tubempc.errors import InvalidInputError
 from tubempc.learning.features import FEATURE_SETS
 from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import scenarios
+from tubempc.training.checkpoint import EVERY_EPOCHS, EVERY_SECONDS
 
 if TYPE_CHECKING:
     from tubempc.training.collect import PlantSpec
@@ -79,7 +83,19 @@ def _plant_params(pairs: Sequence[str] | None) -> VehicleParams | None:
             overrides[key] = float(text)
         except ValueError:
             raise InvalidInputError(f"--plant-param {key}: not a number: {text!r}") from None
-    return VehicleParams().with_overrides(overrides)
+    try:
+        return VehicleParams().with_overrides(overrides)
+    except InvalidInputError as exc:  # "m: must be positive" -> "--plant-param m: ..."
+        raise InvalidInputError(f"--plant-param {exc}") from None
+
+
+SCENARIO_FLAGS = {"speed_kmh": "--speed-kmh", "mu": "--mu", "severity": "--severity"}
+
+
+def _flag_named(exc: InvalidInputError, flags: dict[str, str]) -> InvalidInputError:
+    """`exc` with the field it names ("speed_kmh: ...") replaced by its flag."""
+    name, sep, rest = str(exc).partition(": ")
+    return InvalidInputError(f"{flags[name]}: {rest}") if sep and name in flags else exc
 
 
 def _metrics_table(m: dict[str, object]) -> str:
@@ -102,11 +118,19 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     )
     from tubempc.experiments.plots import tracking_figure, tube_figure
     from tubempc.sim.closed_loop import simulate
+    from tubempc.sim.envelope import outside_built_for
     from tubempc.sim.plants import make_plant
     from tubempc.sim.scenarios import get_scenario
 
-    task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu,
-                                                      severity=args.severity)
+    from tubempc.sim.friction import parse_mu_profile
+
+    try:
+        task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu,
+                                                          severity=args.severity)
+    except InvalidInputError as exc:  # name the flag, not the field it became
+        raise _flag_named(exc, SCENARIO_FLAGS) from None
+    if args.mu_profile is not None:
+        task = task.with_friction(parse_mu_profile(args.mu_profile))
     options: dict[str, object] = {}  # the factory refuses an option it does not take, by name
     if args.model is not None:
         options["model_file"] = args.model
@@ -124,7 +148,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out) if args.out is not None else None
     json_path = (check_output_file(args.json, "--json", (args.model, args.w_phys))
                  if args.json is not None else None)
-    result = simulate(controller, task, plant=plant)
+    warning = outside_built_for(task)
+    if warning is not None:
+        log.warning(warning)
+    result = simulate(controller, task, plant=plant, mu_knowledge=args.mu_knowledge)
     metrics = dict(result.metrics, seed=args.seed)
     print(_metrics_table(metrics))
     files: dict[Path, object] = {}
@@ -188,6 +215,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.learning.config import TrainingConfig
     from tubempc.learning.model_file import save_model
     from tubempc.sim.plants import make_plant
+    from tubempc.training.checkpoint import Checkpointing
     from tubempc.training.dataset import load_dataset
     from tubempc.training.pipeline import train_model
     from tubempc.vehicle.nominal import NominalSettings
@@ -202,8 +230,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
                                 f"not {args.plant!r} (--plant)")
     config = TrainingConfig(epochs=args.epochs, seed=args.seed, patience=args.patience,
                             features=args.features)
-    model, report = train_model(ds, config, nominal, params)
+    checkpoint = Checkpointing(out.with_name(out.name + ".checkpoint"), args.checkpoint_every,
+                               args.checkpoint_seconds)
+    model, report = train_model(ds, config, nominal, params, checkpoint=checkpoint)
     write_all_atomic({out: lambda tmp: save_model(tmp, model)})
+    checkpoint.remove()
     print(training_report_table(report))
     log.info("wrote %s", out)
     return 0
@@ -338,6 +369,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--severity", type=_float_arg("--severity"), default=None,
                      help="share of the measured steady limit the path asks for, 0.3-1.5 "
                           "(default: the scenario's)")
+    sim.add_argument("--mu-profile", default=None, metavar="SPEC",
+                     help="friction along the path: constant, step:MU[@S], patch:MU[@S]+LEN or "
+                          "ramp:MU[@S]+LEN (S station in m or mid, LEN in m; default: the "
+                          "scenario's)")
+    sim.add_argument("--mu-knowledge", choices=("oracle", "stale", "estimated"),
+                     default="oracle", help="what the controller is told of mu: the true one, "
+                                            "the one at the start, or an online estimate")
     sim.add_argument("--model", default=None, help="model file (tube-dnn)")
     sim.add_argument("--w-phys", default=None, help="W_phys file (tube)")
     sim.add_argument("--seed", type=int, default=0, help="recorded; the loop is deterministic")
@@ -370,6 +408,13 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--features", choices=tuple(FEATURE_SETS), default="paper",
                      help="network inputs: the paper's Eq. 7, or with the actual steering "
                           "angle and the previewed curvature (default: %(default)s)")
+    trn.add_argument("--checkpoint-every", type=_int_arg("--checkpoint-every", 1),
+                     default=EVERY_EPOCHS, metavar="EPOCHS",
+                     help="write OUT.checkpoint at least every this many epochs; a rerun "
+                          "resumes from it to the same model (default: %(default)s)")
+    trn.add_argument("--checkpoint-seconds", type=_int_arg("--checkpoint-seconds", 1),
+                     default=int(EVERY_SECONDS), metavar="S",
+                     help="... and at least every S seconds (default: %(default)s)")
     trn.set_defaults(func=_cmd_train)
     rep = sub.add_parser("reproduce", help="the paper's experiments end to end (cached)")
     rep.add_argument("--out", default="reproduction", help="output folder (default: %(default)s)")
@@ -418,19 +463,60 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `tubempc` console script."""
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
-        args = build_parser().parse_args(argv)
-        if args.command is None:
-            raise InvalidInputError("missing command; see 'tubempc --help'")
-        return args.func(args)
+        with _sigterm_as_interrupt():
+            args = build_parser().parse_args(argv)
+            if args.command is None:
+                raise InvalidInputError("missing command; see 'tubempc --help'")
+            return args.func(args)
     except InvalidInputError as exc:
-        print(f"tubempc: error: {exc}", file=sys.stderr)
+        print(f"tubempc: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("tubempc: interrupted", file=sys.stderr)
         return 1
     except Exception as exc:  # noqa: BLE001 - one line for the user, no traceback
-        print(f"tubempc: failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        if _caused_by_interrupt(exc):  # numba: "CPUDispatcher(...) returned a result with an
+            print("tubempc: interrupted", file=sys.stderr)  # exception set", from a Ctrl-C
+            return 1
+        print(f"tubempc: failed: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    """The exception's message on one line (a quoted file's text may hold newlines)."""
+    return " ".join(str(exc).split())
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in `exc`'s chain of causes (a compiled function that
+    was running when Ctrl-C arrived raises SystemError from it)."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, KeyboardInterrupt):
+            return True
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return False
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM unwinds like Ctrl-C while the command runs (temporary files are removed,
+    worker processes stopped) instead of killing the process where it stands; the previous
+    handler is restored after. Only the main thread can set handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 if __name__ == "__main__":

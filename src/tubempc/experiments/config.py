@@ -18,11 +18,13 @@ from tubempc.control.tube import LQRWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import read_toml
+from tubempc.experiments.friction import FrictionConfig
 from tubempc.experiments.severity import CURVE_CONDITIONS, CURVE_SEVERITIES
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.sim.plants import DEFAULT_PLANT, plant_names
 from tubempc.sim.scenarios import (
+    DROP_SCENARIOS,
     EVALUATION_SCENARIOS,
     MATCHED_SCENARIOS,
     SEVERITY_RANGE,
@@ -168,6 +170,7 @@ class ReproduceConfig:
     scenarios: tuple[str, ...] = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS)
     ablation: AblationConfig = field(default_factory=AblationConfig)
     severity: SeverityConfig = field(default_factory=SeverityConfig)
+    friction: FrictionConfig = field(default_factory=FrictionConfig)
     plant: str = DEFAULT_PLANT  # where data, W_phys and the closed loops run (`tubempc plants`)
 
     def __post_init__(self) -> None:
@@ -194,13 +197,14 @@ def quick_config() -> ReproduceConfig:
     return ReproduceConfig(DataConfig(episodes=12, w_phys_episodes=6),
                            TrainingConfig(epochs=4),
                            severity=SeverityConfig(CURVE_CONDITIONS[:2], (0.8, 1.2)),
+                           friction=FrictionConfig(DROP_SCENARIOS[:1]),
                            ablation=AblationConfig(retrain_epochs=4, patience=2, dagger_rounds=1,
                                                    dagger_episodes=3, alphas=(0.5,),
                                                    tuning_scenarios=1))
 
 
 _SECTIONS = {"data": DataConfig, "train": TrainingConfig, "controllers": ControllerConfig,
-             "ablation": AblationConfig, "severity": SeverityConfig}
+             "ablation": AblationConfig, "severity": SeverityConfig, "friction": FrictionConfig}
 
 
 def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceConfig:

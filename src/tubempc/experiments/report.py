@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from matplotlib.figure import Figure
 
 from tubempc.experiments.config import ReproduceConfig
+from tubempc.experiments.friction import friction_markdown
 from tubempc.experiments.plots import tracking_figure
 from tubempc.sim.closed_loop import SimResult
 from tubempc.sim.scenarios import get_scenario
@@ -146,6 +147,7 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     lines += _claims(doc)
     lines += _peers_markdown(doc)
     lines += _severity_markdown(doc)
+    lines += friction_markdown(doc)
     lines += _envelope_markdown(doc)
     lines += _evidence(doc)
     if "ablation" in doc:

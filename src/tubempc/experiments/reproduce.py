@@ -24,6 +24,7 @@ from tubempc.control.bound import load_bound, save_bound
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import json_writer, write_all_atomic
 from tubempc.experiments.config import ReproduceConfig, config_to_toml
+from tubempc.experiments.friction import friction_study, network_under_wrong_mu
 from tubempc.experiments.report import (
     CONTROLLERS,
     PAPER,
@@ -74,6 +75,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     from tubempc.control import make_controller
     from tubempc.control.bound import w_err_of
     from tubempc.learning.model_file import load_model, save_model
+    from tubempc.training.checkpoint import Checkpointing
     from tubempc.training.collect import PlantSpec, plant_record
     from tubempc.training.dataset import (
         collect_dataset,
@@ -106,7 +108,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         else:
             log.info("stage %s: done (%.1f s)", name, s)
 
-    log.info("stage 1/5: collect %d episodes on %s", data_cfg.episodes, plant.name)
+    log.info("stage 1/6: collect %d episodes on %s", data_cfg.episodes, plant.name)
     data_path, s, c = cached_stage(stages, "collect",
                                    stage_key("collect", data_cfg.episodes, data_cfg.seed,
                                              plant.name, code), ".npz",
@@ -115,7 +117,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                                  workers=data_cfg.workers, progress=progress, plant=plant),
                                  tmp), force)
     note("collect", s, c)
-    log.info("stage 2/5: W_phys from %d episodes", data_cfg.w_phys_episodes)
+    log.info("stage 2/6: W_phys from %d episodes", data_cfg.w_phys_episodes)
     from tubempc.training.collect import Envelope, measure_w_phys
     w_phys_path, s, c = cached_stage(stages, "bound", stage_key("bound", data_cfg.w_phys_episodes,
                                                      data_cfg.w_phys_seed, plant.name, code),
@@ -126,17 +128,21 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                                force)
     note("bound", s, c)
     dataset = load_dataset(data_path, nominal, params)
-    log.info("stage 3/5: train (%d epochs)", config.train.epochs)
+    log.info("stage 3/6: train (%d epochs)", config.train.epochs)
+
+    train_key = stage_key("train", asdict(config.train), ctrl_cfg.alpha, ctrl_cfg.statistic,
+                          dataset.content_hash, code)
+    # an interrupted training resumes from here (to the same model); removed once it is saved
+    checkpoint = Checkpointing(stages / f"train-{train_key[:16]}.checkpoint")
 
     def train(tmp: str) -> None:
         model, _ = train_model(dataset, config.train, nominal, params, alpha=ctrl_cfg.alpha,
-                               statistic=ctrl_cfg.statistic, progress=progress)
+                               statistic=ctrl_cfg.statistic, progress=progress,
+                               checkpoint=checkpoint)
         save_model(tmp, model)
 
-    model_path, s, c = cached_stage(stages, "train", stage_key("train", asdict(config.train),
-                                                    ctrl_cfg.alpha, ctrl_cfg.statistic,
-                                                    dataset.content_hash, code),
-                              ".safetensors", train, force)
+    model_path, s, c = cached_stage(stages, "train", train_key, ".safetensors", train, force)
+    checkpoint.remove()
     note("train", s, c)
     model = load_model(model_path, nominal, params)
     box = feature_box(dataset)
@@ -154,7 +160,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     results: dict[str, dict[str, SimResult]] = {}
     for n, (scenario, ctrl) in enumerate((s_, c_) for s_ in config.scenarios
                                          for c_ in controllers):
-        log.info("stage 4/5: simulate %s on %s (%d/%d)", ctrl, scenario, n + 1,
+        log.info("stage 4/6: simulate %s on %s (%d/%d)", ctrl, scenario, n + 1,
                  len(config.scenarios) * len(controllers))
 
         def run(tmp: str, ctrl: str = ctrl, scenario: str = scenario) -> None:
@@ -168,7 +174,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         note("simulate", s, c)
         results.setdefault(scenario, {})[ctrl] = _load_result(path, ctrl, scenario)
 
-    log.info("stage 5/5: severity curves (%d conditions x %d severities x %d controllers)",
+    log.info("stage 5/6: severity curves (%d conditions x %d severities x %d controllers)",
              len(config.severity.conditions), len(config.severity.severities), len(controllers))
     curve_controllers = {c: options.get(c, {}) for c in controllers}
 
@@ -183,6 +189,22 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                                      ".json", curves, force)
     note("severity", s, c)
     curve_doc = json.loads(curves_path.read_text())
+    log.info("stage 6/6: friction (%d scenarios x %d controllers x %d knowledge)",
+             len(config.friction.scenarios), len(controllers), len(config.friction.knowledge))
+
+    def friction(tmp: str) -> None:
+        doc = {"closed_loop": friction_study(curve_controllers, plant, config.friction,
+                                             data_cfg.workers),
+               "network": network_under_wrong_mu(model, dataset),
+               "scenarios": {sid: get_scenario(sid).describe()
+                             for sid in config.friction.scenarios}}
+        Path(tmp).write_text(json.dumps(doc))
+
+    friction_path, s, c = cached_stage(stages, "friction",
+                                       stage_key("friction", asdict(config.friction),
+                                                 asdict(ctrl_cfg), upstream, plant.name, code),
+                                       ".json", friction, force)
+    note("friction", s, c)
     log.info("report")
 
     w_err = w_err_of(model, str(model_path))
@@ -199,6 +221,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         "plant": plant_record(plant),
         "severity_curves": curve_doc,
         "peers": peers_summary(results, curve_doc, ctrl_cfg.peers),
+        "friction": json.loads(friction_path.read_text()),
         "envelope": dataset.meta["envelope"],
         "envelope_exceedance": {sc: {c: envelope_exceedance(r.log, box) for c, r in by.items()}
                                 for sc, by in results.items()},
@@ -214,7 +237,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     if ablation:
         from tubempc.experiments.ablation import Inputs, run_ablation
 
-        log.info("stage 6/6: ablation")
+        log.info("stage 7/7: ablation")
         # ablation.py defines its artefacts, so its source joins the code in their keys
         ablation_code = stage_key(code, file_hash(Path(inspect.getfile(run_ablation))))
         doc.update(run_ablation(Inputs(stages, ablation_code, config, data_path, model_path,

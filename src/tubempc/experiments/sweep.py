@@ -43,6 +43,7 @@ from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import read_toml, write_all_atomic
 from tubempc.experiments.stages import code_fingerprint
 from tubempc.sim.closed_loop import simulate
+from tubempc.sim.friction import check_knowledge, parse_mu_profile
 from tubempc.sim.plants import make_plant
 from tubempc.sim.scenarios import SEVERITY_RANGE, get_scenario
 from tubempc.vehicle.nominal import NominalSettings
@@ -59,7 +60,7 @@ STRUCTURED_OPTIONS = {"lqr": LQRWeights, "weights": MPCWeights, "nominal": Nomin
                       "constraints": ConstraintSet}
 TIMING_KEYS = ("step_time_mean_ms", "step_time_p50_ms", "step_time_p99_ms")
 GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity", "seeds",
-             "duration_s", "case"}
+             "duration_s", "case", "mu_profile", "mu_knowledge"}
 CONTROLLER_CACHE = 16  # controllers kept per worker (their QPs and tubes are reused)
 MIN_DURATION = 1.0  # [s] shortest closed loop a case may ask for
 
@@ -80,6 +81,8 @@ class Case:
     severity: float | None
     seed: int
     duration_s: float | None  # None: the scenario's
+    mu_profile: str | None = None  # `--mu-profile` spec; None: the scenario's profile
+    mu_knowledge: str = "oracle"  # what the controller is told of mu (`sim.friction`)
 
     def key(self, code: str) -> str:
         """case_id: SHA-256 of the fields, the content of the files its options name and of
@@ -181,17 +184,21 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
     axes = {k: _numbers(doc[k], k) if k in doc else [None]
             for k in ("speed_kmh", "mu", "severity")}
     seeds = _numbers(doc.get("seeds", [0]), "seeds", integer=True)
+    profiles = _strings(doc.get("mu_profile", [None]), "mu_profile")
+    knowledge = _strings(doc.get("mu_knowledge", ["oracle"]), "mu_knowledge")
     duration = doc.get("duration_s")
     require(duration is None or (isinstance(duration, int | float)
                                  and not isinstance(duration, bool) and duration >= MIN_DURATION),
             "duration_s", f"must be a number >= {MIN_DURATION} s, got {duration!r}")
-    combos = [dict(controller=c, plant=p, scenario=s, speed_kmh=v, mu=m, severity=f, seed=n)
-              for c, p, s, v, m, f, n in itertools.product(
+    combos = [dict(controller=c, plant=p, scenario=s, speed_kmh=v, mu=m, severity=f, seed=n,
+                   mu_profile=fp, mu_knowledge=kn)
+              for c, p, s, v, m, f, n, fp, kn in itertools.product(
                   controllers, plants, scenarios, axes["speed_kmh"], axes["mu"],
-                  axes["severity"], seeds)]
+                  axes["severity"], seeds, profiles, knowledge)]
     for extra in doc.get("case", []):
         require(isinstance(extra, dict), "case", f"must be tables, got {extra!r}")
-        known = {"controller", "plant", "scenario", "speed_kmh", "mu", "severity", "seed"}
+        known = {"controller", "plant", "scenario", "speed_kmh", "mu", "severity", "seed",
+                 "mu_profile", "mu_knowledge"}
         bad = sorted(set(extra) - known)
         require(not bad, "case", f"unknown key {bad[0]!r}" if bad else "")
         require("controller" in extra and "scenario" in extra, "case",
@@ -202,8 +209,12 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
             v = extra.get(axis)
             require(v is None or (isinstance(v, int | float) and not isinstance(v, bool)),
                     "case", f"{axis} must be a number, got {v!r}")
+        for axis in ("mu_profile", "mu_knowledge"):
+            require(extra.get(axis) is None or isinstance(extra[axis], str), "case",
+                    f"{axis} must be a string, got {extra.get(axis)!r}")
         combos.append({"plant": next(iter(plants)), "speed_kmh": None, "mu": None,
-                       "severity": None, "seed": seeds[0], **extra})
+                       "severity": None, "seed": seeds[0], "mu_profile": None,
+                       "mu_knowledge": "oracle", **extra})
     out = []
     for c in combos:
         require(c["controller"] in controllers, "case", f"unknown controller {c['controller']!r}")
@@ -217,12 +228,21 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
         case = Case(c["controller"], name, encode_options(filled), c["plant"],
                     plant_name, json.dumps(params, sort_keys=True), c["scenario"],
                     c["speed_kmh"], c["mu"], c["severity"], int(c["seed"]),
-                    None if duration is None else float(duration))
+                    None if duration is None else float(duration), c["mu_profile"],
+                    check_knowledge(c["mu_knowledge"]))
         task(case)  # the scenario overrides are valid
         out.append(case)
     require(len({asdict(c).__repr__() for c in out}) == len(out), "grid",
             "lists a case twice")
     return out
+
+
+def _strings(value: object, name: str) -> list[Any]:
+    """A non-empty list of strings (None: the default a missing key stands for)."""
+    require(isinstance(value, list) and len(value) > 0
+            and all(v is None or isinstance(v, str) for v in value), name,
+            f"must be a non-empty list of strings, got {value!r}")
+    return list(value)  # type: ignore[arg-type]
 
 
 def load_grid(path: str | os.PathLike[str]) -> list[Case]:
@@ -236,8 +256,11 @@ def task(case: Case):  # noqa: ANN201 - a Scenario
     lo, hi = SEVERITY_RANGE
     require(case.severity is None or lo <= case.severity <= hi, "severity",
             f"must lie in [{lo}, {hi}], got {case.severity}")
-    return get_scenario(case.scenario).with_overrides(speed_kmh=case.speed_kmh, mu=case.mu,
-                                                      severity=case.severity)
+    scenario = get_scenario(case.scenario).with_overrides(speed_kmh=case.speed_kmh, mu=case.mu,
+                                                          severity=case.severity)
+    if case.mu_profile is not None:
+        scenario = scenario.with_friction(parse_mu_profile(case.mu_profile))
+    return scenario
 
 
 # --- running one case ------------------------------------------------------------------------
@@ -296,7 +319,7 @@ def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
                        else None)
     try:
         metrics = simulate(_controller(case, options), task(case), plant=plant,
-                           duration=case.duration_s).metrics
+                           duration=case.duration_s, mu_knowledge=case.mu_knowledge).metrics
     except Exception as exc:  # noqa: BLE001 - a case that fails is a row that says why
         metrics = {"error": f"{type(exc).__name__}: {exc}"}
     # the metrics' speed, mu and severity are the resolved ones; the labels name the rest
@@ -482,6 +505,8 @@ def results_table(out: Path) -> pd.DataFrame:
         df = df[df["case_id"].isin(set(json.loads((out / GRID_IDS).read_text())))]
     if "error" not in df:
         df["error"] = None
+    for column, default in (("mu_profile", "constant"), ("mu_knowledge", "oracle")):
+        df[column] = df[column].fillna(default) if column in df else default  # older stores
     return df.reset_index(drop=True)
 
 
@@ -504,7 +529,7 @@ def write_outputs(out: Path) -> None:
     write_all_atomic(files)
 
 
-CONDITION = ["plant", "scenario", "speed_kmh", "mu", "severity"]
+CONDITION = ["plant", "scenario", "speed_kmh", "mu", "severity", "mu_profile", "mu_knowledge"]
 
 
 def summary_markdown(table: pd.DataFrame) -> str:
@@ -514,25 +539,39 @@ def summary_markdown(table: pd.DataFrame) -> str:
     g = df.groupby(["controller", *CONDITION], dropna=False)
     lines = ["# Sweep summary", "", f"{len(table)} cases ({len(failed)} failed); errors in cm, "
              "mean +- sd over seeds.", "",
-             "| controller | plant | scenario | km/h | mu | severity | seeds | RMSE e_y | "
-             "RMSE e_y CG | max e_y | diverged | violation steps |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| controller | plant | scenario | km/h | mu | severity | mu profile | knows | "
+             "seeds | RMSE e_y | RMSE e_y CG | max e_y | diverged | violation steps | "
+             "mu error RMSE / delay [s] |",
+             "|---|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for key, part in g:
-        c, plant, sid, v, mu, sev = key  # type: ignore[misc]
+        c, plant, sid, v, mu, sev, profile, knows = key  # type: ignore[misc]
 
         def ms(col: str, part: pd.DataFrame = part) -> str:
             x = 100 * part[col].astype(float)
             return f"{x.mean():.2f} +- {x.std(ddof=0):.2f}"
 
-        lines.append(f"| {c} | {plant} | {sid} | {v:.0f} | {mu:g} | {sev:.2f} | {len(part)} | "
+        lines.append(f"| {c} | {plant} | {sid} | {v:.0f} | {mu:g} | {sev:.2f} | {profile} | "
+                     f"{knows} | {len(part)} | "
                      f"{ms('rmse_e_y_m')} | {ms('rmse_e_y_cg_m')} | {ms('max_e_y_m')} | "
-                     f"{int(part['diverged'].sum())} | {int(part['violation_steps'].sum())} |")
+                     f"{int(part['diverged'].sum())} | {int(part['violation_steps'].sum())} | "
+                     f"{_mu_error(part)} |")
     if len(failed):
         lines += ["", "## Failed cases", "", "| case_id | controller | plant | scenario | error |",
                   "|---|---|---|---|---|"]
         lines += [f"| {r.case_id} | {r.controller} | {r.plant} | {r.scenario} | {r.error} |"
                   for r in failed.itertuples()]
     return "\n".join(lines) + "\n"
+
+
+def _mu_error(part: pd.DataFrame) -> str:
+    """Mean RMSE of the known mu and mean delay until it found a changed mu (- : none)."""
+    if "mu_known_rmse" not in part:
+        return "-"
+    delay = part["mu_delay_s"].astype(float) if "mu_delay_s" in part else pd.Series(dtype=float)
+    shown = f"{delay.mean():.2f}" if delay.notna().any() else "-"
+    missed = int(delay.isna().sum()) if part["mu_profile"].iloc[0] != "constant" else 0
+    return (f"{part['mu_known_rmse'].astype(float).mean():.3f} / {shown}"
+            + (f" ({missed} never)" if missed else ""))
 
 
 def _mean(df: pd.DataFrame, by: list[str], col: str) -> pd.Series:

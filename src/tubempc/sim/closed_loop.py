@@ -5,6 +5,10 @@ only through `sim.plants.Plant`. It stops early, and says why in the metrics (`d
 `diverged_reason`), when the plant reports a divergence (spin-out, non-finite state) or the car
 leaves the task: |e_y| > LOSS_OF_CONTROL_E_Y or |e_phi| > LOSS_OF_CONTROL_E_PHI at the preview
 point.
+
+The road's mu is the scenario's friction profile at the CG's station (`sim.friction`); what the
+controller is told of it is `mu_knowledge`: the true mu (`oracle`, as in the paper), the mu at
+the start (`stale`) or an online estimate from the plant's reports (`estimated`).
 """
 
 from __future__ import annotations
@@ -20,15 +24,16 @@ from tubempc.control.interface import Controller, HasTube, MeasuredOn, Observati
 from tubempc.errors import InvalidInputError, NumericalError
 from tubempc.reference.paths import Path
 from tubempc.reference.preview import curvature_preview, tracking_errors
+from tubempc.sim.friction import MuEstimator, MuKnowledge, change_delay, check_knowledge
 from tubempc.sim.metrics import compute_metrics, tube_metrics
 from tubempc.sim.plants import Plant, make_plant
 from tubempc.sim.scenarios import Scenario, scenario_duration
 
 LOG_COLUMNS = (
     "t", "X", "Y", "psi", "s_cg", "e_y", "e_phi", "v_y", "r", "e_y_cg", "e_phi_cg", "rho",
-    "delta_cmd", "delta", "v_x", "mu", "a_y", "longitudinal_input", "qp_status", "iterations",
-    "n_active", "slack", "fallback", "tightening_floored", "actuator_limited", "step_time_ms",
-    "solve_time_ms",
+    "delta_cmd", "delta", "v_x", "mu", "mu_known", "mu_sigma", "a_y", "longitudinal_input",
+    "qp_status", "iterations", "n_active", "slack", "fallback", "tightening_floored",
+    "actuator_limited", "step_time_ms", "solve_time_ms",
 )
 PREPARED_SPEED_BAND = 0.5  # [m/s] around the reference speed, built before the first step
 LOSS_OF_CONTROL_E_Y = 2.0  # [m] the run stops where |e_y| first exceeds this ...
@@ -58,13 +63,16 @@ def _loss_of_control(e_y: float, e_phi: float) -> str:
 
 def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None = None,
              path: Path | None = None, duration: float | None = None,
-             constraints: ConstraintSet = ConstraintSet()) -> SimResult:
+             constraints: ConstraintSet = ConstraintSet(),
+             mu_knowledge: MuKnowledge = "oracle") -> SimResult:
     """Run `controller` on `scenario` from the path's start at the reference speed.
 
     `plant` defaults to the built-in two-track plant with Table I's parameters (whatever the
     controller assumes). The tracking errors come from the plant's pose and the path, measured
     at the controller's preview time; the plant's speed loop holds the reference speed; the
-    friction under the car is the scenario's. Violations are counted against `constraints`.
+    friction under the car is the scenario's profile at the CG's station, the controller is
+    told it by `mu_knowledge` (module docstring). Violations are counted against
+    `constraints` at the true mu.
     A `Preparable` controller builds its per-speed data for v_ref -+ PREPARED_SPEED_BAND first;
     a `MeasuredOn` controller whose W file or model comes from another plant is refused.
     """
@@ -79,7 +87,10 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
     path = scenario.path() if path is None else path
     duration = scenario_duration(scenario, path) if duration is None else duration
     n_steps = int(round(duration / Ts))
-    v_ref, mu = scenario.v_x, scenario.mu
+    v_ref, mu_start = scenario.v_x, scenario.mu
+    station = scenario.change_station(path)
+    estimator = (MuEstimator(plant.params, mu_start, Ts)
+                 if check_knowledge(mu_knowledge) == "estimated" else None)
     x0, y0 = path.position(0.0)
     rep = plant.reset(float(x0), float(y0), float(path.heading(0.0)), v_ref)
     if isinstance(controller, Preparable):
@@ -95,8 +106,13 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         diverged = _loss_of_control(err.e_y, err.e_phi)
         if diverged:
             break
-        obs = Observation(x, rep.v_x, mu, curvature_preview(path, err.s_preview, rep.v_x, Ts,
-                                                            N_p), u_prev, rep.delta)
+        mu = scenario.road_mu(err.s_cg, station)
+        mu_known, mu_sigma = ((mu if mu_knowledge == "oracle" else mu_start, 0.0)
+                              if estimator is None else
+                              estimator.update(rep.v_x, rep.v_y, rep.r, rep.delta, rep.a_y))
+        obs = Observation(x, rep.v_x, mu_known, curvature_preview(path, err.s_preview, rep.v_x,
+                                                                  Ts, N_p), u_prev, rep.delta,
+                          mu_sigma)
         t0 = time.perf_counter()
         cmd = controller.step(obs)
         step_time = time.perf_counter() - t0
@@ -106,9 +122,9 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         input_plans.append(d.u_plan)
         rows.append((k * Ts, rep.X, rep.Y, rep.psi, err.s_cg, err.e_y, err.e_phi, x[2], x[3],
                      err.e_y_cg, err.e_phi_cg, err.rho, cmd.steering, rep.delta, rep.v_x, mu,
-                     rep.a_y, nxt.longitudinal_input, int(d.status), d.iterations, d.n_active,
-                     d.slack, int(d.fallback), d.tightening_floored, nxt.actuator_limited,
-                     1e3 * step_time, 1e3 * d.solve_time_s))
+                     mu_known, mu_sigma, rep.a_y, nxt.longitudinal_input, int(d.status),
+                     d.iterations, d.n_active, d.slack, int(d.fallback), d.tightening_floored,
+                     nxt.actuator_limited, 1e3 * step_time, 1e3 * d.solve_time_s))
         rep, diverged, u_prev = nxt, nxt.diverged, cmd.steering
         if diverged:
             break
@@ -116,16 +132,37 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
     plan_array = _stack(plans, (N_p + 1, 4))
     metrics = compute_metrics(log, controller.name, scenario, plant.name, constraints,
                               diverged)
+    metrics.update(friction_metrics(log, scenario, mu_knowledge))
     half_width = None
     if isinstance(controller, HasTube) and len(log):
         tubes = [controller.tube_at(v) for v in log["v_x"]]
         half_width = np.stack([t.half_width for t in tubes])
         metrics.update(tube_metrics(log, plan_array, tubes, controller.tube_at(v_ref),
-                                    constraints, mu, v_ref, controller.params.delta_max,
+                                    constraints, scenario.mu_design, v_ref,
+                                    controller.params.delta_max,
                                     controller.params.delta_rate_max * Ts))
     width = max((len(u) for u in input_plans if u is not None), default=0)
     return SimResult(scenario, controller.name, log, metrics, plan_array,
                      _stack(input_plans, (width,)), half_width)
+
+
+def friction_metrics(log: pd.DataFrame, scenario: Scenario, mu_knowledge: str
+                     ) -> dict[str, object]:
+    """The road's profile, what the controller knew, and how far and how long it was wrong:
+    RMSE of the known mu against the true one, and the time until it found the new mu
+    (`sim.friction.change_delay`; NaN without a profile or if it never did)."""
+    f = scenario.friction
+    error = (log["mu_known"] - log["mu"]).to_numpy()
+    return {
+        "mu_profile": "constant" if f is None else f.spec(),
+        "mu_end": float(scenario.mu if f is None else f.mu),
+        "mu_knowledge": mu_knowledge,
+        "mu_known_rmse": float(np.sqrt(np.mean(error**2))) if len(log) else float("nan"),
+        "mu_known_max_error": float(np.abs(error).max()) if len(log) else float("nan"),
+        "mu_delay_s": (float("nan") if f is None else
+                       change_delay(log["t"].to_numpy(), log["mu"].to_numpy(),
+                                    log["mu_known"].to_numpy(), f.mu)),
+    }
 
 
 def _stack(rows: list[np.ndarray | None], shape: tuple[int, ...]) -> np.ndarray:

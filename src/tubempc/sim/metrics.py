@@ -32,10 +32,12 @@ def episode_metrics(log: pd.DataFrame, *, controller: str, scenario: str, speed_
     """The CONTRACT metric dict from a log (see `closed_loop.LOG_COLUMNS`).
 
     A violation is a step whose actual state leaves the untightened constraint set
-    |e_y| <= corridor, |r| <= yaw_rate_factor mu g / v_x. `diverged` is why the run stopped
-    early ("" when it ran to the end); the errors are over the steps it ran.
+    |e_y| <= corridor, |r| <= yaw_rate_factor mu g / v_x at the road's mu of the step (the log's
+    `mu`; `mu` is the scenario's at the start). `diverged` is why the run stopped early (""
+    when it ran to the end); the errors are over the steps it ran.
     """
-    yaw_bound = yaw_rate_factor * mu * GRAVITY / log["v_x"]
+    road_mu = log["mu"]
+    yaw_bound = yaw_rate_factor * road_mu * GRAVITY / log["v_x"]
     violation = (log["e_y"].abs() > corridor) | (log["r"].abs() > yaw_bound)
     step_ms = log["step_time_ms"].to_numpy()
     dt = float(log["t"].iloc[1] - log["t"].iloc[0]) if len(log) > 1 else float("nan")
@@ -70,7 +72,7 @@ def episode_metrics(log: pd.DataFrame, *, controller: str, scenario: str, speed_
         "steps": len(log),
         "steering_rate_rms_rad_s": float(np.sqrt(np.mean(rate**2))) if rate.size else 0.0,
         "max_abs_a_y_m_s2": float(log["a_y"].abs().max()),
-        "peak_a_y_over_mu_g": float(log["a_y"].abs().max() / (mu * GRAVITY)),
+        "peak_a_y_over_mu_g": float((log["a_y"].abs() / (road_mu * GRAVITY)).max()),
         "corridor_m": float(corridor),
     }
 

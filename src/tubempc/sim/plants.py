@@ -171,6 +171,12 @@ def make_plant(name: str = DEFAULT_PLANT, params: VehicleParams | None = None,
                **options: object) -> Plant:
     """A new plant registered as `name` (or made by the factory `module:function`), for the
     vehicle `params` (None: the plant's default, Table I for the built-in ones)."""
+    if not isinstance(name, str):
+        raise InvalidInputError(f"plant: must be a name (str), got {name!r}")
+    if params is not None and not isinstance(params, VehicleParams):
+        raise InvalidInputError(f"plant params: must be VehicleParams or None, got "
+                                f"{type(params).__name__} (a mapping of overrides: "
+                                "VehicleParams().with_overrides(...))")
     if ":" in name:
         return load_factory(name, "plant")(params, **options)
     if name not in _REGISTRY:

@@ -4,18 +4,21 @@ Every path's peak lateral acceleration v_x^2 kappa_max is the scenario's severit
 plant's measured largest steady lateral acceleration at the scenario's mu, so overriding the
 speed or mu rescales the geometry and keeps the task's share of the friction limit. Severity
 runs from 0.3 to 1.5: above 1.0 the path asks for more than the car can give in steady state,
-which is where graceful degradation is measured.
+which is where graceful degradation is measured. A scenario with a friction profile
+(`sim.friction`) starts on its mu and changes to the profile's along the path; its geometry is
+scaled to the lower of the two, so that the task stays drivable on the whole road and what
+differs between runs is what the controller knows.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
-from tubempc.errors import InvalidInputError, require
+from tubempc.errors import InvalidInputError, plain, require
 from tubempc.reference.paths import (
     Path,
     circle,
@@ -23,6 +26,7 @@ from tubempc.reference.paths import (
     lane_change_length_for,
     s_curve,
 )
+from tubempc.sim.friction import FrictionProfile
 from tubempc.vehicle.params import GRAVITY, check_mu, check_positive
 
 # Largest steady lateral acceleration of the default plant [m/s^2] per mu, from a 80 km/h
@@ -41,6 +45,8 @@ MAX_LATERAL_ACCELERATION = {
     1.5: 9.8699,  # 0.671 mu g
 }
 LANE_OFFSET = 3.5  # [m] lateral offset of a lane change (centre to centre)
+SPEED_RANGE_KMH = (5.0, 500.0)  # [km/h] reference speeds accepted (slower: the car stops)
+SCENARIO_MU_MIN = 0.05  # [-] lowest scenario friction (polished ice)
 SEVERITY_RANGE = (0.3, 1.5)  # [-] peak v^2 kappa as a share of the measured steady limit
 
 PathKind = Literal["dlc", "circle", "s-curve"]
@@ -65,10 +71,27 @@ class Scenario:
     severity: float  # [-] peak v^2 kappa as a share of the measured steady limit at mu
     tuning: bool  # True: design choices may be made on it; False: evaluation only
     summary: str
+    friction: FrictionProfile | None = None  # None: mu all along the path
 
     def __post_init__(self) -> None:
+        for name in ("speed_kmh", "mu", "severity"):  # a NumPy number is stored as a float
+            value = plain(getattr(self, name))
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                object.__setattr__(self, name, float(value))
+        require(isinstance(self.id, str) and self.id != "", "id",
+                f"must be a non-empty string, got {self.id!r}")
+        require(self.kind in get_args(PathKind), "kind",
+                f"must be one of {get_args(PathKind)}, got {self.kind!r}")
         check_positive(self.speed_kmh, "speed_kmh")
+        lo_v, hi_v = SPEED_RANGE_KMH
+        require(lo_v <= self.speed_kmh <= hi_v, "speed_kmh",
+                f"must lie in [{lo_v:g}, {hi_v:g}] km/h (a road vehicle's), got "
+                f"{self.speed_kmh:g}")
         check_mu(self.mu)
+        require(self.mu >= SCENARIO_MU_MIN, "mu", f"must be >= {SCENARIO_MU_MIN} on a scenario "
+                f"(lower, the path grows to kilometres), got {self.mu:g}")
+        require(self.friction is None or isinstance(self.friction, FrictionProfile),
+                "friction", f"must be a FrictionProfile or None, got {self.friction!r}")
         lo, hi = SEVERITY_RANGE
         require(isinstance(self.severity, int | float) and lo <= self.severity <= hi,
                 "severity", f"must lie in [{lo}, {hi}], got {self.severity!r}")
@@ -79,9 +102,28 @@ class Scenario:
         return self.speed_kmh / 3.6
 
     @property
+    def mu_design(self) -> float:
+        """The mu [-] the geometry is scaled to: the lowest on the road."""
+        return self.mu if self.friction is None else min(self.mu, self.friction.mu)
+
+    @property
     def a_lat_peak(self) -> float:
-        """Peak path lateral acceleration v^2 kappa_max [m/s^2]."""
-        return self.severity * max_lateral_acceleration(self.mu)
+        """Peak path lateral acceleration v^2 kappa_max [m/s^2] (at `mu_design`)."""
+        return self.severity * max_lateral_acceleration(self.mu_design)
+
+    def change_station(self, path: Path) -> float:
+        """Arc length [m] where the friction changes: the profile's station or, by default,
+        halfway between the path's first and last curved stations (NaN: no profile)."""
+        if self.friction is None:
+            return math.nan
+        if self.friction.station_m is not None:
+            return float(self.friction.station_m)
+        curved = path.s[np.abs(path.kappa) > 1e-9]
+        return float(0.5 * (curved[0] + curved[-1])) if curved.size else 0.5 * path.length
+
+    def road_mu(self, s: float, station: float) -> float:
+        """Road mu [-] at arc length `s` [m] (`station` from `change_station`)."""
+        return self.mu if self.friction is None else self.friction.mu_at(s, self.mu, station)
 
     def path(self) -> Path:
         """The reference path, scaled to speed, mu and severity."""
@@ -103,9 +145,22 @@ class Scenario:
         if self.kind == "dlc":
             length = lane_change_length_for(self.v_x, self.a_lat_peak, LANE_OFFSET)
             geometry += f", lane change {LANE_OFFSET} m over {length:.1f} m, hold {self.v_x:.1f} m"
-        return (f"{self.id:<22} {use:<10} {self.speed_kmh:5.0f} km/h  mu {self.mu:<4}  "
+        if self.friction is not None:
+            at = self.change_station(path)
+            geometry += (f", mu {self.mu:g} -> {self.friction.mu:g} ({self.friction.kind} at "
+                         f"s = {at:.0f} m{self._length_text()}; geometry scaled to mu "
+                         f"{self.mu_design:g})")
+        return (f"{self.id:<28} {use:<10} {self.speed_kmh:5.0f} km/h  mu {self.mu:<4}  "
                 f"severity {self.severity:.2f} (peak v^2 kappa {self.severity:.0%} of the steady "
                 f"limit)  {geometry}  - {self.summary}")
+
+    def _length_text(self) -> str:
+        f = self.friction
+        return "" if f is None or f.kind == "step" else f" over {f.length_m:g} m"
+
+    def with_friction(self, friction: FrictionProfile | None) -> Scenario:
+        """The same task on a road with the friction profile `friction` (None: constant)."""
+        return replace(self, friction=friction)
 
     def with_overrides(self, speed_kmh: float | None = None, mu: float | None = None,
                        severity: float | None = None) -> Scenario:
@@ -127,7 +182,7 @@ def register(scenario: Scenario) -> Scenario:
 
 def get_scenario(scenario_id: str) -> Scenario:
     """The registered scenario `scenario_id`; unknown ids raise naming the known ones."""
-    if scenario_id not in _REGISTRY:
+    if not isinstance(scenario_id, str) or scenario_id not in _REGISTRY:
         raise InvalidInputError(f"scenario: unknown {scenario_id!r}; known: "
                                 f"{', '.join(sorted(_REGISTRY))}")
     return _REGISTRY[scenario_id]
@@ -161,6 +216,14 @@ register(Scenario("dlc-65-1.0", "dlc", 65.0, 1.0, 0.7, False,
                   "off-centre: slow lane change on dry asphalt (ablation)"))
 register(Scenario("dlc-115-0.2", "dlc", 115.0, 0.2, 0.8, False,
                   "off-centre: fast lane change on ice-like friction (ablation)"))
+# The paper's two conditions with a sudden drop to mu 0.3 in the middle of the maneuver (the
+# geometry scaled to 0.3: drivable after the drop), evaluation only; fixed before any run.
+DROP_SCENARIOS = ("dlc-80-0.85-drop-0.3", "dlc-100-0.85-drop-0.3")
+_MID_DROP = FrictionProfile("step", 0.3)
+register(Scenario("dlc-80-0.85-drop-0.3", "dlc", 80.0, 0.85, 0.7, False,
+                  "conventional condition, mu drops to 0.3 mid-maneuver", _MID_DROP))
+register(Scenario("dlc-100-0.85-drop-0.3", "dlc", 100.0, 0.85, 0.8, False,
+                  "extreme condition reached by a drop from 0.85 mid-maneuver", _MID_DROP))
 for _id, _kind, _v, _mu, _frac, _summary in [
     ("tune-dlc-60-0.5", "dlc", 60.0, 0.5, 0.7, "slow lane change, medium friction"),
     ("tune-dlc-90-0.6", "dlc", 90.0, 0.6, 0.75, "lane change between the evaluation speeds"),
@@ -171,6 +234,16 @@ for _id, _kind, _v, _mu, _frac, _summary in [
     ("tune-scurve-70-1.0", "s-curve", 70.0, 1.0, 0.7, "S-bend on dry asphalt"),
 ]:
     register(Scenario(_id, _kind, _v, _mu, _frac, True, _summary))
+# Tuning twins of the friction scenarios: a drop, a patch and a ramp elsewhere in speed and mu.
+for _id, _kind, _v, _mu, _frac, _summary, _profile in [
+    ("tune-dlc-90-0.7-drop-0.25", "dlc", 90.0, 0.7, 0.75, "lane change, drop to snow",
+     FrictionProfile("step", 0.25)),
+    ("tune-dlc-60-1.0-patch-0.4", "dlc", 60.0, 1.0, 0.75, "lane change over a wet patch",
+     FrictionProfile("patch", 0.4, None, 30.0)),
+    ("tune-scurve-110-0.9-ramp-0.4", "s-curve", 110.0, 0.9, 0.7, "S-bend into rain",
+     FrictionProfile("ramp", 0.4, None, 60.0)),
+]:
+    register(Scenario(_id, _kind, _v, _mu, _frac, True, _summary, _profile))
 
 
 def scenario_duration(scenario: Scenario, path: Path) -> float:

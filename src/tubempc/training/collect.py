@@ -3,8 +3,10 @@
 An episode is one closed-loop run of the nonlinear plant with the Std MPC (or, for data
 aggregation, another registered controller) plus a random piecewise-constant steering
 excitation, on a tuning-style path (lane change, steady circle or S-bend) at a speed, friction
-and share of the friction limit drawn from the envelope. The episodes of a seed are drawn up
-front, so the data do not depend on the number of workers.
+and share of the friction limit drawn from the envelope; a share of the episodes drive a road
+whose friction changes on the way (a step, a patch or a ramp, `sim.friction`), the controller
+told the true mu. The episodes of a seed are drawn up front, so the data do not depend on the
+number of workers.
 """
 
 from __future__ import annotations
@@ -24,8 +26,10 @@ from tubempc.control.bound import DisturbanceBound, bound_from_samples
 from tubempc.control.interface import Command, Controller, Observation, Preparable
 from tubempc.errors import InvalidInputError, require
 from tubempc.sim.closed_loop import simulate
+from tubempc.sim.friction import PROFILE_KINDS, FrictionProfile
 from tubempc.sim.plants import DEFAULT_PLANT, Plant, make_plant, plant_identity
 from tubempc.sim.scenarios import (
+    DROP_SCENARIOS,
     EVALUATION_SCENARIOS,
     MATCHED_SCENARIOS,
     OFF_CENTRE_SCENARIOS,
@@ -64,6 +68,8 @@ class Envelope:
     kinds: tuple[str, ...] = PATH_KINDS
     excitation_share: float = 0.2  # [-] largest excitation, as a share of the limit a_y
     excitation_hold_s: tuple[float, float] = (0.2, 1.0)  # [s] duration of one excitation level
+    profile_share: float = 0.25  # [-] share of episodes on a road whose mu changes (a step,
+    # patch or ramp to a mu drawn from `mu`, at 30-70 % of the path, over 1-2 s of driving)
 
     def __post_init__(self) -> None:
         _check_range(self.speed_kmh, "speed_kmh", 0.0, 300.0)
@@ -76,13 +82,16 @@ class Envelope:
                 f"must be a non-empty subset of {PATH_KINDS}, got {self.kinds!r}")
         require(math.isfinite(self.excitation_share) and 0 <= self.excitation_share <= 1,
                 "excitation_share", f"must lie in [0, 1], got {self.excitation_share!r}")
+        require(math.isfinite(self.profile_share) and 0 <= self.profile_share <= 1,
+                "profile_share", f"must lie in [0, 1], got {self.profile_share!r}")
 
     def as_dict(self) -> dict[str, object]:
         """JSON-friendly provenance."""
         return {"speed_kmh": list(self.speed_kmh), "mu": list(self.mu),
                 "severity": list(self.severity), "kinds": list(self.kinds),
                 "excitation_share": self.excitation_share,
-                "excitation_hold_s": list(self.excitation_hold_s)}
+                "excitation_hold_s": list(self.excitation_hold_s),
+                "profile_share": self.profile_share}
 
 
 @dataclass(frozen=True)
@@ -97,10 +106,14 @@ class EpisodeSpec:
 
 def near_evaluation(speed_kmh: float, mu: float) -> bool:
     """Whether a task at this speed and friction, of any path kind, lies within
-    EXCLUSION_SPEED_KMH and EXCLUSION_MU of an evaluation condition (redrawn)."""
-    for sid in (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS):
+    EXCLUSION_SPEED_KMH and EXCLUSION_MU of an evaluation condition (redrawn): of a
+    scenario's mu or, for a friction scenario, of the mu it changes to."""
+    for sid in (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS,
+                *DROP_SCENARIOS):
         ev = get_scenario(sid)
-        if abs(speed_kmh - ev.speed_kmh) < EXCLUSION_SPEED_KMH and abs(mu - ev.mu) < EXCLUSION_MU:
+        mus = (ev.mu,) if ev.friction is None else (ev.mu, ev.friction.mu)
+        if abs(speed_kmh - ev.speed_kmh) < EXCLUSION_SPEED_KMH and any(
+                abs(mu - m) < EXCLUSION_MU for m in mus):
             return True
     return False
 
@@ -115,12 +128,15 @@ def steady_lateral_gain(v_x: float, params: VehicleParams) -> float:
 
 def sample_episodes(envelope: Envelope, n_episodes: int, seed: int,
                     params: VehicleParams = VehicleParams()) -> tuple[EpisodeSpec, ...]:
-    """`n_episodes` tasks drawn from `envelope` with `np.random.default_rng(seed)`; lane
-    changes near an evaluation scenario's speed and mu are redrawn. The excitation amplitude
-    is a share of the limit lateral acceleration turned into steering by the steady gain."""
+    """`n_episodes` tasks drawn from `envelope` with `np.random.default_rng(seed)`; tasks near
+    an evaluation scenario's speed and mu are redrawn. The excitation amplitude is a share of
+    the limit lateral acceleration turned into steering by the steady gain. The friction
+    profiles come from a second stream (`default_rng([seed, 2])`), so that the tasks of
+    `profile_share` 0 are those of earlier versions; a profile whose new mu lies near an
+    evaluation condition is redrawn."""
     require(isinstance(n_episodes, int) and n_episodes >= 1, "episodes",
             f"must be a positive integer, got {n_episodes!r}")
-    rng = np.random.default_rng(seed)
+    rng, rng_profile = np.random.default_rng(seed), np.random.default_rng([seed, 2])
     specs = []
     while len(specs) < n_episodes:
         kind = str(envelope.kinds[rng.integers(len(envelope.kinds))])
@@ -134,9 +150,27 @@ def sample_episodes(envelope: Envelope, n_episodes: int, seed: int,
         i = len(specs)
         task = Scenario(f"collect-{i:04d}", kind, round(speed, 3), round(mu, 4),
                         round(fraction, 4), True, "drawn from the collection envelope")
-        amplitude = share * max_lateral_acceleration(mu) / steady_lateral_gain(task.v_x, params)
+        if rng_profile.uniform() < envelope.profile_share:
+            task = task.with_friction(_draw_profile(rng_profile, envelope, task))
+        amplitude = (share * max_lateral_acceleration(task.mu_design)
+                     / steady_lateral_gain(task.v_x, params))
         specs.append(EpisodeSpec(i, task, amplitude, episode_seed))
     return tuple(specs)
+
+
+def _draw_profile(rng: np.random.Generator, envelope: Envelope, task: Scenario
+                  ) -> FrictionProfile:
+    """A change of friction for `task`: kind, new mu (not near an evaluation condition),
+    station at 30-70 % of the path, length of a patch or ramp 1-2 s of driving."""
+    kind = str(PROFILE_KINDS[rng.integers(len(PROFILE_KINDS))])
+    while True:
+        mu_new = round(float(rng.uniform(*envelope.mu)), 4)
+        if not near_evaluation(task.speed_kmh, mu_new):
+            break
+    length = round(float(rng.uniform(1.0, 2.0)) * task.v_x, 2) if kind != "step" else 0.0
+    change = FrictionProfile(kind, mu_new, None, length)  # type: ignore[arg-type]
+    station = round(float(rng.uniform(0.3, 0.7)) * task.with_friction(change).path().length, 2)
+    return FrictionProfile(kind, mu_new, station, length)  # type: ignore[arg-type]
 
 
 class ExcitedController:
@@ -176,6 +210,7 @@ class EpisodeData:
 
     spec: EpisodeSpec
     x: np.ndarray  # (T, 4) measured tracking state [e_y, e_phi, v_y, r]
+    mu: np.ndarray  # (T,) [-] road friction under the car at the step's start
     u: np.ndarray  # (T,) [rad] commanded steering applied over the step
     delta: np.ndarray  # (T,) [rad] actual steering angle at the step's start
     v_x: np.ndarray  # (T,) [m/s]
@@ -215,7 +250,8 @@ def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0),
         log.info("episode %d lost control at t = %.2f s (%s); record cut there", spec.index,
                  len(log_) * nominal.Ts, result.metrics["diverged_reason"])
     return EpisodeData(spec, log_[["e_y", "e_phi", "v_y", "r"]].to_numpy(),
-                       log_["delta_cmd"].to_numpy(), log_["delta"].to_numpy(),
+                       log_["mu"].to_numpy(), log_["delta_cmd"].to_numpy(),
+                       log_["delta"].to_numpy(),
                        log_["v_x"].to_numpy(), log_["rho"].to_numpy(), result.plans,
                        result.input_plans, lost)
 
@@ -244,11 +280,24 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             futures = [pool.submit(run_episode, spec, hold_s, nominal, params, controller,
                                    options, plant) for spec in specs]
-            for _ in concurrent.futures.as_completed(futures):
-                bar.update()
+            try:
+                for _ in concurrent.futures.as_completed(futures):
+                    bar.update()
+            except BaseException:  # Ctrl-C, SIGTERM: stop now, not after the queued episodes
+                stop_pool(pool)
+                raise
             return [f.result() for f in futures]
     finally:
         bar.close()
+
+
+def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
+    """Cancel the queued tasks of `pool` and terminate its workers at once (an interrupted
+    run must not go on computing episodes nobody will read)."""
+    processes = list((pool._processes or {}).values())  # noqa: SLF001 - no public handle
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
 
 
 def one_step_mismatch(data: EpisodeData, nominal: NominalSettings, params: VehicleParams,

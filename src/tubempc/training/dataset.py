@@ -101,7 +101,7 @@ def episode_rows(data: EpisodeData, nominal: NominalSettings, params: VehiclePar
     xi[:, :N_X] = data.x[:n]
     xi[:, Feature.DELTA_F] = data.u[:n]
     xi[:, Feature.V_X] = data.v_x[:n]
-    xi[:, Feature.MU] = data.spec.scenario.mu
+    xi[:, Feature.MU] = data.mu[:n]
     return {"xi": xi, "w": w, "rho": data.rho[:n],
             "episode": np.full(n, data.spec.index, dtype=np.int64),
             "plan_x": data.plan_x[:n].astype(np.float32),

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -15,13 +16,15 @@ from typing import Any
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
-from tqdm.auto import trange
+from tqdm.auto import tqdm
 
 from tubempc.errors import NumericalError, require
 from tubempc.learning.config import TrainingConfig, TrainingHistory
 from tubempc.learning.features import N_RESIDUAL, n_features
 from tubempc.learning.inference import Layer, ModelInfo, ResidualModel
 from tubempc.learning.standardiser import Standardiser, fit_standardiser
+from tubempc.training.checkpoint import Checkpointing, sigterm_interrupts
+from tubempc.training.checkpoint_file import TrainingState, load_state, save_state, training_key
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -65,15 +68,18 @@ def residual_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.ndarray,
-                         w_val: np.ndarray, config: TrainingConfig, progress: bool = True
-                         ) -> TrainedModel:
+                         w_val: np.ndarray, config: TrainingConfig, progress: bool = True,
+                         checkpoint: Checkpointing | None = None) -> TrainedModel:
     """Fit the residual MLP with Adam on standardised targets and keep the best-validation epoch
     (stopping early once `config.patience` epochs bring no new best, if it is > 0).
 
     xi_* (n, 7) features (Eq. 7), w_* (n, 4) residual targets (Eq. 6); the standardisation is
     fitted on the training rows only. The run is a function of the data and `config.seed`
     (initialisation under a forked, seeded global RNG; shuffling by its own generator) for a given
-    torch thread count, which is left to the caller.
+    torch thread count, which is left to the caller. With `checkpoint`, the run resumes from a
+    checkpoint of the same data, configuration and torch set-up, writes one as often as it
+    says and when the loop ends (the caller removes it once the model is saved): an
+    interrupted run, rerun, returns the same model bit for bit (`training.checkpoint`).
     """
     n_in = n_features(config.features)
     xi_train, w_train = _check_pair(xi_train, w_train, "train", 2, n_in)
@@ -82,10 +88,9 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
     w_scaler = fit_standardiser(w_train, "w_train")
     X, Y = _tensor(xi_scaler.apply(xi_train)), _tensor(w_scaler.apply(w_train))
     X_val, Y_val = _tensor(xi_scaler.apply(xi_val)), _tensor(w_scaler.apply(w_val))
-    n = X.shape[0]
+    key = "" if checkpoint is None else training_key((X, Y, X_val, Y_val), config)
 
-    bar = trange(config.epochs, desc="residual MLP", unit="epoch", disable=not progress)
-    with torch.random.fork_rng(devices=[]), bar, _subnormals_flushed():
+    with torch.random.fork_rng(devices=[]), _subnormals_flushed(), sigterm_interrupts():
         torch.manual_seed(config.seed)
         model = build_mlp(config.hidden, n_in)
         optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -93,32 +98,41 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
         train_loss: list[float] = []
         val_loss: list[float] = []
         best: list[torch.Tensor] = []  # parameters of the best-validation epoch
-        best_val, best_epoch = math.inf, 0
-        for epoch in bar:
-            model.train()
-            total = 0.0
-            perm = torch.randperm(n, generator=shuffle)
-            for start in range(0, n, config.batch_size):
-                idx = perm[start:start + config.batch_size]
-                loss = residual_loss(model(X[idx]), Y[idx])
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
-                total += loss.item() * idx.numel()
-            model.eval()
-            with torch.no_grad():
-                val = residual_loss(model(X_val), Y_val).item()
-            train_loss.append(total / n)
-            val_loss.append(val)
-            if not (math.isfinite(train_loss[-1]) and math.isfinite(val)):
-                raise NumericalError(f"residual MLP: non-finite loss at epoch {epoch} "
-                                     f"(train {train_loss[-1]}, val {val}); lower lr")
-            if val < best_val:
-                best_val, best = val, [p.detach().clone() for p in model.parameters()]
-                best_epoch = epoch
-            bar.set_postfix(train=f"{train_loss[-1]:.4g}", val=f"{val:.4g}")
-            if config.patience and epoch - best_epoch >= config.patience:
-                break  # early stopping on the validation loss
+        best_val, best_epoch, start, finished = math.inf, 0, 0, False
+        resumed = None if checkpoint is None else load_state(checkpoint, key, model)
+        if resumed is not None:
+            resumed.restore(model, optimiser, shuffle)
+            train_loss, val_loss = list(resumed.train_loss), list(resumed.val_loss)
+            best, best_val, best_epoch = list(resumed.best), resumed.best_val, resumed.best_epoch
+            start, finished = resumed.next_epoch, resumed.finished
+        saved_epoch, saved_time = start, time.monotonic()
+        bar = tqdm(range(start, start if finished else config.epochs), desc="residual MLP",
+                   unit="epoch", initial=start, total=config.epochs, disable=not progress)
+        with bar:
+            for epoch in bar:
+                train_loss.append(_train_epoch(model, optimiser, shuffle, X, Y,
+                                               config.batch_size))
+                model.eval()
+                with torch.no_grad():
+                    val = residual_loss(model(X_val), Y_val).item()
+                val_loss.append(val)
+                if not (math.isfinite(train_loss[-1]) and math.isfinite(val)):
+                    raise NumericalError(f"residual MLP: non-finite loss at epoch {epoch} "
+                                         f"(train {train_loss[-1]}, val {val}); lower lr")
+                if val < best_val:
+                    best_val, best = val, [p.detach().clone() for p in model.parameters()]
+                    best_epoch = epoch
+                bar.set_postfix(train=f"{train_loss[-1]:.4g}", val=f"{val:.4g}")
+                finished = (epoch + 1 == config.epochs
+                            or bool(config.patience and epoch - best_epoch >= config.patience))
+                if checkpoint is not None and (finished or checkpoint.due(
+                        epoch + 1 - saved_epoch, time.monotonic() - saved_time)):
+                    save_state(checkpoint, key, TrainingState.capture(
+                        epoch + 1, finished, model, optimiser, shuffle, best, train_loss,
+                        val_loss, best_val, best_epoch))
+                    saved_epoch, saved_time = epoch + 1, time.monotonic()
+                if finished:
+                    break  # every epoch run, or early stopping on the validation loss
 
     history = TrainingHistory(tuple(train_loss), tuple(val_loss))
     logger.info("residual MLP: best validation loss %.4g at epoch %d of %d run (of %d)",
@@ -126,6 +140,23 @@ def train_residual_model(xi_train: np.ndarray, w_train: np.ndarray, xi_val: np.n
     params = [p.numpy() for p in best]
     layers = tuple(_frozen_layer(W, b) for W, b in zip(params[::2], params[1::2], strict=True))
     return TrainedModel(layers, xi_scaler, w_scaler, config, history)
+
+
+def _train_epoch(model: torch.nn.Module, optimiser: torch.optim.Optimizer,
+                 shuffle: torch.Generator, X: torch.Tensor, Y: torch.Tensor, batch_size: int
+                 ) -> float:
+    """One pass over (X, Y) in batches shuffled by `shuffle`; the mean loss (Eq. 8) over it."""
+    model.train()
+    n, total = X.shape[0], 0.0
+    perm = torch.randperm(n, generator=shuffle)
+    for start in range(0, n, batch_size):
+        idx = perm[start:start + batch_size]
+        loss = residual_loss(model(X[idx]), Y[idx])
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        total += loss.item() * idx.numel()
+    return total / n
 
 
 @contextlib.contextmanager

@@ -4,6 +4,7 @@ on test data, and label the model with what it was trained for."""
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from tubempc.training.w_err import (
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
+if TYPE_CHECKING:  # torch only when training
+    from tubempc.training.checkpoint import Checkpointing
+
 
 @dataclass(frozen=True, eq=False)
 class TrainingReport:
@@ -45,15 +49,18 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
                 nominal: NominalSettings = NominalSettings(),
                 params: VehicleParams = VehicleParams(), *, alpha: float = DEFAULT_ALPHA,
                 statistic: str = DEFAULT_STATISTIC, N_p: int = MPCWeights().N_p,
-                progress: bool = True
+                progress: bool = True, checkpoint: Checkpointing | None = None
                 ) -> tuple[ResidualModel, TrainingReport]:
-    """Train on the training episodes, keep the best-validation epoch, then `assess_model`."""
+    """Train on the training episodes, keep the best-validation epoch, then `assess_model`;
+    with `checkpoint`, resumably (`train_residual_model`; the caller removes it once the model
+    is written)."""
     from tubempc.training.network import train_residual_model
 
     rows = {s: ds.rows(s) for s in ("train", "val")}
     xi = ds.features(config.features)
     trained = train_residual_model(xi[rows["train"]], ds.w[rows["train"]],
-                                   xi[rows["val"]], ds.w[rows["val"]], config, progress)
+                                   xi[rows["val"]], ds.w[rows["val"]], config, progress,
+                                   checkpoint)
     labelled = trained.residual_model(nominal, params, ds.content_hash,
                                       plant=str(ds.meta["plant"]["name"]))  # type: ignore[index]
     return assess_model(labelled, ds, nominal, params, alpha=alpha, statistic=statistic,

@@ -13,7 +13,7 @@ from dataclasses import astuple, dataclass, fields, replace
 
 import numpy as np
 
-from tubempc.errors import require
+from tubempc.errors import plain, require
 
 GRAVITY = 9.81  # [m/s^2]
 MU_MAX = 1.5  # [-] largest road friction coefficient accepted
@@ -67,8 +67,10 @@ class VehicleParams:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            value = getattr(self, f.name)
-            require(isinstance(value, int | float) and math.isfinite(value), f.name,
+            value = plain(getattr(self, f.name))  # a NumPy number is stored as a Python one
+            object.__setattr__(self, f.name, value)
+            require(isinstance(value, int | float) and not isinstance(value, bool)
+                    and math.isfinite(value), f.name,
                     f"must be a finite number, got {value!r}")
         positive = ("m", "l_f", "l_r", "I_z", "track_f", "track_r", "h_cg", "load_transfer_tau",
                     "wheel_radius", "wheel_inertia", "drive_torque_max",
@@ -109,12 +111,15 @@ class VehicleParams:
     def with_overrides(self, overrides: Mapping[str, float]) -> VehicleParams:
         """These parameters with some fields replaced (`--plant-param mass=1836`: `m` or its
         alias `mass`); unknown names are refused by name, values validated as usual."""
+        require(isinstance(overrides, Mapping), "plant_params",
+                f"must map parameter names to numbers, got {overrides!r}")
         known = {f.name for f in fields(self)}
         changes: dict[str, float] = {}
         for key, value in overrides.items():
             name = PARAM_ALIASES.get(key, key)
             require(name in known, key, f"not a vehicle parameter; known: "
                     f"{', '.join(sorted(known | set(PARAM_ALIASES)))}")
+            value = plain(value)
             require(isinstance(value, int | float) and not isinstance(value, bool), key,
                     f"must be a number, got {value!r}")
             changes[name] = float(value)
@@ -130,14 +135,17 @@ PARAM_ALIASES = {"mass": "m", "inertia": "I_z"}  # readable names accepted by `w
 
 
 def check_mu(mu: float, name: str = "mu") -> float:
-    """Validate a road friction coefficient in (0, 1.5]."""
+    """Validate a road friction coefficient in (0, 1.5] (a NumPy number too)."""
+    mu = plain(mu)  # type: ignore[assignment]
     require(isinstance(mu, int | float) and math.isfinite(mu) and 0.0 < mu <= MU_MAX, name,
             f"road friction must lie in (0, {MU_MAX}], got {mu!r}")
     return float(mu)
 
 
 def check_positive(value: float, name: str) -> float:
-    """Validate a finite, strictly positive scalar (a sample time, a speed, a length)."""
-    require(isinstance(value, int | float) and math.isfinite(value) and value > 0, name,
+    """Validate a finite, strictly positive scalar (a sample time, a speed, a length; a NumPy
+    number too)."""
+    value = plain(value)  # type: ignore[assignment]
+    require(isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0, name,
             f"must be a finite positive number, got {value!r}")
     return float(value)
