@@ -46,6 +46,22 @@ def test_grid_is_the_cartesian_product_plus_explicit_cases():
     assert json.loads(seeded[0].controller_options) == {"model_file": "m-3.safetensors"}
 
 
+def test_friction_axes_multiply_the_grid_and_reach_the_loop(tmp_path):
+    doc = {"controllers": ["std"], "scenarios": ["dlc-80-0.85"], "duration_s": 6.0,
+           "mu_profile": ["constant", "step:0.4@60"],
+           "mu_knowledge": ["oracle", "stale", "estimated"]}
+    cases = cases_from_grid(doc)
+    assert len(cases) == 6 and len({c.key("x") for c in cases}) == 6
+    assert {(c.mu_profile, c.mu_knowledge) for c in cases} == {
+        (p, k) for p in ("constant", "step:0.4@60") for k in ("oracle", "stale", "estimated")}
+    sweep(cases, tmp_path, workers=1, progress=False)
+    rows = {(r["mu_profile"], r["mu_knowledge"]): r for r in read_store(tmp_path)}
+    assert rows[("step:0.4@60", "stale")]["mu_known_rmse"] > 0.1
+    assert rows[("step:0.4@60", "oracle")]["mu_delay_s"] == 0.0
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| step:0.4@60 | stale |" in summary and "(1 never)" in summary
+
+
 @pytest.mark.parametrize("change, fragment", [
     ({"speeds": [80]}, "unknown key 'speeds'"),
     ({"severity": [2.0]}, "severity"),
@@ -60,6 +76,11 @@ def test_grid_is_the_cartesian_product_plus_explicit_cases():
     ({"case": [{"controller": "std", "scenario": "dlc-80-0.85", "seed": "x"}]}, "integer"),
     ({"duration_s": True}, "duration_s"),
     ({"duration_s": 0.01}, "duration_s"),
+    ({"mu_knowledge": ["psychic"]}, "mu-knowledge: must be one of oracle, stale, estimated"),
+    ({"mu_knowledge": "oracle"}, "mu_knowledge: must be a non-empty list of strings"),
+    ({"mu_profile": ["step:x"]}, "mu-profile: 'step:x' has a number"),
+    ({"case": [{"controller": "std", "scenario": "dlc-80-0.85", "mu_profile": 3}]},
+     "mu_profile must be a string"),
 ])
 def test_bad_grids_are_refused_by_name(change, fragment):
     with pytest.raises(InvalidInputError, match=fragment.replace("(", r"\(")):

@@ -156,3 +156,28 @@ def test_simulate_cli_takes_a_profile_and_a_knowledge(tmp_path, capsys):
     assert main(["simulate", "--controller", "std", "--scenario", "dlc-80-0.85",
                  "--mu-profile", "step:x"]) == 2
     assert capsys.readouterr().err.strip().startswith("tubempc: error: mu-profile:")
+
+
+def test_the_yaw_rate_bound_of_an_uncertain_mu_is_taken_k_sigmas_lower():
+    """An observation with mu 0.8 +- 0.1 and k = 2 gets the bounds of a certain mu 0.6; k = 0
+    (the default, chosen on the tuning twins) ignores sigma; the floor holds at 0.05."""
+    from dataclasses import replace
+
+    from tubempc.control.interface import Observation
+
+    obs = Observation(np.zeros(4), 25.0, 0.8, np.zeros(10), 0.0, 0.0, 0.1)
+    assert make_controller("tube").config.mu_margin_sigmas == 0.0
+    for name, k in (("tube", 2.0), ("std", 0.0), ("tube-dnn", 1.0)):
+        ctrl = make_controller(name, mu_margin_sigmas=k)
+        b = ctrl.nominal_bounds(obs)
+        expected = ctrl.config.constraints.yaw_rate_bound(0.8 - k * 0.1, 25.0)
+        np.testing.assert_allclose(b.y_hi[:, 1], expected, rtol=1e-12)
+        point = ctrl.point_at(25.0)
+        certain = replace(obs, mu=0.8 - k * 0.1, mu_sigma=0.0)
+        np.testing.assert_allclose(ctrl.bounds(obs, point).y_hi,
+                                   ctrl.bounds(certain, point).y_hi, rtol=1e-12)
+    floor = make_controller("tube", mu_margin_sigmas=2.0).config.bounded_mu(
+        replace(obs, mu_sigma=1.0))
+    assert floor == 0.05
+    with pytest.raises(InvalidInputError, match="mu_margin_sigmas"):
+        make_controller("std", mu_margin_sigmas=-1.0)

@@ -145,15 +145,21 @@ def test_an_interrupted_write_leaves_no_temporary_file_and_the_last_checkpoint(
             assert Path(filename).exists() and Path(filename).name.startswith(".m.checkpoint")
             if how == "ctrl-c":
                 raise KeyboardInterrupt
+            # (without the handler, the default action would end the test session)
+            assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
             os.kill(os.getpid(), signal.SIGTERM)  # raises KeyboardInterrupt while training
             time.sleep(5)  # not reached
 
     monkeypatch.setattr(checkpoint_file, "save_file", write_then_stop)
-    with pytest.raises(KeyboardInterrupt):
-        _train(checkpoint=ckpt)
+    previous = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as in a plain `tubempc train`
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _train(checkpoint=ckpt)
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.checkpoint"]
     assert _header(ckpt.path)["next_epoch"] == 4  # the last complete one
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
 
 
 def test_a_temporary_file_of_a_killed_write_is_removed_on_the_rerun(tmp_path,

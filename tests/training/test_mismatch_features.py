@@ -131,5 +131,5 @@ def test_tube_dnn_runs_with_the_mismatch_model_on_both_paths(mismatch_model):
     bad = Observation(np.zeros(4), 22.0, 0.85, np.zeros(3), 0.0, 0.0)  # a short preview
     for c in (ctrl, make_controller("tube-dnn", model_file=path, iterations=2)):
         c.prepare(21.5, 22.5)
-        with pytest.raises(InvalidInputError, match="delta and rho"):
+        with pytest.raises(InvalidInputError, match="rho"):
             c.step(bad)

@@ -24,6 +24,7 @@ if TYPE_CHECKING:
 
 CONSTRAINED_STATES = (TrackingState.E_Y, TrackingState.R)
 YAW_RATE_SCALE = 0.1  # [rad/s] slack normalisation of the yaw-rate bound
+MU_FLOOR = 0.05  # [-] lowest mu a yaw-rate bound is taken at
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,8 @@ class MPCConfig(FromOptions):
     slack_quadratic: float = 1e2
     solver: str = "daqp"
     feedforward: bool = False  # beyond the paper: u, e_phi, v_y relative to the steady state
+    mu_margin_sigmas: float = 0.0  # [-] the yaw-rate bound at mu - k sigma when the
+    # observation's mu is uncertain (an estimate, `Observation.mu_sigma`); 0: at mu
 
     def __post_init__(self) -> None:
         for name, kind in (("weights", MPCWeights), ("constraints", ConstraintSet),
@@ -66,6 +69,14 @@ class MPCConfig(FromOptions):
         require(isinstance(self.feedforward, bool), "feedforward",
                 f"must be true or false, got {self.feedforward!r}")
         require(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}, got {self.solver!r}")
+        require(isinstance(self.mu_margin_sigmas, int | float)
+                and not isinstance(self.mu_margin_sigmas, bool)
+                and 0.0 <= self.mu_margin_sigmas < 10.0, "mu_margin_sigmas",
+                f"must be a number in [0, 10), got {self.mu_margin_sigmas!r}")
+
+    def bounded_mu(self, obs: Observation) -> float:
+        """The mu [-] the yaw-rate bound is taken at: mu - k sigma, floored at MU_FLOOR."""
+        return max(obs.mu - self.mu_margin_sigmas * obs.mu_sigma, MU_FLOOR)
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,11 +160,12 @@ class CondensedMPC:
         return SpeedPoint(self._build_qp(v_x), _read_only(-u_hi), u_hi, du_max, margin, False)
 
     def bounds(self, obs: Observation, point: SpeedPoint) -> QPBounds:
-        """The step's bounds at `point` (the corridor and the yaw-rate bound at `obs.mu`,
+        """The step's bounds at `point` (the corridor and the yaw-rate bound at `bounded_mu`,
         `obs.v_x`, less the point's state margin): the hot path of `nominal_bounds` /
         `TubeMPC.tightened_bounds` (tested equal)."""
         c = self.config.constraints
-        y_hi = np.array((c.corridor, c.yaw_rate_bound(obs.mu, obs.v_x))) - point.state_margin
+        y_hi = (np.array((c.corridor, c.yaw_rate_bound(self.config.bounded_mu(obs), obs.v_x)))
+                - point.state_margin)
         np.maximum(y_hi, 0.0, out=y_hi)  # an exhausted corridor becomes the point 0
         return QPBounds(point.u_lo, point.u_hi, -y_hi, y_hi, point.du_max, point.floored)
 
@@ -164,7 +176,7 @@ class CondensedMPC:
         u_hi = np.full(w.N_c, p.delta_max)
         y_hi = np.empty((w.N_p, len(CONSTRAINED_STATES)))
         y_hi[:, 0] = c.corridor
-        y_hi[:, 1] = c.yaw_rate_bound(obs.mu, obs.v_x)
+        y_hi[:, 1] = c.yaw_rate_bound(self.config.bounded_mu(obs), obs.v_x)
         du_max = np.full(w.N_c, p.delta_rate_max * self.nominal.Ts)
         return QPBounds(-u_hi, u_hi, -y_hi, y_hi, du_max)
 

@@ -399,7 +399,7 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
     """Choose on the tuning scenarios, then measure the table; the `ablation` entry of
     results.json and what the report needs (`notes`)."""
     a = inputs.config.ablation
-    tuning = [s.id for s in scenarios(tuning=True)][:a.tuning_scenarios]
+    tuning = [s.id for s in scenarios(tuning=True, friction=False)][:a.tuning_scenarios]
     scores: dict[str, Score] = {}
 
     def score(v: Variant) -> Score:

@@ -122,7 +122,7 @@ class AblationConfig:
                     name, f"must be an integer >= {low}, got {value!r}")
         require(self.dagger_episodes >= 3, "dagger_episodes",
                 "needs >= 3 (train, validation, test)")
-        n_tuning = len(scenarios(tuning=True))
+        n_tuning = len(scenarios(tuning=True, friction=False))
         require(self.tuning_scenarios <= n_tuning, "tuning_scenarios",
                 f"there are {n_tuning} tuning scenarios, got {self.tuning_scenarios}")
         require(isinstance(self.alphas, tuple | list) and len(self.alphas) >= 1, "alphas",

@@ -9,7 +9,9 @@ docs/method.md ("Features that explain the mismatch"),
 `python -m tubempc.experiments.tuning joint DATA.npz OUTDIR PAPER_MODEL MISMATCH_MODEL` the joint
 choice of feature set, alpha and feedforward by the rule of the same section,
 `python -m tubempc.experiments.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
-training episodes on the residual's held-out error and on W_err.
+training episodes on the residual's held-out error and on W_err,
+`python -m tubempc.experiments.tuning friction` the tube controllers' margin on an estimated mu
+(docs/method.md, "Friction that changes under the car").
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def preview_time_sweep(t_pres: Sequence[float] = PREVIEW_TIMES) -> list[dict[str
     rows = []
     for t_pre in t_pres:
         m = [simulate(make_controller("std", nominal=NominalSettings(t_pre=t_pre)), sc).metrics
-             for sc in scenarios(tuning=True)]
+             for sc in scenarios(tuning=True, friction=False)]
         rows.append({"t_pre": t_pre,
                      "rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),
                      "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
@@ -51,7 +53,7 @@ def preview_time_sweep(t_pres: Sequence[float] = PREVIEW_TIMES) -> list[dict[str
 
 def _tube_row(R: float, statistic: str) -> dict[str, float | str]:
     m = [simulate(make_controller("tube", lqr=LQRWeights(R=R), statistic=statistic), sc).metrics
-         for sc in scenarios(tuning=True)]
+         for sc in scenarios(tuning=True, friction=False)]
     mean = {k: float(np.mean([r[k] for r in m]))  # type: ignore[misc]
             for k in ("rmse_e_y_m", "rmse_e_y_cg_m", "feasibility_rate", "tube_containment",
                       "corridor_tightening_iN_frac", "yaw_rate_tightening_iN_frac",
@@ -121,7 +123,7 @@ PEER_GRIDS: dict[str, list[dict[str, object]]] = {
 
 def _peer_row(peer: str, options: dict[str, object]) -> dict[str, object]:
     m = [simulate(make_controller(peer, **options), sc).metrics
-         for sc in scenarios(tuning=True)]
+         for sc in scenarios(tuning=True, friction=False)]
     worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]  # type: ignore[arg-type]
     return {"peer": peer, "options": options,
             "diverged": sum(bool(r["diverged"]) for r in m),
@@ -159,6 +161,46 @@ def _print_peers() -> None:
               f"| {100 * float(r['rmse_e_y_cg_m']):.2f} | {r['violation_steps']} |")  # type: ignore[arg-type]
     for peer in PEER_GRIDS:
         print(f"chosen for {peer}: {choose_peer(rows, peer)['options']}")
+
+
+MU_MARGIN_SIGMAS = (0.0, 1.0, 2.0)  # candidate k of `mu_margin_sigmas`, in tie-break order
+
+
+def _margin_row(controller: str, k: float) -> dict[str, object]:
+    m = [simulate(make_controller(controller, mu_margin_sigmas=k), sc,
+                  mu_knowledge="estimated").metrics
+         for sc in scenarios(tuning=True, friction=True)]
+    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]  # type: ignore[arg-type]
+    return {"controller": controller, "k": k, "diverged": sum(bool(r["diverged"]) for r in m),
+            "mean_worse_rmse_m": float(np.mean(worse)),
+            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),  # type: ignore[call-overload]
+            "mu_known_rmse": float(np.mean([r["mu_known_rmse"] for r in m]))}  # type: ignore[misc]
+
+
+def margin_sweep(controllers: Sequence[str] = ("tube", "tube-dnn"),
+                 ks: Sequence[float] = MU_MARGIN_SIGMAS) -> list[dict[str, object]]:
+    """Each tube controller with each k on the friction tuning twins, mu estimated."""
+    return [_margin_row(c, k) for c in controllers for k in ks]
+
+
+def choose_margin(rows: Sequence[dict[str, object]], controller: str) -> dict[str, object]:
+    """The rule fixed before the sweep: fewest diverged runs, then the lowest mean of
+    max(RMSE e_y preview, RMSE e_y CG); ties to the smaller k (min is stable)."""
+    return min((r for r in rows if r["controller"] == controller),
+               key=lambda r: (int(r["diverged"]), float(r["mean_worse_rmse_m"])))  # type: ignore[call-overload]
+
+
+def _print_friction() -> None:
+    rows = margin_sweep()
+    print("| controller | k | diverged | mean max(preview, CG) [cm] | violation steps "
+          "| mu error RMSE |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['controller']} | {r['k']:g} | {r['diverged']} "
+              f"| {100 * float(r['mean_worse_rmse_m']):.2f} "  # type: ignore[arg-type]
+              f"| {r['violation_steps']} | {float(r['mu_known_rmse']):.3f} |")  # type: ignore[arg-type]
+    for c in ("tube", "tube-dnn"):
+        print(f"chosen for {c}: k = {choose_margin(rows, c)['k']:g}")
 
 
 def _dnn_means(model_file: str, scenario_ids: Sequence[str], controller: str = "tube-dnn",
@@ -205,7 +247,7 @@ def feature_set_comparison(data_file: str, out_dir: str, paper_model: str | None
             save_model(path, model)
             files[features] = str(path)
     rows: dict[str, dict[str, object]] = {}
-    tuning = [s.id for s in scenarios(tuning=True)]
+    tuning = [s.id for s in scenarios(tuning=True, friction=False)]
     for features, path in files.items():
         model = load_model(path, nominal, params)  # type: ignore[arg-type]
         h = model.info.history
@@ -256,7 +298,7 @@ def joint_choice(data_file: str, out_dir: str, paper_model: str, mismatch_model:
         path = out / f"{features}-alpha{alpha}.safetensors"
         save_model(path, model)
         files[(features, alpha)] = str(path)
-    tuning = [s.id for s in scenarios(tuning=True)]
+    tuning = [s.id for s in scenarios(tuning=True, friction=False)]
     std = {ff: _dnn_means("", tuning, "std", feedforward=ff) for ff in (False, True)}
     rows = []
     for features, alpha, ff in JOINT_GRID:
@@ -339,7 +381,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args[0] == "joint":
         _print_joint(args[1:])
         return
-    {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers}[args[0]]()
+    {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers,
+     "friction": _print_friction}[args[0]]()
 
 
 if __name__ == "__main__":

@@ -188,9 +188,11 @@ def get_scenario(scenario_id: str) -> Scenario:
     return _REGISTRY[scenario_id]
 
 
-def scenarios(tuning: bool | None = None) -> list[Scenario]:
-    """All registered scenarios (optionally only tuning or only evaluation ones)."""
-    return [s for s in _REGISTRY.values() if tuning is None or s.tuning == tuning]
+def scenarios(tuning: bool | None = None, friction: bool | None = None) -> list[Scenario]:
+    """All registered scenarios (optionally only tuning or only evaluation ones, only those
+    with or only those without a friction profile)."""
+    return [s for s in _REGISTRY.values() if (tuning is None or s.tuning == tuning)
+            and (friction is None or (s.friction is not None) == friction)]
 
 
 EVALUATION_SCENARIOS = ("dlc-80-0.85", "dlc-100-0.3")
