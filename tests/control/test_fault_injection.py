@@ -217,7 +217,7 @@ def test_a_real_overflowing_network_falls_back_instead_of_steering_nan(name):
     assert cmd.diagnostics.status == QPStatus.FAILED
 
 
-FIELDS = ("x", "v_x", "mu", "rho", "u_prev", "delta")
+FIELDS = ("x", "v_x", "mu", "mu_sigma", "rho", "u_prev", "delta")
 ALL = ("std", "tube", "tube-dnn", "tube-dnn+iterations", "tube-dnn-ltv", "pure-pursuit",
        "stanley", "preview-lqr", "nmpc")
 

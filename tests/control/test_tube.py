@@ -246,3 +246,35 @@ def test_tube_mpc_completes_the_evaluation_scenarios(scenario):
         assert 0.0 <= m[key] <= 1.0
     assert 0 < m["corridor_tightening_i1_frac"] < m["corridor_tightening_iN_frac"]
     assert res.tube_half_width.shape == (m["steps"], 11, 4)
+
+
+def test_propagated_nominal_state_applies_K_times_the_error_and_reinitialises_outside():
+    """Independent check: the command equals the QP solved from the previous plan's x_bar_1
+    (with its nominal input as u_prev) plus K (x - x_bar_1); an error outside the hull of X~_1
+    gives the re-initialised controller's command."""
+    rho = np.full(10, 0.004)
+    first = Observation(np.array([0.05, 0.01, 0.1, 0.02]), 25.0, 0.85, rho, 0.0, 0.0)
+    ctrl = make_controller("tube", nominal_state="propagated")
+    plan = ctrl.step(first).diagnostics
+    assert not plan.propagated
+    point = ctrl.point_at(25.0)
+    x_bar, u_bar = plan.x_pred[1], float(plan.u_plan[0])
+    error = 0.5 * point.tube.half_width[1]
+    obs = replace(first, x=x_bar + error, u_prev=u_bar + 0.01)
+    cmd = ctrl.step(obs)
+    sol = point.qp.solve(x_bar, u_bar, None, rho, ctrl.bounds(obs, point), "daqp")
+    assert sol.status == QPStatus.SOLVED and cmd.diagnostics.propagated
+    assert cmd.steering == pytest.approx(float(sol.u[0]) + float(point.tube.K[0] @ error),
+                                         abs=1e-12)
+    ctrl.reset()
+    ctrl.step(first)
+    outside = replace(obs, x=x_bar + 1.5 * point.tube.half_width[1])
+    measured = make_controller("tube")
+    measured.step(first)
+    cmd = ctrl.step(outside)
+    assert not cmd.diagnostics.propagated
+    assert cmd.steering == pytest.approx(measured.step(outside).steering, abs=1e-12)
+    with pytest.raises(InvalidInputError, match="nominal_state"):
+        make_controller("tube", nominal_state="drifting")
+    with pytest.raises(InvalidInputError, match="nominal_state"):
+        make_controller("tube-dnn-paper", nominal_state="propagated")

@@ -84,3 +84,32 @@ def test_metrics_against_hand_computation():
     assert m["step_time_p50_ms"] == pytest.approx(2.5)
     assert m["step_time_p99_ms"] == pytest.approx(3.97)  # linear interpolation, numpy default
     assert m["steering_rate_rms_rad_s"] == pytest.approx(math.sqrt((0.04 + 0.04 + 0.04) / 3))
+
+
+def test_a_non_finite_command_never_reaches_the_plant():
+    """Fault injection (hardening): a controller returning NaN stops the run with a numerical
+    error naming it; the plant never steps on it."""
+    from tubempc.control import make_controller
+    from tubempc.control.interface import Command
+    from tubempc.errors import NumericalError
+    from tubempc.sim.closed_loop import simulate
+    from tubempc.sim.plants import make_plant
+    from tubempc.sim.scenarios import get_scenario
+
+    class Broken:
+        def __init__(self):
+            inner = make_controller("std")
+            self.name, self.nominal, self.horizon = "broken", inner.nominal, inner.horizon
+
+        def reset(self):
+            pass
+
+        def step(self, obs):
+            return Command(math.nan)
+
+    plant, stepped = make_plant(), []
+    original = plant.step
+    plant.step = lambda *a, **k: stepped.append(a) or original(*a, **k)
+    with pytest.raises(NumericalError, match="broken: non-finite steering command nan"):
+        simulate(Broken(), get_scenario("dlc-80-0.85"), plant=plant)
+    assert stepped == []

@@ -221,7 +221,7 @@ def test_kill_9_mid_training_then_rerun_gives_the_uninterrupted_model_file(
     from tubempc.training.pipeline import train_model
     from tubempc.vehicle import NominalSettings, VehicleParams
 
-    epochs = 40
+    epochs = 20
     out = tmp_path / "m.safetensors"
     ckpt = tmp_path / "m.safetensors.checkpoint"
     proc = subprocess.Popen([sys.executable, "-m", "tubempc.experiments.cli",

@@ -70,6 +70,8 @@ class Diagnostics:
     # (NaN past its end); None: the controller has no prediction
     tightening_floored: bool = False  # a tightened input bound was held at its floor
     u_plan: np.ndarray | None = None  # (N_c,) [rad] planned inputs from now on (NaN past the end)
+    propagated: bool = False  # the plan started from the propagated nominal state x_bar_k|k-1
+    # (a tube controller with `nominal_state = "propagated"`), not from the measurement
 
 
 @dataclass(frozen=True)

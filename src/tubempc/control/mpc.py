@@ -215,17 +215,19 @@ class CondensedMPC:
 
 
 def check_observation(obs: Observation, horizon: int) -> None:
-    """Refuse, naming the field, an observation whose x (4,), v_x, mu, rho (horizon,) or u_prev
-    is misshapen or not finite (NaN or inf); cheap when it is valid (once per step)."""
+    """Refuse, naming the field, an observation whose x (4,), v_x, mu, mu_sigma, rho (horizon,)
+    or u_prev is misshapen or not finite (NaN or inf); cheap when it is valid (once per
+    step)."""
     x = np.asarray(obs.x, dtype=np.float64)
     rho = np.asarray(obs.rho, dtype=np.float64)
     if x.shape != (N_X,) or rho.shape != (horizon,):
         raise InvalidInputError(f"observation: x must have shape ({N_X},) and rho "
                                 f"({horizon},), got {x.shape} and {rho.shape}")
-    if math.isfinite(float(x @ x) + float(rho @ rho) + obs.v_x + obs.mu + obs.u_prev):
+    if math.isfinite(float(x @ x) + float(rho @ rho) + obs.v_x + obs.mu + obs.mu_sigma
+                     + obs.u_prev):
         return
-    for name, value in (("x", x), ("v_x", obs.v_x), ("mu", obs.mu), ("rho", rho),
-                        ("u_prev", obs.u_prev)):
+    for name, value in (("x", x), ("v_x", obs.v_x), ("mu", obs.mu), ("mu_sigma", obs.mu_sigma),
+                        ("rho", rho), ("u_prev", obs.u_prev)):
         if not np.isfinite(value).all():
             raise InvalidInputError(f"observation: {name} must be finite (no NaN or inf)")
 

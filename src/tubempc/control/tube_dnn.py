@@ -65,6 +65,8 @@ class TubeDNNConfig(TubeMPCConfig):
         require(isinstance(self.tolerance, int | float) and math.isfinite(self.tolerance)
                 and self.tolerance > 0, "tolerance",
                 f"must be a finite positive number, got {self.tolerance!r}")
+        require(self.iterations == 1 or self.nominal_state == "measured", "nominal_state",
+                "the consistent residual (iterations > 1) plans from the measurement only")
         check_alpha(self.alpha)
         check_compatible(self.model.info, self.nominal, self.params)
         trained_alpha = self.bound.provenance.get("alpha")
@@ -191,6 +193,8 @@ class LinearisedTubeDNNMPC(TubeDNNMPC):
         require(config.model.info.config.features == "paper", "model_file",
                 "the linearised (LTV) QP takes the paper's features only (with the actual "
                 "angle as a feature, dw/du runs through the actuator, not modelled here)")
+        require(config.nominal_state == "measured", "nominal_state",
+                "the linearised (LTV) QP plans from the measurement only")
         super().__init__(config)
 
     def step(self, obs: Observation) -> Command:
@@ -253,7 +257,8 @@ def _config(model_file: str | Path | None, alpha: float | None,
     return TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha, **options)
 
 
-BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward")
+BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward", "nominal_state",
+                    "mu_margin_sigmas")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):

@@ -4,12 +4,21 @@ constraints tightened by the tube of a fixed disturbance box (Sec. IV, `control.
 The state bounds lose the tube's state margins (a corridor they exhaust becomes the point 0, met
 with slack); the steering and increment bounds lose the input and rate margins, held at the
 `min_authority` share of the untightened ones (the step then reports `tightening_floored`).
+
+The nominal state: the paper re-initialises it to the measurement every step (x_bar_k = x_k,
+so u_k = u_bar*_k and K never acts; `nominal_state = "measured"`). Beyond the paper,
+`"propagated"` keeps x_bar_k = x_bar_{k|k-1} (the previous plan's prediction) while the error
+x_k - x_bar_k stays inside the interval hull of X~_1, and applies u_k = u_bar*_k + K (x_k -
+x_bar_k) (clipped to the steering limit); an error outside, or no solved plan to propagate,
+re-initialises. The tightening stays that of an error starting at 0 (X~_i): the term
+(A + B K)^i e_k of an error already present is not covered, so this is the common practical
+variant, not a proof of robustness.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +44,7 @@ from tubempc.control.tube import LQRWeights, Tube, build_tube
 from tubempc.errors import check_path, require
 
 DEFAULT_STATISTIC = "q90"  # chosen on the tuning scenarios (docs/method.md)
+NOMINAL_STATES = ("measured", "propagated")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -46,6 +56,7 @@ class TubeMPCConfig(MPCConfig):
     statistic: str = DEFAULT_STATISTIC  # which of the bound's statistics sizes the box
     lqr: LQRWeights = field(default_factory=LQRWeights)
     min_authority: float = 0.1  # [-] tightened input / increment bounds keep this share
+    nominal_state: str = "measured"  # "measured" (the paper) or "propagated" (module doc)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -57,6 +68,8 @@ class TubeMPCConfig(MPCConfig):
                 f"must be one of {', '.join(STATISTICS)}, got {self.statistic!r}")
         require(0.0 < self.min_authority < 1.0, "min_authority",
                 f"must lie in (0, 1), got {self.min_authority!r}")
+        require(self.nominal_state in NOMINAL_STATES, "nominal_state",
+                f"must be one of {', '.join(NOMINAL_STATES)}, got {self.nominal_state!r}")
         self.bound.check_settings(self.nominal, self.params)
 
     def w_bar(self) -> np.ndarray:
@@ -74,6 +87,12 @@ class TubeMPC(CondensedMPC):
         super().__init__(config)
         self.config: TubeMPCConfig = config
         self._w_bar = config.w_bar()
+        self._nominal_next: tuple[np.ndarray, float] | None = None  # x_bar_k+1|k, u_bar_k
+
+    def reset(self) -> None:
+        """Forget the plan and the propagated nominal state."""
+        super().reset()
+        self._nominal_next = None
 
     def tube_at(self, v_x: float) -> Tube:
         """The tube at `v_x` rounded to the speed grid (cached with the QP)."""
@@ -124,15 +143,37 @@ class TubeMPC(CondensedMPC):
         or None; on failure `fall_back`."""
         point = self.point_at(obs.v_x)
         bounds = self.bounds(obs, point)
-        sol = point.qp.solve(obs.x, obs.u_prev, w, obs.rho, bounds, self.config.solver)
-        if sol.status == QPStatus.SOLVED:  # the feedback fallback is not needed
-            return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
-                                           bounds.floored)
-        return self.fall_back(obs, point, sol)
+        x_bar, u_bar_prev, error = self._nominal_start(obs, point)
+        sol = point.qp.solve(x_bar, u_bar_prev, w, obs.rho, bounds, self.config.solver)
+        if sol.status != QPStatus.SOLVED:
+            return self.fall_back(obs, point, sol)
+        cmd = self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
+                                      bounds.floored)  # the feedback fallback is not needed
+        if self.config.nominal_state == "measured":
+            return cmd
+        self._nominal_next = (sol.x_pred[1], float(sol.u[0]))
+        if error is None:
+            return cmd
+        K, delta_max = point.tube.K, self.params.delta_max  # type: ignore[union-attr]
+        steering = min(max(cmd.steering + float(K[0] @ error), -delta_max), delta_max)
+        return Command(steering, replace(cmd.diagnostics, propagated=True))
+
+    def _nominal_start(self, obs: Observation, point: SpeedPoint
+                       ) -> tuple[np.ndarray, float, np.ndarray | None]:
+        """x_bar_k, u_bar_k-1 and the error x_k - x_bar_k (None: re-initialised, x_bar_k =
+        x_k with the applied previous input)."""
+        if self._nominal_next is not None:
+            x_bar, u_bar_prev = self._nominal_next
+            error = np.asarray(obs.x, dtype=np.float64) - x_bar
+            if (np.abs(error) <= point.tube.half_width[1]).all():  # type: ignore[union-attr]
+                return x_bar, u_bar_prev, error
+        return obs.x, obs.u_prev, None
 
     def fall_back(self, obs: Observation, point: SpeedPoint, sol: MPCSolution) -> Command:
         """The command of a step without a solution `sol` (its status recorded): the shifted
-        plan plus K (x_k - x_bar_{k|k-1}) while one lasts, then u = K x_k, clipped."""
+        plan plus K (x_k - x_bar_{k|k-1}) while one lasts, then u = K x_k, clipped; a
+        propagated nominal state re-initialises at the next solved step."""
+        self._nominal_next = None
         K = point.tube.K  # type: ignore[union-attr]
         feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max, self.params.delta_max))
         return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, K, point.floored)

@@ -119,10 +119,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from tubempc.experiments.plots import tracking_figure, tube_figure
     from tubempc.sim.closed_loop import simulate
     from tubempc.sim.envelope import outside_built_for
+    from tubempc.sim.friction import parse_mu_profile
     from tubempc.sim.plants import make_plant
     from tubempc.sim.scenarios import get_scenario
-
-    from tubempc.sim.friction import parse_mu_profile
 
     try:
         task = get_scenario(args.scenario).with_overrides(speed_kmh=args.speed_kmh, mu=args.mu,

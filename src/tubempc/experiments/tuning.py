@@ -11,7 +11,9 @@ choice of feature set, alpha and feedforward by the rule of the same section,
 `python -m tubempc.experiments.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
 training episodes on the residual's held-out error and on W_err,
 `python -m tubempc.experiments.tuning friction` the tube controllers' margin on an estimated mu
-(docs/method.md, "Friction that changes under the car").
+(docs/method.md, "Friction that changes under the car"),
+`python -m tubempc.experiments.tuning nominal` the tube controllers' nominal state, re-initialised
+or propagated (docs/method.md, "The tube and the Tube-MPC").
 """
 
 from __future__ import annotations
@@ -203,6 +205,25 @@ def _print_friction() -> None:
         print(f"chosen for {c}: k = {choose_margin(rows, c)['k']:g}")
 
 
+def _print_nominal() -> None:
+    print("| controller | nominal state | RMSE e_y [cm] | RMSE e_y CG [cm] | mean worse [cm] "
+          "| diverged | steps propagated | containment at i = 1 |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for c, state in itertools.product(("tube", "tube-dnn"), ("measured", "propagated")):
+        m = [simulate(make_controller(c, nominal_state=state), sc).metrics
+             for sc in scenarios(tuning=True, friction=False)]
+
+        def mean(f: object, m: list = m) -> float:
+            return float(np.mean([f(r) for r in m]))  # type: ignore[operator]
+
+        worse = mean(lambda r: max(r["rmse_e_y_m"], r["rmse_e_y_cg_m"]))
+        print(f"| {c} | {state} | {100 * mean(lambda r: r['rmse_e_y_m']):.2f} "
+              f"| {100 * mean(lambda r: r['rmse_e_y_cg_m']):.2f} | {100 * worse:.2f} "
+              f"| {sum(bool(r['diverged']) for r in m)} "
+              f"| {100 * mean(lambda r: r['propagated_steps'] / r['steps']):.0f} % "
+              f"| {mean(lambda r: r['tube_containment_i1']):.2f} |")
+
+
 def _dnn_means(model_file: str, scenario_ids: Sequence[str], controller: str = "tube-dnn",
                **options: object) -> dict[str, object]:
     opts = {} if controller.startswith("std") else {"model_file": model_file}
@@ -382,7 +403,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         _print_joint(args[1:])
         return
     {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers,
-     "friction": _print_friction}[args[0]]()
+     "friction": _print_friction, "nominal": _print_nominal}[args[0]]()
 
 
 if __name__ == "__main__":

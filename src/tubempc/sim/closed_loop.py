@@ -13,6 +13,7 @@ the start (`stale`) or an online estimate from the plant's reports (`estimated`)
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -33,7 +34,7 @@ LOG_COLUMNS = (
     "t", "X", "Y", "psi", "s_cg", "e_y", "e_phi", "v_y", "r", "e_y_cg", "e_phi_cg", "rho",
     "delta_cmd", "delta", "v_x", "mu", "mu_known", "mu_sigma", "a_y", "longitudinal_input",
     "qp_status", "iterations", "n_active", "slack", "fallback", "tightening_floored",
-    "actuator_limited", "step_time_ms", "solve_time_ms",
+    "propagated", "actuator_limited", "step_time_ms", "solve_time_ms",
 )
 PREPARED_SPEED_BAND = 0.5  # [m/s] around the reference speed, built before the first step
 LOSS_OF_CONTROL_E_Y = 2.0  # [m] the run stops where |e_y| first exceeds this ...
@@ -101,8 +102,9 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         err = tracking_errors(rep.X, rep.Y, rep.psi, rep.v_x, path, t_pre, s_hint)
         s_hint = err.s_cg
         x = np.array([err.e_y, err.e_phi, rep.v_y, rep.r])
-        if not np.isfinite(x).all():
-            raise NumericalError(f"non-finite tracking state at t = {k * Ts:.2f} s: {x}")
+        if not (np.isfinite(x).all() and math.isfinite(rep.v_x + rep.delta + rep.a_y)):
+            raise NumericalError(f"non-finite plant report at t = {k * Ts:.2f} s: tracking "
+                                 f"state {x}, v_x {rep.v_x}, delta {rep.delta}, a_y {rep.a_y}")
         diverged = _loss_of_control(err.e_y, err.e_phi)
         if diverged:
             break
@@ -113,9 +115,15 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         obs = Observation(x, rep.v_x, mu_known, curvature_preview(path, err.s_preview, rep.v_x,
                                                                   Ts, N_p), u_prev, rep.delta,
                           mu_sigma)
+        if not (np.isfinite(obs.rho).all() and math.isfinite(mu_known + mu_sigma)):
+            raise NumericalError(f"non-finite observation at t = {k * Ts:.2f} s: curvature "
+                                 f"preview or mu ({mu_known}, sigma {mu_sigma})")
         t0 = time.perf_counter()
         cmd = controller.step(obs)
         step_time = time.perf_counter() - t0
+        if not math.isfinite(cmd.steering):  # never sent to the plant
+            raise NumericalError(f"{controller.name}: non-finite steering command "
+                                 f"{cmd.steering!r} at t = {k * Ts:.2f} s")
         nxt = plant.step(cmd.steering, Ts, mu=mu, v_target=v_ref)
         d = cmd.diagnostics
         plans.append(d.x_pred)
@@ -124,7 +132,7 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
                      err.e_y_cg, err.e_phi_cg, err.rho, cmd.steering, rep.delta, rep.v_x, mu,
                      mu_known, mu_sigma, rep.a_y, nxt.longitudinal_input, int(d.status),
                      d.iterations, d.n_active, d.slack, int(d.fallback), d.tightening_floored,
-                     nxt.actuator_limited, 1e3 * step_time, 1e3 * d.solve_time_s))
+                     d.propagated, nxt.actuator_limited, 1e3 * step_time, 1e3 * d.solve_time_s))
         rep, diverged, u_prev = nxt, nxt.diverged, cmd.steering
         if diverged:
             break

@@ -69,6 +69,7 @@ def episode_metrics(log: pd.DataFrame, *, controller: str, scenario: str, speed_
                                    & (log["slack"] <= SLACK_TOL)).mean()),
         "max_slack": float(log["slack"].max()),
         "floored_steps": int(log["tightening_floored"].sum()),
+        "propagated_steps": int(log["propagated"].sum()) if "propagated" in log else 0,
         "steps": len(log),
         "steering_rate_rms_rad_s": float(np.sqrt(np.mean(rate**2))) if rate.size else 0.0,
         "max_abs_a_y_m_s2": float(log["a_y"].abs().max()),

@@ -296,8 +296,8 @@ def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
     run must not go on computing episodes nobody will read)."""
     processes = list((pool._processes or {}).values())  # noqa: SLF001 - no public handle
     pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        process.terminate()
+    for process in processes:  # SIGKILL: a worker turns SIGTERM into an exception it survives
+        process.kill()
 
 
 def one_step_mismatch(data: EpisodeData, nominal: NominalSettings, params: VehicleParams,

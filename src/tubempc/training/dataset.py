@@ -206,12 +206,15 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
             known = isinstance(meta, dict) and meta.get("format") == FORMAT
             arrays = {k: f[k] for k in ARRAYS} if known else {}
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        raise InvalidInputError(f"{source}: not a readable dataset ({exc})") from None
+        raise InvalidInputError(f"{source}: not a readable dataset ({npz_reason(exc)})"
+                                ) from None
     if not known:
         raise InvalidInputError(f"{source}: not a {FORMAT} file (files of older versions lack "
                                 "the actual steering angle: collect again)")
+    _check_meta(meta, source)
     if _hash_arrays(arrays) != meta.get("content_hash"):
         raise InvalidInputError(f"{source}: content hash mismatch (file altered or corrupt)")
+    _check_arrays(arrays, source)
     for key in ("Ts", "t_pre", "preview_kinematics"):
         if meta["nominal"][key] != getattr(nominal, key):
             raise InvalidInputError(f"{source}: collected for {key} = {meta['nominal'][key]!r}, "
@@ -224,6 +227,66 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
                                 "controller": "std", "options": {},
                                 "content_hash": meta["content_hash"]}])
     return Dataset(**arrays, meta=meta)
+
+
+def npz_reason(exc: BaseException) -> str:
+    """Why `np.load` refused a file, in words that never suggest unpickling it."""
+    if "allow_pickle" in str(exc):
+        return "it holds pickled Python objects, which are never loaded"
+    return " ".join(str(exc).split())
+
+
+# The metadata keys every dataset file holds, with their JSON types ("plant" and "rounds" are
+# absent from files of older versions and filled in on loading).
+META_TYPES: dict[str, type | tuple[type, ...]] = {
+    "seed": int, "episodes": int, "envelope": dict, "lost_control_episodes": int,
+    "nominal": dict, "params_fingerprint": str, "splits": dict, "content_hash": str}
+
+
+def _check_meta(meta: dict[str, object], source: str) -> None:
+    """Refuse metadata lacking a key or holding one of the wrong type, naming it."""
+    for key, kind in META_TYPES.items():
+        require(key in meta, source,
+                f"its metadata have no {key!r} (not written by 'tubempc collect')")
+        require(isinstance(meta[key], kind) and not isinstance(meta[key], bool), source,
+                f"metadata {key!r} must be a {kind.__name__}, got "  # type: ignore[union-attr]
+                f"{type(meta[key]).__name__}")
+    nominal, splits = meta["nominal"], meta["splits"]
+    for key in ("Ts", "t_pre", "preview_kinematics"):
+        require(key in nominal, source, f"its metadata 'nominal' have no {key!r}")  # type: ignore[operator]
+    require(set(splits) == set(SPLITS) and all(  # type: ignore[arg-type]
+        isinstance(v, list) and all(isinstance(i, int) for i in v)
+        for v in splits.values()), source,  # type: ignore[attr-defined]
+        f"metadata 'splits' must map {SPLITS} to lists of episode numbers")
+    plant = meta.get("plant", {"name": LEGACY_PLANT})
+    require(isinstance(plant, dict) and isinstance(plant.get("name"), str), source,
+            "metadata 'plant' must be an object with a 'name'")
+    rounds = meta.get("rounds", [])
+    require(isinstance(rounds, list) and all(isinstance(r, dict) and "seed" in r
+                                             for r in rounds), source,
+            "metadata 'rounds' must be a list of objects with a 'seed'")
+
+
+def _check_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
+    """Refuse arrays of the wrong shape, type or with non-finite values, naming them."""
+    n = len(arrays["xi"]) if arrays["xi"].ndim else -1
+    shapes = {"xi": (n, N_FEATURES), "w": (n, N_X), "rho": (n,), "episode": (n,),
+              "delta": (n,), "rho_next": (n,)}
+    for key, shape in shapes.items():
+        require(arrays[key].shape == shape, source,
+                f"array {key!r} has shape {arrays[key].shape}, expected {shape}")
+    require(arrays["plan_x"].ndim == 3 and arrays["plan_x"].shape[0] == n
+            and arrays["plan_x"].shape[2] == N_X and arrays["plan_u"].ndim == 2
+            and arrays["plan_u"].shape[0] == n, source, "arrays 'plan_x' / 'plan_u' have "
+            f"shapes {arrays['plan_x'].shape} / {arrays['plan_u'].shape}, expected (n, N_p+1, "
+            f"{N_X}) / (n, N_c)")
+    require(np.issubdtype(arrays["episode"].dtype, np.integer), source,
+            f"array 'episode' must be integers, got {arrays['episode'].dtype}")
+    for key in ARRAYS:
+        if key != "episode":
+            a = arrays[key]
+            require(np.issubdtype(a.dtype, np.floating) and bool(np.isfinite(a).all()), source,
+                    f"array {key!r} must be finite floating point numbers")
 
 
 ENVELOPE_QUANTILES = (0.5, 99.5)  # [%] the training features' box an evaluation run is held to

@@ -146,6 +146,7 @@ def check_positive(value: float, name: str) -> float:
     """Validate a finite, strictly positive scalar (a sample time, a speed, a length; a NumPy
     number too)."""
     value = plain(value)  # type: ignore[assignment]
-    require(isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0, name,
+    require(isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value) and value > 0, name,
             f"must be a finite positive number, got {value!r}")
     return float(value)
