@@ -91,10 +91,13 @@ SMALL_EPISODES = 12
 
 @pytest.fixture(scope="session")
 def small_dataset():
-    """Twelve episodes of the default envelope (about 1800 steps), seed 11."""
+    """Twelve episodes of the default envelope on constant-mu roads (about 1800 steps), seed
+    11 (the episodes on a friction profile are tested in tests/training/test_collect.py)."""
+    from tubempc.training.collect import Envelope
     from tubempc.training.dataset import collect_dataset
 
-    return collect_dataset(n_episodes=SMALL_EPISODES, seed=11, workers=1, progress=False)
+    return collect_dataset(Envelope(profile_share=0.0), n_episodes=SMALL_EPISODES, seed=11,
+                           workers=1, progress=False)
 
 
 @pytest.fixture(scope="session")

@@ -17,11 +17,16 @@ def require(condition: bool, name: str, message: str) -> None:
 
 def plain(value: object) -> object:
     """`value` as a Python scalar when it is a NumPy scalar or 0-d array (np.int64(90) -> 90,
-    np.float32(0.5) -> 0.5, np.bool_(True) -> True); anything else unchanged. Applied where the
-    Python API takes numbers, so that a NumPy number is as valid as a Python one."""
-    if type(value).__module__ == "numpy" and getattr(value, "ndim", None) == 0:
-        return value.item()  # type: ignore[attr-defined]
-    return value
+    np.float32(0.9) -> 0.9, np.bool_(True) -> True); anything else unchanged. Applied where the
+    Python API takes numbers, so that a NumPy number is as valid as a Python one. A float32 or
+    float16 becomes the shortest decimal that reads back to it (what the user wrote), not its
+    binary expansion (0.8999999761581421)."""
+    if type(value).__module__ != "numpy" or getattr(value, "ndim", None) != 0:
+        return value
+    item = value.item()  # type: ignore[attr-defined]
+    if isinstance(item, float) and value.dtype.itemsize < 8:  # type: ignore[attr-defined]
+        return float(str(value[()]))  # type: ignore[index]
+    return item
 
 
 def check_path(value: object, name: str) -> str:

@@ -278,3 +278,53 @@ def test_propagated_nominal_state_applies_K_times_the_error_and_reinitialises_ou
         make_controller("tube", nominal_state="drifting")
     with pytest.raises(InvalidInputError, match="nominal_state"):
         make_controller("tube-dnn-paper", nominal_state="propagated")
+
+
+def test_joint_statistic_is_the_lowest_common_level_that_holds_jointly():
+    """Independent check by direct counting: the q90 box holds >= 90 % of the samples in all
+    components at once, and the box one level step lower does not."""
+    from tubempc.control.bound import joint_statistic
+
+    rng = np.random.default_rng(3)
+    a = np.abs(rng.standard_t(3, size=(2000, 1, 4)) * [0.01, 0.001, 0.05, 0.02])
+    box = joint_statistic(a, "q90")[0]
+    held = np.mean((a[:, 0] <= box).all(axis=1))
+    assert held >= 0.9
+    levels = np.arange(90.0, 100.0 + 1e-9, 0.05)
+    p = levels[[np.allclose(np.percentile(a[:, 0], q, axis=0, method="higher"), box)
+                for q in levels].index(True)]
+    assert p > 90.0  # the componentwise q90 box would hold less than 90 % jointly
+    lower = np.percentile(a[:, 0], p - 0.05, axis=0, method="higher")
+    assert np.mean((a[:, 0] <= lower).all(axis=1)) < 0.9
+    np.testing.assert_array_equal(joint_statistic(a, "max"), a.max(axis=0))
+
+
+def test_operating_point_boxes_round_trip_and_pick_the_bin(tmp_path):
+    from tubempc.control.bound import UTILISATION_EDGES, bound_from_samples, save_bound
+
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0.0, 1.3, 3000)
+    w = rng.normal(size=(3000, 4)) * (0.01 + 0.05 * u)[:, None]  # wider near the limit
+    b = bound_from_samples("W_phys", w, NominalSettings(), VehicleParams(), {}, "two-track", u)
+    op = b.operating_point
+    assert op.edges == UTILISATION_EDGES and sum(op.samples) == 3000
+    widths = [box["q90"][0, 0] for box in op.w_bar]
+    assert widths == sorted(widths) and widths[-1] > 3 * widths[0]
+    assert [op.bin_of(x) for x in (0.0, 0.19, 0.2, 0.99, 1.0, 5.0)] == [0, 0, 1, 4, 5, 5]
+    save_bound(b, tmp_path / "w.json")
+    again = load_bound(tmp_path / "w.json")
+    for x, y in zip(again.operating_point.w_bar, op.w_bar, strict=True):
+        np.testing.assert_array_equal(x["q95"], y["q95"])
+    # the controller plans with the tube of the bin of max(|v r|, v^2 max|rho|) / (mu g)
+    ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), operating_point=True)
+    obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, 0.5, np.full(10, 0.001), 0.0, 0.0)
+    expected = op.bin_of(max(25.0 * 0.1, 25.0**2 * 0.001) / (0.5 * 9.81))
+    assert expected == 2
+    model = nominal_model(25.0)
+    tube = build_tube(model.A_d, model.B_d, b.horizon("q90", 10, expected), LQRWeights(),
+                      ctrl.config.weights.N_c, CONSTRAINED_STATES)
+    np.testing.assert_allclose(ctrl.tube_for(obs).state_margin, tube.state_margin, rtol=1e-12)
+    straight = replace(obs, x=np.zeros(4), rho=np.zeros(10))  # bin 0: far from the limit
+    assert ctrl.tube_for(straight).state_margin[-1, 0] < ctrl.tube_at(25.0).state_margin[-1, 0]
+    with pytest.raises(InvalidInputError, match="no boxes by operating point"):
+        make_controller("tube", operating_point=True, w_phys_file=str(default_w_phys_path()))

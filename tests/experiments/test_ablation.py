@@ -22,7 +22,8 @@ from tubempc.experiments.config import AblationConfig, config_from_dict
 
 PAPER = Variant("tube-dnn")
 GAIN = {"iterations": 0.4, "linearise": 2.0, "dagger": -1.0, "rigid-body": 3.0,
-        "feedforward": 2.5, "alpha": 0.2}  # synthetic RMSE reductions [cm]
+        "feedforward": 2.5, "alpha": 0.2, "operating-point": -0.5,
+        "propagated": 0.3}  # synthetic RMSE reductions [cm]
 
 
 def _on(v: Variant) -> set[str]:
@@ -32,7 +33,8 @@ def _on(v: Variant) -> set[str]:
 def _has(v: Variant, ingredient: str) -> bool:
     return {"iterations": v.iterations > 1, "linearise": v.linearise, "dagger": v.dagger,
             "rigid-body": v.rigid_body, "feedforward": v.feedforward,
-            "alpha": v.alpha is not None}[ingredient]
+            "alpha": v.alpha is not None, "operating-point": v.operating_point,
+            "propagated": v.propagated}[ingredient]
 
 
 def _score(v: Variant) -> Score:
@@ -54,14 +56,20 @@ def test_greedy_takes_the_best_admissible_ingredient_until_none_helps():
     subsets = [set(c) for n in range(len(INGREDIENTS) + 1)
                for c in itertools.combinations([i for i in INGREDIENTS if i != "linearise"], n)]
 
-    def rmse(s: set[str]) -> float:
+    def variant(s: set[str]) -> Variant:
         v = PAPER
         for i in s:
             v = _add(v, i)
-        return _score(v).rmse_e_y_m
+        return v
 
-    # Greedy: rigid-body (3.0) first, then feedforward (0.5 net), iterations (0.4), alpha; dagger
-    # hurts and linearise is too slow, so both stay out; here greedy finds the optimum.
+    subsets = [s for s in subsets if variant(s).compatible]  # propagated: not with iterations
+
+    def rmse(s: set[str]) -> float:
+        return _score(variant(s)).rmse_e_y_m
+
+    # Greedy: rigid-body (3.0) first, then feedforward (0.5 net), iterations (0.4, before the
+    # propagated state's 0.3, which it then excludes), alpha; dagger and the operating point
+    # hurt and linearise is too slow, so they stay out; here greedy finds the optimum.
     assert _on(best) == {"rigid-body", "feedforward", "iterations", "alpha"}
     assert _score(best).rmse_e_y_m == pytest.approx(min(rmse(s) for s in subsets))
     assert [p["variant"] for p in path] == ["tube-dnn-paper", "tube-dnn+rigid-body",

@@ -19,12 +19,16 @@ from tubempc.training.pipeline import assess_model
 from tubempc.training.w_err import estimate_w_err, residual_errors
 from tubempc.vehicle import NominalSettings, VehicleParams
 
+CONSTANT_MU = Envelope(profile_share=0.0)  # the envelope of the `small_dataset` fixture
+
 
 def test_an_aggregation_round_grows_the_data_deterministically(small_dataset, small_model_file):
     path, model, _ = small_model_file
     base = small_dataset
-    a = aggregate(base, path, n_episodes=3, seed=12, workers=1, progress=False)
-    b = aggregate(base, path, n_episodes=3, seed=12, workers=2, progress=False)
+    a = aggregate(base, path, n_episodes=3, seed=12, workers=1,
+                  envelope=CONSTANT_MU, progress=False)
+    b = aggregate(base, path, n_episodes=3, seed=12, workers=2,
+                  envelope=CONSTANT_MU, progress=False)
     assert a.content_hash == b.content_hash  # same seed, same data, any worker count
     new = a.episode >= base.meta["episodes"]
     # The old rows are kept bit for bit, the new ones follow with renumbered episodes.
@@ -45,17 +49,18 @@ def test_an_aggregation_round_grows_the_data_deterministically(small_dataset, sm
     assert a.meta["rounds"][1]["options"]["model_file"] == \
         "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
     # A second round on merged data renumbers after all earlier episodes.
-    a2 = aggregate(a, path, n_episodes=3, seed=13, workers=1, progress=False)
+    a2 = aggregate(a, path, n_episodes=3, seed=13, workers=1,
+                  envelope=CONSTANT_MU, progress=False)
     assert sorted(set(a2.episode[a2.episode >= a.meta["episodes"]])) == \
         [a.meta["episodes"] + i for i in range(3)]
     np.testing.assert_array_equal(a2.xi[:len(a.xi)], a.xi)
     # The new rows come from the Tube-DNN-MPC of the model: they are that controller's plans,
     # which differ from what the Std MPC plans for the same episodes.
-    std = collect_dataset(n_episodes=3, seed=12, progress=False)
+    std = collect_dataset(n_episodes=3, seed=12, envelope=CONSTANT_MU, progress=False)
     assert std.xi.shape[1] == a.xi.shape[1]
     assert not np.array_equal(std.plan_u[:50], a.plan_u[new][:50])
     with pytest.raises(InvalidInputError, match="seed"):
-        aggregate(a, path, n_episodes=3, seed=12, progress=False)
+        aggregate(a, path, n_episodes=3, seed=12, envelope=CONSTANT_MU, progress=False)
 
 
 def test_aggregation_rounds_keep_the_evaluation_tasks_out():
@@ -78,7 +83,7 @@ def test_aggregation_rounds_keep_the_evaluation_tasks_out():
 
 
 def test_merging_refuses_other_kinematics(small_dataset):
-    rb = collect_dataset(n_episodes=3, seed=2, progress=False,
+    rb = collect_dataset(CONSTANT_MU, n_episodes=3, seed=2, progress=False,
                          nominal=NominalSettings(preview_kinematics="rigid-body"))
     with pytest.raises(InvalidInputError, match="nominal"):
         merge_datasets(small_dataset, rb)

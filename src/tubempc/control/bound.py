@@ -5,6 +5,12 @@ quantile of |w|), so the statistic is a controller option applied identically to
 raw plant-model mismatch, Tube-MPC) and to the learned W_err (Tube-DNN-MPC). A bound has one
 row (the same box at every horizon step) or one row per horizon step i = 0..N_p-1.
 
+Beyond the paper, a bound may also hold boxes by operating point (`OperatingPointBins`): per
+bin of the friction utilisation |v_x r| / (mu g) of the sample, each calibrated *jointly*: a
+quantile statistic qP is the box of per-component quantiles at the lowest common level p >= P
+that holds P % of the bin's samples in all four components at once (so that containment at the
+nominal level is what the box promises); `max` is the bin's max.
+
 The file is JSON (no code is executed on loading); it records the nominal-model settings and
 the vehicle-parameter fingerprint it was measured for, and loading it under others is an error;
 it records the plant it was measured on (`plant`; files written before plants were named hold
@@ -25,9 +31,11 @@ import numpy as np
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.inference import ResidualModel
 from tubempc.vehicle.nominal import N_X, NominalSettings
-from tubempc.vehicle.params import VehicleParams
+from tubempc.vehicle.params import GRAVITY, VehicleParams
 
 STATISTICS = ("max", "q99.9", "q99.5", "q99", "q98", "q95", "q90")
+UTILISATION_EDGES = (0.2, 0.4, 0.6, 0.8, 1.0)  # [-] bin edges of |v_x r| / (mu g)
+MIN_BIN_SAMPLES = 100  # a bin with fewer takes the boxes of all samples (jointly calibrated)
 FORMAT = "tubempc-bound-1"
 DEFAULT_W_PHYS = "w_phys.json"  # in the package data
 LEGACY_PLANT = "two-track"  # the plant of files that name none (the only plant before names)
@@ -45,6 +53,62 @@ def bound_statistic(abs_w: np.ndarray, statistic: str) -> np.ndarray:
     return np.percentile(a, float(statistic[1:]), axis=0, method="higher")
 
 
+def utilisation(v_x: np.ndarray, r: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """|v_x r| / (mu g) [-]: the steady lateral acceleration as a share of the friction limit."""
+    return np.abs(np.asarray(v_x) * np.asarray(r)) / (np.asarray(mu) * GRAVITY)
+
+
+def joint_statistic(abs_w: np.ndarray, statistic: str) -> np.ndarray:
+    """(rows, 4) from |w| (n, rows, 4): `max`, or per row the per-component quantiles at the
+    lowest level p in [P, 100] (steps of 0.05) whose box holds P % of the samples jointly."""
+    a = np.asarray(abs_w, dtype=np.float64)
+    if statistic == "max":
+        return a.max(axis=0)
+    target = float(statistic[1:])
+    levels = np.arange(target, 100.0 + 1e-9, 0.05)
+    out = np.empty(a.shape[1:])
+    for i in range(a.shape[1]):
+        boxes = np.percentile(a[:, i], levels, axis=0, method="higher")  # (levels, 4)
+        held = (a[None, :, i] <= boxes[:, None]).all(axis=2).mean(axis=1)  # (levels,)
+        out[i] = boxes[int(np.argmax(held >= target / 100.0 - 1e-12))]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class OperatingPointBins:
+    """Boxes per utilisation bin: bin b holds edges[b-1] <= u < edges[b] (first from 0, last
+    to infinity); per bin every statistic (jointly calibrated) and its sample count."""
+
+    edges: tuple[float, ...]
+    w_bar: tuple[dict[str, np.ndarray], ...]  # per bin: statistic -> (n_rows, 4) read-only
+    samples: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        require(len(self.edges) >= 1 and list(self.edges) == sorted(set(self.edges))
+                and all(e > 0 for e in self.edges), "operating_point",
+                f"edges must be positive and ascending, got {self.edges!r}")
+        require(len(self.w_bar) == len(self.samples) == len(self.edges) + 1, "operating_point",
+                f"needs {len(self.edges) + 1} bins for {len(self.edges)} edges")
+        bins = []
+        for b, boxes in enumerate(self.w_bar):
+            require(set(boxes) == set(STATISTICS), "operating_point",
+                    f"bin {b} must hold every statistic {STATISTICS}")
+            frozen = {}
+            for key, value in boxes.items():
+                a = np.array(value, dtype=np.float64)
+                require(a.ndim == 2 and a.shape[1] == N_X and bool(np.isfinite(a).all())
+                        and bool((a >= 0).all()), "operating_point",
+                        f"bin {b} {key}: must be finite, non-negative (n_rows, {N_X})")
+                a.setflags(write=False)
+                frozen[key] = a
+            bins.append(frozen)
+        object.__setattr__(self, "w_bar", tuple(bins))
+
+    def bin_of(self, u: float) -> int:
+        """The bin of utilisation `u` [-]."""
+        return int(np.searchsorted(self.edges, u, side="right"))
+
+
 @dataclass(frozen=True, eq=False)
 class DisturbanceBound:
     """w_bar per statistic, each (n_rows, 4) with n_rows 1 or N_p, plus provenance."""
@@ -57,6 +121,7 @@ class DisturbanceBound:
     provenance: dict[str, object] = field(default_factory=dict)
     source: str = "in-memory bound"  # where it was read from, for messages
     plant: str = LEGACY_PLANT  # the plant the samples came from (`sim.plants` registry name)
+    operating_point: OperatingPointBins | None = None  # boxes by utilisation (module doc)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "w_bar", dict(self.w_bar))  # never alter the caller's dict
@@ -71,17 +136,28 @@ class DisturbanceBound:
                     "must be finite and non-negative")
             a.setflags(write=False)
             self.w_bar[key] = a
+        op = self.operating_point
+        require(op is None or (isinstance(op, OperatingPointBins)
+                               and all(v.shape == (self.rows, N_X) for b in op.w_bar
+                                       for v in b.values())), "operating_point",
+                f"must be OperatingPointBins with {self.rows} rows per box")
 
     @property
     def rows(self) -> int:
         """1 (one box for every horizon step) or N_p (one per step)."""
         return next(iter(self.w_bar.values())).shape[0]
 
-    def horizon(self, statistic: str, N_p: int) -> np.ndarray:
-        """w_bar of `statistic` for the horizon steps i = 0..N_p-1, (N_p, 4)."""
+    def horizon(self, statistic: str, N_p: int, op_bin: int | None = None) -> np.ndarray:
+        """w_bar of `statistic` for the horizon steps i = 0..N_p-1, (N_p, 4): the global box
+        or, with `bin`, that operating-point bin's."""
         require(statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {statistic!r}")
-        w = self.w_bar[statistic]
+        if op_bin is None:
+            w = self.w_bar[statistic]
+        else:
+            require(self.operating_point is not None, "operating_point",
+                    f"{self.source} has no boxes by operating point (measure it again)")
+            w = self.operating_point.w_bar[op_bin][statistic]  # type: ignore[union-attr]
         if w.shape[0] == 1:
             return np.repeat(w, N_p, axis=0)
         require(w.shape[0] >= N_p, "N_p", f"the {self.name} bound covers {w.shape[0]} steps, "
@@ -102,16 +178,33 @@ class DisturbanceBound:
 
 def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
                        params: VehicleParams, provenance: dict[str, object],
-                       plant: str = LEGACY_PLANT) -> DisturbanceBound:
-    """Every statistic of |w|, w (n, 4) (one row) or (n, n_rows, 4), measured on `plant`."""
+                       plant: str = LEGACY_PLANT, utilisation: np.ndarray | None = None,
+                       edges: tuple[float, ...] = UTILISATION_EDGES) -> DisturbanceBound:
+    """Every statistic of |w|, w (n, 4) (one row) or (n, n_rows, 4), measured on `plant`;
+    with the samples' `utilisation` (n,), also the jointly calibrated boxes per bin of
+    `edges` (a bin of fewer than MIN_BIN_SAMPLES takes those of all samples)."""
     a = np.abs(np.asarray(w, dtype=np.float64))
     if a.ndim == 2:
         a = a[:, None, :]
     require(a.ndim == 3 and a.shape[2] == N_X, "w", f"must be (n, 4) or (n, rows, 4), "
             f"got {np.shape(w)}")
     stats = {s: bound_statistic(a, s) for s in STATISTICS}
+    bins = None
+    if utilisation is not None:
+        u = np.asarray(utilisation, dtype=np.float64)
+        require(u.shape == (a.shape[0],) and bool(np.isfinite(u).all()), "utilisation",
+                f"must be finite, one per sample ({a.shape[0]},), got {u.shape}")
+        which = np.searchsorted(edges, u, side="right")
+        everything = {s: joint_statistic(a, s) for s in STATISTICS}
+        boxes, counts = [], []
+        for b in range(len(edges) + 1):
+            part = a[which == b]
+            counts.append(int(part.shape[0]))
+            boxes.append(everything if part.shape[0] < MIN_BIN_SAMPLES else
+                         {s: joint_statistic(part, s) for s in STATISTICS})
+        bins = OperatingPointBins(tuple(edges), tuple(boxes), tuple(counts))
     return DisturbanceBound(name, stats, int(a.shape[0]), nominal, params.fingerprint(),
-                            dict(provenance), plant=plant)
+                            dict(provenance), plant=plant, operating_point=bins)
 
 
 def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
@@ -126,6 +219,12 @@ def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
         "plant": bound.plant,
         "w_bar": {k: v.tolist() for k, v in bound.w_bar.items()},
         "provenance": bound.provenance,
+        **({} if bound.operating_point is None else {"operating_point": {
+            "variable": "|v_x r| / (mu g)", "calibration": "joint",
+            "edges": list(bound.operating_point.edges),
+            "samples": list(bound.operating_point.samples),
+            "w_bar": [{k: v.tolist() for k, v in b.items()}
+                      for b in bound.operating_point.w_bar]}}),
     }
 
 
@@ -139,9 +238,14 @@ def bound_from_doc(doc: object, source: str) -> DisturbanceBound:
         plant = doc.get("plant", LEGACY_PLANT)
         if not isinstance(plant, str) or not plant:
             raise InvalidInputError(f"{source}: plant must be a non-empty string, got {plant!r}")
+        op = doc.get("operating_point")
+        bins = None if op is None else OperatingPointBins(
+            tuple(float(e) for e in op["edges"]),
+            tuple({k: np.asarray(v, dtype=np.float64) for k, v in b.items()}
+                  for b in op["w_bar"]), tuple(int(n) for n in op["samples"]))
         return DisturbanceBound(str(doc["name"]), w_bar, int(doc["samples"]), settings,
                                 str(doc["params_fingerprint"]), dict(doc["provenance"]),
-                                source, plant)
+                                source, plant, bins)
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise InvalidInputError(f"{source}: malformed ({type(exc).__name__}: {exc})") from None
 
@@ -177,8 +281,17 @@ W_ERR_KEY = "w_err_bound"  # provenance key of a model file holding every W_err 
 
 
 def w_err_of(model: ResidualModel, source: str) -> DisturbanceBound:
-    """The W_err bound (every statistic) stored in a model file's provenance."""
+    """The W_err bound (every statistic) stored in a model file's provenance. The header's
+    `w_err` is its row of the training statistic: a file where the two differ (one of them
+    emptied or edited) is refused, so that no copy is silently ignored."""
     doc = model.info.provenance.get(W_ERR_KEY)
     if doc is None:
         raise InvalidInputError(f"{source}: has no W_err (train it with 'tubempc train')")
-    return bound_from_doc(doc, f"{source} (W_err)")
+    bound = bound_from_doc(doc, f"{source} (W_err)")
+    statistic = model.info.provenance.get("statistic")
+    if statistic not in STATISTICS or not np.array_equal(model.info.w_err,
+                                                         bound.w_bar[statistic]):
+        raise InvalidInputError(f"{source}: its header's w_err ({model.info.w_err.shape[0]} "
+                                f"rows) is not the W_err of its provenance at the statistic "
+                                f"{statistic!r}: the file was altered; train it again")
+    return bound

@@ -14,9 +14,12 @@ from, so that the loop refuses to run it on another plant.
 from __future__ import annotations
 
 import enum
+import functools
 import importlib
 import os
 import sys
+import types
+import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -112,7 +115,9 @@ class Preparable(Protocol):
 @runtime_checkable
 class HasTube(Protocol):
     """Optional: a tube controller's reachable sets X~_i at a speed (`control.tube.Tube`), and
-    the vehicle parameters whose steering limits the tube tightens."""
+    the vehicle parameters whose steering limits the tube tightens. A controller whose tube
+    depends on more than the speed also has `tube_for(obs) -> Tube`, the tube of that step
+    (the loop's containment metrics use it when present)."""
 
     params: VehicleParams
 
@@ -134,13 +139,69 @@ class FromOptions:
 
     @classmethod
     def from_options(cls, **options: object) -> Any:
-        """A config from keyword options; unknown names are refused by name."""
+        """A config from keyword options; unknown names and values of another type than the
+        field's annotation (a string for a float, None for a number) are refused by name."""
         known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
         unknown = sorted(set(options) - known)
         if unknown:
             raise InvalidInputError(f"{unknown[0]}: unknown option; known: "
                                     f"{', '.join(sorted(known))}")
+        hints = _field_hints(cls)
+        for name, value in options.items():
+            if name in hints and not _matches(value, hints[name]):
+                raise InvalidInputError(f"{name}: must be {_describe(hints[name])}, got "
+                                        f"{value!r:.60}")
         return cls(**options)
+
+
+@functools.cache
+def _field_hints(cls: type) -> dict[str, object]:
+    """The resolved annotations of `cls`'s fields (those that resolve at run time: names
+    imported for type checking only are left to the config's own checks)."""
+    hints: dict[str, object] = {}
+    for klass in reversed(cls.__mro__):
+        namespace = vars(sys.modules[klass.__module__])
+        for name, annotation in vars(klass).get("__annotations__", {}).items():
+            try:
+                hints[name] = (eval(annotation, namespace) if isinstance(annotation, str)  # noqa: S307
+                               else annotation)
+            except NameError:
+                hints.pop(name, None)
+    return hints
+
+
+def _matches(value: object, hint: object) -> bool:
+    """Whether `value` has the annotated type (float: any real number but a bool; tuples
+    and lists element by element; unknown annotations match)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is typing.Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if origin is typing.Literal:
+        return any(value == a and type(value) is type(a) for a in args)
+    if origin in (tuple, list) or hint in (tuple, list):
+        if not isinstance(value, tuple | list):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_matches(v, args[0]) for v in value)
+        return not args or (len(args) == len(value)
+                            and all(_matches(v, a) for v, a in zip(value, args, strict=True)))
+    if isinstance(hint, type):
+        return isinstance(value, hint)
+    return True
+
+
+def _describe(hint: object) -> str:
+    """An annotation in words for a message."""
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(
+        hint, f"of type {getattr(hint, '__name__', None) or hint}")  # type: ignore[call-overload]
 
 
 ControllerFactory = Callable[..., Controller]
@@ -205,7 +266,7 @@ def make_controller(name: str, **options: object) -> Controller:
         raise InvalidInputError(f"controller: must be a name (str), got {name!r}")
     options = {key: plain(value) for key, value in options.items()}
     if ":" in name:
-        return load_factory(name, "controller")(**options)
+        return call_factory(name, "controller", CONTROLLER_MEMBERS, **options)
     if name not in _REGISTRY:
         raise InvalidInputError(f"controller: unknown {name!r}; known: "
                                 f"{', '.join(sorted(_REGISTRY))} (or module:factory)")
@@ -230,6 +291,27 @@ def load_factory(spec: str, what: str) -> Callable[..., Any]:
     if not callable(factory):
         raise InvalidInputError(f"{what}: {spec!r} is not callable")
     return factory
+
+
+CONTROLLER_MEMBERS = ("name", "nominal", "horizon", "reset", "step")  # `Controller`
+
+
+def call_factory(spec: str, what: str, members: tuple[str, ...], *args: object,
+                 **options: object) -> Any:
+    """The object a user's "module:function" `spec` makes from the arguments; a factory
+    that does not take them (TypeError) or returns something without the protocol's
+    `members` is refused naming `spec`."""
+    factory = load_factory(spec, what)
+    try:
+        made = factory(*args, **options)
+    except TypeError as exc:
+        raise InvalidInputError(f"{what}: {spec!r} cannot be called with "
+                                f"{sorted(options) or 'these arguments'} ({exc})") from None
+    missing = [m for m in members if not hasattr(made, m)]
+    if missing:
+        raise InvalidInputError(f"{what}: {spec!r} returned a {type(made).__name__}, not a "
+                                f"{what} (it has no {', '.join(missing)})")
+    return made
 
 
 def controller_names() -> list[str]:

@@ -137,7 +137,7 @@ class TubeDNNMPC(TubeMPC):
         if self.config.iterations == 1:  # the paper's step
             w_f = self.residual_sequence(obs)
             if w_f is None:
-                point = self.point_at(obs.v_x)
+                point = self.point_for(obs)
                 return self.fall_back(obs, point, MPCSolution.unsolved(point.qp.layout))
             return self.solve_tube(obs, w_f)
         return self.iterate(obs)
@@ -149,7 +149,7 @@ class TubeDNNMPC(TubeMPC):
         non-finite network output ends the iterations as a failed solve does)."""
         check_observation(obs, self.horizon)
         cfg = self.config
-        point = self.point_at(obs.v_x)
+        point = self.point_for(obs)
         bounds = self.bounds(obs, point)
         previous, plan, age = self._w_f, self._plan, self._plan_age + 1
         ref_x = None if plan is None else plan.x_pred

@@ -13,6 +13,12 @@ x_bar_k) (clipped to the steering limit); an error outside, or no solved plan to
 re-initialises. The tightening stays that of an error starting at 0 (X~_i): the term
 (A + B K)^i e_k of an error already present is not covered, so this is the common practical
 variant, not a proof of robustness.
+
+The box: the paper's is one global W. Beyond the paper, `operating_point = True` takes at each
+step the box of the operating-point bin (`control.bound.OperatingPointBins`) of the largest
+utilisation the step expects, max(|v_x r|, v_x^2 max_j |rho_j|) / (mu g) (the yaw rate now and
+the previewed path's demand), for the whole horizon: narrow far from the limit, wide near it.
+One tube per speed and bin, built on first use (or by `prepare`).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.interface import Command, Fallback, Observation
 from tubempc.control.mpc import (
     CONSTRAINED_STATES,
+    MU_FLOOR,
     CondensedMPC,
     MPCConfig,
     SpeedPoint,
@@ -42,6 +49,8 @@ from tubempc.control.mpc import (
 from tubempc.control.qp import QPStatus
 from tubempc.control.tube import LQRWeights, Tube, build_tube
 from tubempc.errors import check_path, require
+from tubempc.vehicle.params import GRAVITY
+from tubempc.vehicle.speed_grid import grid_key
 
 DEFAULT_STATISTIC = "q90"  # chosen on the tuning scenarios (docs/method.md)
 NOMINAL_STATES = ("measured", "propagated")
@@ -57,6 +66,8 @@ class TubeMPCConfig(MPCConfig):
     lqr: LQRWeights = field(default_factory=LQRWeights)
     min_authority: float = 0.1  # [-] tightened input / increment bounds keep this share
     nominal_state: str = "measured"  # "measured" (the paper) or "propagated" (module doc)
+    operating_point: bool = False  # the tube of the bound's box at the step's operating point
+    # (its utilisation bin, `control.bound.OperatingPointBins`; module doc), not the global box
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -70,6 +81,11 @@ class TubeMPCConfig(MPCConfig):
                 f"must lie in (0, 1), got {self.min_authority!r}")
         require(self.nominal_state in NOMINAL_STATES, "nominal_state",
                 f"must be one of {', '.join(NOMINAL_STATES)}, got {self.nominal_state!r}")
+        require(isinstance(self.operating_point, bool), "operating_point",
+                f"must be true or false, got {self.operating_point!r}")
+        require(not self.operating_point or self.bound.operating_point is not None,
+                "operating_point", f"{self.bound.source} holds no boxes by operating point "
+                "(measured before they existed: measure it again, tubempc bound / train)")
         self.bound.check_settings(self.nominal, self.params)
 
     def w_bar(self) -> np.ndarray:
@@ -88,6 +104,7 @@ class TubeMPC(CondensedMPC):
         self.config: TubeMPCConfig = config
         self._w_bar = config.w_bar()
         self._nominal_next: tuple[np.ndarray, float] | None = None  # x_bar_k+1|k, u_bar_k
+        self._op_points: dict[tuple[int, int], SpeedPoint] = {}  # (speed key, bin) -> point
 
     def reset(self) -> None:
         """Forget the plan and the propagated nominal state."""
@@ -95,17 +112,52 @@ class TubeMPC(CondensedMPC):
         self._nominal_next = None
 
     def tube_at(self, v_x: float) -> Tube:
-        """The tube at `v_x` rounded to the speed grid (cached with the QP)."""
+        """The tube of the global box at `v_x` rounded to the speed grid (cached with the
+        QP)."""
         return self.point_at(v_x).tube  # type: ignore[return-value]  # never None here
+
+    def tube_for(self, obs: Observation) -> Tube:
+        """The tube the step at `obs` plans with (`point_for`)."""
+        return self.point_for(obs).tube  # type: ignore[return-value]  # never None here
+
+    def point_for(self, obs: Observation) -> SpeedPoint:
+        """The speed point of `obs.v_x` and, with `operating_point`, of the utilisation bin of
+        max(|v_x r|, v_x^2 max_j |rho_j|) / (mu g) (now and along the previewed path)."""
+        if not self.config.operating_point:
+            return self.point_at(obs.v_x)
+        bins = self.config.bound.operating_point
+        demand = max(abs(obs.v_x * float(obs.x[3])),
+                     obs.v_x**2 * float(np.abs(obs.rho).max(initial=0.0)))
+        b = bins.bin_of(demand / (max(obs.mu, MU_FLOOR) * GRAVITY))  # type: ignore[union-attr]
+        key = (grid_key(obs.v_x, self.config.speed_grid), b)
+        point = self._op_points.get(key)
+        if point is None:
+            point = self._op_points[key] = self._build_point(
+                key[0] * self.config.speed_grid,
+                self.config.bound.horizon(self.config.statistic, self.config.weights.N_p, b))
+        return point
+
+    def prepare(self, v_lo: float, v_hi: float) -> None:
+        """`CondensedMPC.prepare`, and with `operating_point` the points of every bin."""
+        super().prepare(v_lo, v_hi)
+        if self.config.operating_point:
+            grid, N_p = self.config.speed_grid, self.config.weights.N_p
+            n_bins = len(self.config.bound.operating_point.edges) + 1  # type: ignore[union-attr]
+            for key in range(grid_key(v_lo, grid), grid_key(v_hi, grid) + 1):
+                for b in range(n_bins):
+                    if (key, b) not in self._op_points:
+                        self._op_points[(key, b)] = self._build_point(
+                            key * grid, self.config.bound.horizon(self.config.statistic, N_p, b))
 
     def measured_on(self) -> dict[str, str]:
         """The plant the bound's samples came from, by the file they were read from."""
         return {self.config.bound.source: self.config.bound.plant}
 
-    def _build_point(self, v_x: float) -> SpeedPoint:
+    def _build_point(self, v_x: float, w_bar: np.ndarray | None = None) -> SpeedPoint:
+        """The tightened point at `v_x` for the boxes `w_bar` (N_p, 4) (None: the global)."""
         model = self.nominal.model(v_x, self.params)
-        tube = build_tube(model.A_d, model.B_d, self._w_bar, self.config.lqr,
-                          self.config.weights.N_c, CONSTRAINED_STATES)
+        tube = build_tube(model.A_d, model.B_d, self._w_bar if w_bar is None else w_bar,
+                          self.config.lqr, self.config.weights.N_c, CONSTRAINED_STATES)
         u_t, du_t, floored = self._input_tightening(tube)
         for a in (u_t, du_t):
             a.setflags(write=False)
@@ -141,7 +193,7 @@ class TubeMPC(CondensedMPC):
     def solve_tube(self, obs: Observation, w: np.ndarray | None) -> Command:
         """Solve the tightened QP from x_bar_k = x_k with the residual sequence `w` (N_p, 4)
         or None; on failure `fall_back`."""
-        point = self.point_at(obs.v_x)
+        point = self.point_for(obs)
         bounds = self.bounds(obs, point)
         x_bar, u_bar_prev, error = self._nominal_start(obs, point)
         sol = point.qp.solve(x_bar, u_bar_prev, w, obs.rho, bounds, self.config.solver)

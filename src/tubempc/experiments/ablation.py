@@ -4,7 +4,9 @@ Ingredients of the Tube-DNN-MPC, each alone on top of the paper's controller: th
 residual (`iterations`), the learned linearisation (`linearise`), data aggregation (`dagger`:
 rounds of collection with the Tube-DNN-MPC in the loop, retrained on the union), the rigid-body
 preview kinematics (`rigid-body`: data, model and W_err of that nominal model), the steady-state
-feedforward (`feedforward`) and the filter coefficient (`alpha`, W_err re-estimated). Every
+feedforward (`feedforward`), the filter coefficient (`alpha`, W_err re-estimated), the tube of
+the operating point (`operating-point`: W_phys / W_err boxes by utilisation bin) and the
+propagated nominal state (`propagated`; not with `iterations` or `linearise`). Every
 choice is made on the tuning scenarios with rules fixed in this file before any result was seen:
 the alpha ingredient takes the alpha with the best tuning score, and the best combination grows
 greedily from the paper's controller. The table is then run on the two evaluation scenarios and
@@ -40,7 +42,8 @@ from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
 log = logging.getLogger(__name__)
 
 TABLE_SCENARIOS = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS)
-INGREDIENTS = ("iterations", "linearise", "dagger", "rigid-body", "feedforward", "alpha")
+INGREDIENTS = ("iterations", "linearise", "dagger", "rigid-body", "feedforward", "alpha",
+               "operating-point", "propagated")
 STEP_P99_LIMIT_MS = 2.0  # the issue's real-time bar
 BASELINES = ("std", "tube")
 
@@ -56,6 +59,14 @@ class Variant:
     iterations: int = 1
     linearise: bool = False
     alpha: float | None = None  # None: the reproduction's alpha
+    operating_point: bool = False
+    propagated: bool = False
+
+    @property
+    def compatible(self) -> bool:
+        """Whether the controller takes these ingredients together (a propagated nominal
+        state plans one QP from x_bar: not the iterated or linearised variants)."""
+        return not (self.propagated and (self.iterations > 1 or self.linearise))
 
     @property
     def name(self) -> str:
@@ -63,7 +74,9 @@ class Variant:
         parts = [p for p, on in (("iterations", self.iterations > 1),
                                  ("linearise", self.linearise), ("dagger", self.dagger),
                                  ("rigid-body", self.rigid_body),
-                                 ("feedforward", self.feedforward)) if on]
+                                 ("feedforward", self.feedforward),
+                                 ("operating-point", self.operating_point),
+                                 ("propagated", self.propagated)) if on]
         if self.alpha is not None:
             parts.append(f"alpha={self.alpha:g}")
         if not parts:
@@ -77,7 +90,9 @@ class Variant:
                 "dagger": lambda: replace(self, dagger=True),
                 "rigid-body": lambda: replace(self, rigid_body=True),
                 "feedforward": lambda: replace(self, feedforward=True),
-                "alpha": lambda: replace(self, alpha=alpha)}[ingredient]()
+                "alpha": lambda: replace(self, alpha=alpha),
+                "operating-point": lambda: replace(self, operating_point=True),
+                "propagated": lambda: replace(self, propagated=True)}[ingredient]()
 
 
 @dataclass(frozen=True)
@@ -109,14 +124,16 @@ def greedy_combination(start: Variant, ingredients: Iterable[str],
                        tube_cg_m: Callable[[Variant], float]
                        ) -> tuple[Variant, list[dict[str, object]]]:
     """Forward selection: from `start`, add the ingredient whose variant has the lowest tuning
-    RMSE e_y among the admissible ones, while that lowers the RMSE; (best, steps taken)."""
+    RMSE e_y among the admissible ones, while that lowers the RMSE; (best, steps taken).
+    Ingredients the current best does not take together with (`Variant.compatible`) are
+    skipped."""
     best, best_score = start, score(start)
     left = list(ingredients)
     path: list[dict[str, object]] = [{"variant": start.name, **asdict(best_score)}]
     while left:
-        tried = {i: add(best, i) for i in left}
+        tried = {i: v for i in left if (v := add(best, i)).compatible}
         scores = {i: score(v) for i, v in tried.items()}
-        ok = [i for i in left if admissible(scores[i], tube_cg_m(tried[i]))]
+        ok = [i for i in tried if admissible(scores[i], tube_cg_m(tried[i]))]
         if not ok:
             break
         pick = min(ok, key=lambda i: scores[i].rmse_e_y_m)
@@ -316,7 +333,9 @@ def controller_for(inputs: Inputs, v: Variant) -> Controller:
     nominal = _nominal(v.rigid_body)
     if v.controller == "std":
         return make_controller("std", nominal=nominal, feedforward=v.feedforward)
-    options = {**_tube_options(inputs), "nominal": nominal, "feedforward": v.feedforward}
+    options = {**_tube_options(inputs), "nominal": nominal, "feedforward": v.feedforward,
+               "operating_point": v.operating_point,
+               "nominal_state": "propagated" if v.propagated else "measured"}
     if v.controller == "tube":
         return make_controller("tube", w_phys_file=w_phys_file(inputs, v.rigid_body), **options)
     alpha = inputs.config.controllers.alpha if v.alpha is None else v.alpha
@@ -427,6 +446,7 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         rows.append(best)
     rows += [Variant(c, **kw) for kw in ({}, {"rigid_body": True}, {"feedforward": True})
              for c in BASELINES]
+    rows += [Variant("tube", operating_point=True), Variant("tube", propagated=True)]
     table = {}
     for v in rows:
         log.info("ablation: table %s", v.name)

@@ -7,7 +7,7 @@ import math
 import os
 import tempfile
 import tomllib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +74,17 @@ def write_all_atomic(files: dict[Path, Callable[[str], None]]) -> None:
         for tmp in tmps.values():
             if os.path.exists(tmp):
                 os.unlink(tmp)
+
+
+def remove_stale(folder: Path, pattern: str, keep: Iterable[Path]) -> list[Path]:
+    """Delete the files of `folder` matching `pattern` that are not in `keep` (the figures of
+    an earlier run with another configuration, which would sit beside the new report as if
+    they were its own); returns them."""
+    kept = {Path(p).resolve() for p in keep}
+    stale = sorted(p for p in folder.glob(pattern) if p.is_file() and p.resolve() not in kept)
+    for p in stale:
+        p.unlink()
+    return stale
 
 
 def json_safe(obj: object) -> object:

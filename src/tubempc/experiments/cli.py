@@ -264,6 +264,7 @@ def training_report_table(report: TrainingReport) -> str:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from tubempc.experiments.artifacts import check_output_dir
     from tubempc.experiments.config import ReproduceConfig, load_config, quick_config
+    from tubempc.experiments.report import HEADLINE, reduction_text
     from tubempc.experiments.reproduce import reproduce
 
     if args.quick and args.config is not None:
@@ -275,7 +276,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out)
     doc = reproduce(out, config, force=args.force, ablation=args.ablation)
     for sid, red in doc["reduction_vs_tube_pct"].items():  # type: ignore[attr-defined]
-        print(f"{sid}: lateral RMSE of Tube-DNN-MPC vs Tube-MPC {red:+.1f} % reduction")
+        print(f"{sid}: {HEADLINE}: {reduction_text(red)}")
     print(f"wrote {out / 'report.md'}, results.json, config.toml and the figures")
     return 0
 

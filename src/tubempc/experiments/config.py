@@ -238,9 +238,15 @@ def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceCo
 
 
 def load_config(path: str | os.PathLike[str]) -> ReproduceConfig:
-    """Read a TOML configuration file."""
+    """Read a TOML configuration file; `[data] workers` beyond this machine's CPUs (only
+    oversubscribing them) is refused."""
     source = f"config {str(path)!r}"
-    return config_from_dict(read_toml(path, source), source)
+    config = config_from_dict(read_toml(path, source), source)
+    cpus = os.cpu_count() or 1
+    if config.data.workers > cpus:
+        raise InvalidInputError(f"{source}: [data] workers: {config.data.workers} exceeds the "
+                                f"{cpus} CPUs of this machine")
+    return config
 
 
 def _toml_value(value: object) -> str:

@@ -36,6 +36,15 @@ PAPER_REDUCTION_PCT = {"dlc-80-0.85": 71.8, "dlc-100-0.3": 51.7}
 MATCHED = {"paper-80-0.85": "dlc-80-0.85", "paper-100-0.3": "dlc-100-0.3"}  # same condition
 
 
+HEADLINE = "reduction of the lateral RMSE, Tube-DNN-MPC vs Tube-MPC"
+
+
+def reduction_text(pct: float) -> str:
+    """A headline number as the report, README and CLI all write it: `reduction_vs_tube_pct`
+    = 100 (1 - RMSE_tube-dnn / RMSE_tube) [%], positive when the Tube-DNN-MPC's is smaller."""
+    return f"{pct:.1f} %"
+
+
 def paper_condition(scenario: str) -> str:
     """The paper's table a scenario is compared with (a matched one: its condition's)."""
     return MATCHED.get(scenario, scenario)
@@ -136,12 +145,13 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     peers = doc["peers"]["controllers"][len(CONTROLLERS):]
     for sid in doc["scenarios"]:
         lines += _scenario_table(sid, doc["scenarios"][sid], doc["paper"].get(sid, {}), peers)
-    lines += ["## Headline: lateral RMSE of Tube-DNN-MPC relative to Tube-MPC", "",
+    lines += [f"## Headline: {HEADLINE}", "", "Positive: the Tube-DNN-MPC's error is the "
+              "smaller one (the paper's sign; README and the CLI print the same numbers).", "",
               "| scenario | ours | paper |", "|---|---:|---:|"]
     for sid, red in doc["reduction_vs_tube_pct"].items():
         paper = PAPER_REDUCTION_PCT.get(paper_condition(sid))
-        lines.append(f"| `{sid}` | {red:.1f} % | "
-                     + ("-" if paper is None else f"{paper:.1f} %") + " |")
+        lines.append(f"| `{sid}` | {reduction_text(red)} | "
+                     + ("-" if paper is None else reduction_text(paper)) + " |")
     lines += ["", "`tube-dnn` above is the paper-faithful controller (also available as "
               "`tube-dnn-paper`)" + _default_note(doc) + ".", ""]
     lines += _claims(doc)

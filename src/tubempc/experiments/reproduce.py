@@ -22,7 +22,7 @@ import pandas as pd
 
 from tubempc.control.bound import load_bound, save_bound
 from tubempc.errors import InvalidInputError
-from tubempc.experiments.artifacts import json_writer, write_all_atomic
+from tubempc.experiments.artifacts import json_writer, remove_stale, write_all_atomic
 from tubempc.experiments.config import ReproduceConfig, config_to_toml
 from tubempc.experiments.friction import friction_study, network_under_wrong_mu
 from tubempc.experiments.report import (
@@ -258,6 +258,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     fig4 = severity_figure(curve_doc)
     files[out / "fig4.png"] = lambda tmp: fig4.savefig(tmp, dpi=120, format="png")
     write_all_atomic(files)
+    remove_stale(out, "fig*.png", files)  # an earlier configuration's figures
     return doc
 
 

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from importlib import metadata, resources
 from pathlib import Path
 
+from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import json_writer, write_all_atomic
 
 KEYED_DEPENDENCIES = ("numpy", "scipy", "daqp", "numba", "torch", "safetensors")
@@ -44,16 +45,36 @@ def file_hash(path: Path) -> str:
 
 def cached_stage(folder: Path, name: str, key: str, suffix: str, compute: Callable[[str], None],
            force: bool) -> tuple[Path, float, bool]:
-    """Run `compute(tmp_path)` unless folder/name-key.suffix exists; (path, seconds, cached)."""
+    """Run `compute(tmp_path)` unless folder/name-key.suffix exists; (path, seconds, cached).
+    A reused artefact must still have the SHA-256 its record holds: a truncated or altered
+    one is refused by name (InvalidInputError), with the hint to redo it (`--force`)."""
     path = folder / f"{name}-{key[:16]}{suffix}"
     record = folder / f"{name}-{key[:16]}.stage.json"
     if path.exists() and record.exists() and not force:
-        return path, float(json.loads(record.read_text())["seconds"]), True
+        return path, _reused_seconds(path, record), True
     t0 = time.perf_counter()
     write_all_atomic({path: compute})
     seconds = time.perf_counter() - t0
-    write_all_atomic({record: json_writer({"stage": name, "key": key, "seconds": seconds})})
+    write_all_atomic({record: json_writer({"stage": name, "key": key, "seconds": seconds,
+                                           "sha256": file_hash(path)})})
     return path, seconds, False
+
+
+def _reused_seconds(path: Path, record: Path) -> float:
+    """The recorded compute time of a cached artefact, after checking the record and the
+    artefact's hash (records written before hashes were kept are trusted)."""
+    hint = "remove it or rerun with --force"
+    try:
+        doc = json.loads(record.read_text(encoding="utf-8"))
+        seconds = float(doc["seconds"])
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
+        raise InvalidInputError(f"stage record {str(record)!r}: corrupt ({type(exc).__name__}); "
+                                f"{hint}") from None
+    expected = doc.get("sha256")
+    if expected is not None and file_hash(path) != expected:
+        raise InvalidInputError(f"stage file {str(path)!r}: truncated or altered since it was "
+                                f"written (hash differs); {hint}")
+    return seconds
 
 
 def versions() -> dict[str, str]:

@@ -23,6 +23,7 @@ import hashlib
 import itertools
 import json
 import logging
+import math
 import multiprocessing
 import os
 import tempfile
@@ -63,6 +64,7 @@ GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity"
              "duration_s", "case", "mu_profile", "mu_knowledge"}
 CONTROLLER_CACHE = 16  # controllers kept per worker (their QPs and tubes are reused)
 MIN_DURATION = 1.0  # [s] shortest closed loop a case may ask for
+MAX_RANGE_POINTS = 10_000  # values a {start, stop, step} range may expand to
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,9 @@ def _numbers(value: object, name: str, integer: bool = False) -> list[Any]:
         require(all(isinstance(v, int | float) and not isinstance(v, bool)
                     for v in (start, stop, step)) and step > 0 and stop >= start, name,
                 f"range must be numbers with step > 0 and stop >= start, got {value!r}")
+        points = (stop - start) / step + 1
+        require(math.isfinite(points) and points <= MAX_RANGE_POINTS, name,
+                f"a range of at most {MAX_RANGE_POINTS} values, got {value!r}")
         n = int(round((stop - start) / step)) + 1
         value = [round(start + i * step, 10) for i in range(n)]
     require(isinstance(value, list) and len(value) > 0, name,
@@ -195,6 +200,8 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
               for c, p, s, v, m, f, n, fp, kn in itertools.product(
                   controllers, plants, scenarios, axes["speed_kmh"], axes["mu"],
                   axes["severity"], seeds, profiles, knowledge)]
+    require(isinstance(doc.get("case", []), list), "case",
+            f"must be an array of tables ([[case]]), got {doc.get('case')!r}")
     for extra in doc.get("case", []):
         require(isinstance(extra, dict), "case", f"must be tables, got {extra!r}")
         known = {"controller", "plant", "scenario", "speed_kmh", "mu", "severity", "seed",

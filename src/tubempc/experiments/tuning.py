@@ -13,7 +13,9 @@ training episodes on the residual's held-out error and on W_err,
 `python -m tubempc.experiments.tuning friction` the tube controllers' margin on an estimated mu
 (docs/method.md, "Friction that changes under the car"),
 `python -m tubempc.experiments.tuning nominal` the tube controllers' nominal state, re-initialised
-or propagated (docs/method.md, "The tube and the Tube-MPC").
+or propagated (docs/method.md, "The tube and the Tube-MPC"),
+`python -m tubempc.experiments.tuning operating-point W_PHYS MODEL` the global box against the
+operating point's, and the rule's choice (same section).
 """
 
 from __future__ import annotations
@@ -203,6 +205,28 @@ def _print_friction() -> None:
               f"| {r['violation_steps']} | {float(r['mu_known_rmse']):.3f} |")  # type: ignore[arg-type]
     for c in ("tube", "tube-dnn"):
         print(f"chosen for {c}: k = {choose_margin(rows, c)['k']:g}")
+
+
+def _print_operating_point(argv: Sequence[str]) -> None:
+    files = {"tube": {"w_phys_file": argv[0]}, "tube-dnn": {"model_file": argv[1]}}
+    print("| controller | box | RMSE e_y [cm] | RMSE e_y CG [cm] | mean worse [cm] | diverged "
+          "| slack steps | containment at i = 1 |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for c in ("tube", "tube-dnn"):
+        rows = {}
+        for op in (False, True):
+            m = [simulate(make_controller(c, operating_point=op, **files[c]), sc).metrics
+                 for sc in scenarios(tuning=True, friction=False)]
+            rows[op] = (float(np.mean([max(r["rmse_e_y_m"], r["rmse_e_y_cg_m"]) for r in m])),
+                        sum(bool(r["diverged"]) for r in m))
+            print(f"| {c} | {'operating point' if op else 'global'} "
+                  f"| {100 * np.mean([r['rmse_e_y_m'] for r in m]):.2f} "
+                  f"| {100 * np.mean([r['rmse_e_y_cg_m'] for r in m]):.2f} "
+                  f"| {100 * rows[op][0]:.2f} | {rows[op][1]} "
+                  f"| {np.mean([r['slack_steps'] / r['steps'] for r in m]):.0%} "
+                  f"| {np.mean([r['tube_containment_i1'] for r in m]):.2f} |")
+        chosen = rows[True][1] <= rows[False][1] and rows[True][0] < rows[False][0]
+        print(f"rule for {c}: {'operating point' if chosen else 'global box'}")
 
 
 def _print_nominal() -> None:
@@ -401,6 +425,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     if args[0] == "joint":
         _print_joint(args[1:])
+        return
+    if args[0] == "operating-point":
+        _print_operating_point(args[1:])
         return
     {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers,
      "friction": _print_friction, "nominal": _print_nominal}[args[0]]()

@@ -86,9 +86,14 @@ class ResidualModel:
         folded[0] = (W0 / self.xi_scaler.std, b0 - W0 @ (self.xi_scaler.mean / self.xi_scaler.std))
         WL, bL = folded[-1]
         folded[-1] = (self.w_scaler.std[:, None] * WL, self.w_scaler.std * bL + self.w_scaler.mean)
+        with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+            folded64, folded32 = _transposed(folded, np.float64), _transposed(folded, np.float32)
+        require(all(np.isfinite(a).all() for layer in (*folded64, *folded32) for a in layer),
+                "layers", "overflow: with the standardisation folded in, the weights exceed "
+                "float32's range (3.4e38)")
         object.__setattr__(self, "layers", layers)
-        object.__setattr__(self, "_folded64", _transposed(folded, np.float64))
-        object.__setattr__(self, "_folded32", _transposed(folded, np.float32))
+        object.__setattr__(self, "_folded64", folded64)
+        object.__setattr__(self, "_folded32", folded32)
 
     @property
     def n_features(self) -> int:

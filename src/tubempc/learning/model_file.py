@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 from safetensors import SafetensorError, safe_open
-from safetensors.numpy import save_file
+from safetensors.numpy import save
 
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.config import TrainingConfig, TrainingHistory
@@ -76,8 +76,9 @@ def save_model(path: str | os.PathLike[str], model: ResidualModel) -> None:
     }
     metadata = {METADATA_KEY: json.dumps(header, allow_nan=False)}
     partial = path.with_name(path.name + ".partial")
-    try:
-        save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, partial, metadata)
+    try:  # written by open(): mode 0666 less the umask, like every other file (save_file: 0600)
+        partial.write_bytes(save({k: np.ascontiguousarray(v) for k, v in tensors.items()},
+                                 metadata))
         os.replace(partial, path)
     finally:
         partial.unlink(missing_ok=True)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -29,6 +30,9 @@ from tubempc.sim.friction import MuEstimator, MuKnowledge, change_delay, check_k
 from tubempc.sim.metrics import compute_metrics, tube_metrics
 from tubempc.sim.plants import Plant, make_plant
 from tubempc.sim.scenarios import Scenario, scenario_duration
+
+if TYPE_CHECKING:
+    from tubempc.control.tube import Tube
 
 LOG_COLUMNS = (
     "t", "X", "Y", "psi", "s_cg", "e_y", "e_phi", "v_y", "r", "e_y_cg", "e_phi_cg", "rho",
@@ -98,6 +102,7 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         controller.prepare(v_ref - PREPARED_SPEED_BAND, v_ref + PREPARED_SPEED_BAND)
     controller.reset()
     rows, plans, input_plans, diverged, s_hint, u_prev = [], [], [], "", 0.0, 0.0
+    tubes: list[Tube] = []
     for k in range(n_steps):
         err = tracking_errors(rep.X, rep.Y, rep.psi, rep.v_x, path, t_pre, s_hint)
         s_hint = err.s_cg
@@ -121,6 +126,9 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         t0 = time.perf_counter()
         cmd = controller.step(obs)
         step_time = time.perf_counter() - t0
+        if isinstance(controller, HasTube):  # the tube this step planned with
+            tubes.append(controller.tube_for(obs) if hasattr(controller, "tube_for")
+                         else controller.tube_at(obs.v_x))
         if not math.isfinite(cmd.steering):  # never sent to the plant
             raise NumericalError(f"{controller.name}: non-finite steering command "
                                  f"{cmd.steering!r} at t = {k * Ts:.2f} s")
@@ -143,7 +151,7 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
     metrics.update(friction_metrics(log, scenario, mu_knowledge))
     half_width = None
     if isinstance(controller, HasTube) and len(log):
-        tubes = [controller.tube_at(v) for v in log["v_x"]]
+        tubes = tubes[:len(log)]
         half_width = np.stack([t.half_width for t in tubes])
         metrics.update(tube_metrics(log, plan_array, tubes, controller.tube_at(v_ref),
                                     constraints, scenario.mu_design, v_ref,

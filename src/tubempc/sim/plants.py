@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from tubempc.control.interface import load_factory
+from tubempc.control.interface import call_factory
 from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.params import VehicleParams, check_mu, check_positive
 from tubempc.vehicle.plant import (
@@ -143,6 +143,7 @@ class TwoTrackPlant:
 
 
 PlantFactory = Callable[..., Plant]
+PLANT_MEMBERS = ("name", "params", "reset", "step")  # `Plant`
 
 
 @dataclass(frozen=True)
@@ -178,7 +179,7 @@ def make_plant(name: str = DEFAULT_PLANT, params: VehicleParams | None = None,
                                 f"{type(params).__name__} (a mapping of overrides: "
                                 "VehicleParams().with_overrides(...))")
     if ":" in name:
-        return load_factory(name, "plant")(params, **options)
+        return call_factory(name, "plant", PLANT_MEMBERS, params, **options)
     if name not in _REGISTRY:
         raise InvalidInputError(f"plant: unknown {name!r}; known: {', '.join(plant_names())}")
     return _REGISTRY[name].factory(params, **options)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -205,7 +204,8 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
             meta = json.loads(str(f["meta"]))
             known = isinstance(meta, dict) and meta.get("format") == FORMAT
             arrays = {k: f[k] for k in ARRAYS} if known else {}
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+    except Exception as exc:  # noqa: BLE001 - this block only reads the file: zlib.error,
+        # zipfile's NotImplementedError (compression) and RuntimeError (encryption), ...
         raise InvalidInputError(f"{source}: not a readable dataset ({npz_reason(exc)})"
                                 ) from None
     if not known:
@@ -231,9 +231,12 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
 
 def npz_reason(exc: BaseException) -> str:
     """Why `np.load` refused a file, in words that never suggest unpickling it."""
-    if "allow_pickle" in str(exc):
-        return "it holds pickled Python objects, which are never loaded"
-    return " ".join(str(exc).split())
+    text = str(exc)
+    if "Object arrays cannot be loaded" in text:
+        return "it holds object arrays (pickled Python objects), which are never loaded"
+    if "allow_pickle" in text:  # neither a zip nor an .npy file: numpy would unpickle it
+        return "not an .npz archive"
+    return " ".join(text.split())
 
 
 # The metadata keys every dataset file holds, with their JSON types ("plant" and "rounds" are

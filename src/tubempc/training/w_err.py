@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tubempc.control.bound import DisturbanceBound, bound_from_samples
+from tubempc.control.bound import DisturbanceBound, bound_from_samples, utilisation
 from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import check_alpha
@@ -63,10 +63,24 @@ def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, 
 
 
 def estimate_w_err(errors_val: np.ndarray, nominal: NominalSettings, params: VehicleParams,
-                   provenance: dict[str, object], plant: str) -> DisturbanceBound:
+                   provenance: dict[str, object], plant: str,
+                   utilisation_val: np.ndarray | None = None) -> DisturbanceBound:
     """W_err per horizon step, every statistic of |errors| (m, N_p, 4) from validation data
-    collected on `plant`."""
-    return bound_from_samples("W_err", errors_val, nominal, params, provenance, plant)
+    collected on `plant`; with the rows' utilisation (m,), also the boxes by operating
+    point."""
+    return bound_from_samples("W_err", errors_val, nominal, params, provenance, plant,
+                              utilisation_val)
+
+
+def residual_error_utilisation(ds: Dataset, rows: np.ndarray, N_p: int) -> np.ndarray:
+    """|v_x r| / (mu g) at step k of each row of `residual_errors(.., rows, .., N_p, ..)`, in
+    its order (m,)."""
+    out = []
+    for ep in np.unique(ds.episode[rows]):
+        idx = np.flatnonzero(ds.episode == ep)
+        xi = ds.xi[idx[:max(0, len(idx) - N_p + 1)]]  # the steps whose horizon fits
+        out.append(utilisation(xi[:, Feature.V_X], xi[:, Feature.R], xi[:, Feature.MU]))
+    return np.concatenate(out) if out else np.empty(0)
 
 
 def coverage(errors: np.ndarray, w_bar: np.ndarray) -> np.ndarray:
