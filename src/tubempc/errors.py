@@ -1,5 +1,7 @@
 """Typed exceptions shared by the package; the CLI maps `InvalidInputError` to exit code 2."""
 
+import os
+
 
 class InvalidInputError(ValueError):
     """A parameter, file or command-line value is invalid; the message names it."""
@@ -31,8 +33,6 @@ def plain(value: object) -> object:
 
 def check_path(value: object, name: str) -> str:
     """Validate a file name given to the Python API (a str or os.PathLike), as a str."""
-    import os
-
     require(isinstance(value, str | os.PathLike), name,
             f"must be a file name (str or path), got {value!r}")
     return os.fspath(value)  # type: ignore[arg-type]

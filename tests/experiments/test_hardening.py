@@ -290,10 +290,10 @@ def test_numpy_scalars_are_valid_in_the_python_api():
 
 @pytest.mark.parametrize("call, named", [
     (lambda: make_controller(5), "controller: must be a name"),
-    (lambda: make_controller("std", weights="abc"), "weights: must be a MPCWeights"),
-    (lambda: make_controller("std", params={"m": 1}), "params: must be a VehicleParams"),
+    (lambda: make_controller("std", weights="abc"), "weights: must be of type MPCWeights"),
+    (lambda: make_controller("std", params={"m": 1}), "params: must be of type VehicleParams"),
     (lambda: make_controller("tube", w_phys_file=5), "w_phys_file: must be a file name"),
-    (lambda: make_controller("tube", lqr="x"), "lqr: must be LQRWeights"),
+    (lambda: make_controller("tube", lqr="x"), "lqr: must be of type LQRWeights"),
     (lambda: make_controller("tube-dnn", model_file=["a"]), "model_file: must be a file name"),
     (lambda: make_controller("tube-dnn", nominal="x"), "nominal: must be a NominalSettings"),
     (lambda: make_plant(None), "plant: must be a name"),
@@ -354,3 +354,74 @@ def test_headline_sign_is_the_same_in_readme_report_and_cli(tmp_path, capsys, mo
         assert f"| `{sid}` | {reduction_text(red)} |" in report
         assert f"{sid}: {HEADLINE}: {reduction_text(red)}" in printed
     assert "+" not in printed.replace("module:factory", "")
+
+
+def test_absurd_disturbance_bound_is_refused_naming_the_file(tmp_path):
+    """A W_phys of 1e300 per step was accepted (the tube's volume overflowed)."""
+    from tubempc.control.bound import default_w_phys_path
+
+    doc = json.loads(default_w_phys_path().read_text())
+    doc["w_bar"]["q90"] = [[1e300] * 4]
+    path = tmp_path / "w.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(InvalidInputError, match=f"bound file '{path}'.*not a plausible"):
+        make_controller("tube", w_phys_file=path)
+
+
+# --- found by the fuzz suite (tests/fuzz) ------------------------------------------------------
+
+@pytest.mark.parametrize("argv, named", [
+    (["simulate", "--controller", "std", "--scenario", "tune-dlc-60-0.5", "--plant",
+      "os:getcwd"], "plant: 'os:getcwd' cannot be called"),
+    (["simulate", "--controller", "builtins:dict", "--scenario", "tune-dlc-60-0.5"],
+     "controller: 'builtins:dict' returned a dict, not a controller"),
+])
+def test_user_factory_that_is_not_a_controller_or_plant_is_refused_naming_it(argv, named,
+                                                                              capsys):
+    """`--plant os:getcwd` ended in `failed: TypeError`, exit 1."""
+    assert main(argv) == 2
+    assert named in _err_line(capsys)
+
+
+@pytest.mark.parametrize("text, named", [
+    ("case = false", "case: must be an array of tables"),
+    ("speed_kmh = {start = 0, stop = 1e300, step = 1e-300}", "speed_kmh: a range of at most"),
+    ("speed_kmh = {start = 0, stop = inf, step = 1}", "speed_kmh: a range of at most"),
+])
+def test_grid_values_of_the_wrong_shape_are_refused_by_name(text, named, tmp_path):
+    """`case = false` raised TypeError; a range of 1e600 values hung or overflowed."""
+    from tubempc.experiments.sweep import load_grid
+
+    path = tmp_path / "g.toml"
+    path.write_text(f'controllers = ["std"]\nscenarios = ["dlc-80-0.85"]\n{text}\n')
+    with pytest.raises(InvalidInputError, match=named):
+        load_grid(path)
+
+
+def test_zip_level_corruption_of_a_data_file_is_refused_naming_it(small_dataset, tmp_path):
+    """A flipped bit inside a compressed member raised zlib.error, exit 1."""
+    import struct
+    import zlib
+
+    path = tmp_path / "d.npz"
+    save_dataset(small_dataset, path)
+    blob = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", blob[26:30])  # the first member's header
+    blob[30 + name_len + extra_len] = 0xFF  # its deflate stream: block type 3 (invalid)
+    path.write_bytes(bytes(blob))
+    with pytest.raises(zlib.error):  # what numpy raises (the case the loader missed)
+        with np.load(path) as f:
+            [f[k] for k in f.files]
+    with pytest.raises(InvalidInputError, match=f"data file '{path}': not a readable"):
+        load_dataset(path, NominalSettings(), VehicleParams())
+
+
+@pytest.mark.parametrize("options, named", [
+    ({"min_authority": None}, "min_authority: must be a number, got None"),
+    ({"statistic": 90}, "statistic: must be a string"),
+    ({"feedforward": "yes"}, "feedforward: must be true or false"),
+])
+def test_option_of_the_wrong_type_is_refused_by_its_annotation(options, named):
+    """`min_authority=None` raised `TypeError: '<' not supported`."""
+    with pytest.raises(InvalidInputError, match=named):
+        make_controller("tube", **options)

@@ -222,6 +222,9 @@ class _FailingPlant:
     def reset(self, X, Y, psi, v_x):  # noqa: ANN001, ANN201, N803
         raise RuntimeError("no equilibrium")
 
+    def step(self, delta_cmd, dt, *, mu, v_target):  # noqa: ANN001, ANN201 - the protocol's
+        raise AssertionError("never reached: reset raises")
+
 
 def make_failing_plant(params=None):  # noqa: ANN001, ANN201
     return _FailingPlant(params)

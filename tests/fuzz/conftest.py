@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.fuzz.harness import TALLY, WorkReached, pristine
+from tests.fuzz.harness import TALLY, WorkReached, pristine, snapshot
 
 ROOT = Path(__file__).resolve().parents[2]
 SHORT_S = 0.25  # [s] simulated time of an accepted closed loop (5 steps)
@@ -46,6 +46,16 @@ def stubbed_work():
                              (sweep, "sweep"), (sweep, "write_outputs")):
             mp.setattr(module, name, _work)
         yield
+
+
+@pytest.fixture(scope="package", autouse=True)
+def repository_untouched():
+    """The suite writes nothing in the repository (the packaged artefacts, the examples):
+    every case runs with the sandbox as its working directory."""
+    folders = [ROOT / "src" / "tubempc" / "data", ROOT / "examples"]
+    before = [snapshot(f) for f in folders]
+    yield
+    assert [snapshot(f) for f in folders] == before
 
 
 @pytest.fixture(scope="package")

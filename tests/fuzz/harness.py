@@ -18,6 +18,7 @@ import io
 import logging
 import os
 import shutil
+import warnings
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -58,7 +59,7 @@ def snapshot(root: Path) -> dict[str, tuple[int, str]]:
     recomputed only when its inode, size or mtime changed."""
     out = {}
     for p in sorted(root.rglob("*")):
-        if p.is_file() and not p.is_symlink():
+        if p.is_file() and not p.is_symlink() and "__pycache__" not in p.parts:
             st = p.stat()
             key = (str(p), st.st_ino, st.st_size, st.st_mtime_ns)
             if key not in _HASHES:
@@ -131,7 +132,8 @@ def run_cli(argv: Sequence[str], sandbox: Path, outputs: Iterable[str] = (),
     cwd = os.getcwd()
     os.chdir(sandbox)
     try:
-        with captured() as (out, err):
+        with captured() as (out, err), warnings.catch_warnings(record=True) as warned:
+            _python_default_filters()  # a warning the console script shows is a stderr line
             try:
                 code: int | str = main(argv)
             except WorkReached:
@@ -140,7 +142,8 @@ def run_cli(argv: Sequence[str], sandbox: Path, outputs: Iterable[str] = (),
                 code = exc.code if isinstance(exc.code, int) else 2
     finally:
         os.chdir(cwd)
-    outcome = Outcome(code, err.getvalue(), out.getvalue())
+    outcome = Outcome(code, err.getvalue() + "".join(
+        f"{w.category.__name__}: {w.message}\n" for w in warned), out.getvalue())
     TALLY["tried"] += 1
     lines = outcome.stderr.strip().splitlines()
     changed = touched(before, snapshot(sandbox))
@@ -162,10 +165,15 @@ def run_cli(argv: Sequence[str], sandbox: Path, outputs: Iterable[str] = (),
         TALLY["corrupted"] += 1
         raise AssertionError(f"files touched outside the outputs: {sorted(bad)} ({outcome})")
     TALLY["refused" if code == 2 else "accepted"] += 1
-    if os.environ.get("FUZZ_DUMP"):
-        with open(os.environ["FUZZ_DUMP"], "a") as fh:
-            fh.write(f"{code}\t{argv}\t{lines[-1] if lines else ''}\n")
     return outcome
+
+
+def _python_default_filters() -> None:
+    """The warning filters of a plain `python` process (pytest installs its own)."""
+    warnings.simplefilter("default")
+    for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning,
+                     ResourceWarning):
+        warnings.simplefilter("ignore", category)
 
 
 def pristine(sandbox: Path) -> Path:

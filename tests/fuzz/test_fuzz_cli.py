@@ -107,3 +107,42 @@ def test_simulate_numbers_at_their_extremes(sandbox, speed, mu, severity, contro
     argv = ["simulate", "--controller", controller, "--scenario", "dlc-80-0.85",
             "--speed-kmh", speed, "--mu", mu, "--severity", severity, "--json", "out/m.json"]
     run_cli(argv, sandbox, ["out/m.json"])
+
+
+VALID = {  # a command line of each sub-command that passes validation
+    "simulate": ["simulate", "--controller", "std", "--scenario", "tune-dlc-60-0.5",
+                 "--json", "out/m.json"],
+    "bound": ["bound", "--out", "out/w.json", "--episodes", "2"],
+    "collect": ["collect", "--out", "out/d.npz", "--episodes", "3"],
+    "train": ["train", "--data", "in/data.npz", "--out", "out/m.safetensors", "--epochs", "1"],
+    "reproduce": ["reproduce", "--out", "out/r", "--config", "in/config.toml"],
+    "sweep": ["sweep", "--grid", "in/grid.toml", "--out", "out/s"],
+}
+
+
+@st.composite
+def one_bad_flag(draw):
+    """A valid command line with one flag's value replaced (or added) by a fuzzed one."""
+    command = draw(st.sampled_from(sorted(VALID)))
+    argv = list(VALID[command])
+    flag = draw(st.sampled_from(sorted(f for f, s in SPEC[command].items() if s is not None)))
+    value = draw(SPEC[command][flag])
+    if flag in argv:
+        argv[argv.index(flag) + 1] = value
+    else:
+        argv += [flag, value]
+    return argv, flag, value
+
+
+@fuzz_settings(150)
+@given(case=one_bad_flag())
+def test_one_bad_flag_among_valid_ones_is_the_one_named(sandbox, case):
+    """Refused, the message names that flag (as given or as its field) or its value."""
+    argv, flag, value = case
+    outcome = run_cli(argv, sandbox, outputs_of(argv))
+    if outcome.code == 2:
+        line = outcome.stderr.strip()
+        named = {flag, flag.lstrip("-").replace("-", "_"), flag.lstrip("-")}
+        if len(value) >= 2:
+            named.add(value)
+        assert any(n in line for n in named), (flag, value, line)

@@ -155,7 +155,7 @@ def test_simulate_cli_takes_a_profile_and_a_knowledge(tmp_path, capsys):
     assert m["mu_profile"] == "patch:0.4@100+30" and m["mu_knowledge"] == "stale"
     assert main(["simulate", "--controller", "std", "--scenario", "dlc-80-0.85",
                  "--mu-profile", "step:x"]) == 2
-    assert capsys.readouterr().err.strip().startswith("tubempc: error: mu-profile:")
+    assert capsys.readouterr().err.strip().startswith("tubempc: error: --mu-profile:")
 
 
 def test_the_yaw_rate_bound_of_an_uncertain_mu_is_taken_k_sigmas_lower():

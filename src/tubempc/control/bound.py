@@ -38,6 +38,7 @@ UTILISATION_EDGES = (0.2, 0.4, 0.6, 0.8, 1.0)  # [-] bin edges of |v_x r| / (mu 
 MIN_BIN_SAMPLES = 100  # a bin with fewer takes the boxes of all samples (jointly calibrated)
 FORMAT = "tubempc-bound-1"
 DEFAULT_W_PHYS = "w_phys.json"  # in the package data
+W_BAR_MAX = 1e3  # [m, rad, m/s, rad/s] per step: no state is that far off its prediction
 LEGACY_PLANT = "two-track"  # the plant of files that name none (the only plant before names)
 
 
@@ -134,6 +135,8 @@ class DisturbanceBound:
                     f"must be (n_rows, {N_X}) like the others, got shape {a.shape}")
             require(bool(np.isfinite(a).all() and (a >= 0).all()), f"w_bar[{key}]",
                     "must be finite and non-negative")
+            require(bool((a <= W_BAR_MAX).all()), f"w_bar[{key}]", f"exceeds {W_BAR_MAX:g} "
+                    "state units in one step: not a plausible mismatch (file altered?)")
             a.setflags(write=False)
             self.w_bar[key] = a
         op = self.operating_point

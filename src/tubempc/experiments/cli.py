@@ -129,7 +129,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     except InvalidInputError as exc:  # name the flag, not the field it became
         raise _flag_named(exc, SCENARIO_FLAGS) from None
     if args.mu_profile is not None:
-        task = task.with_friction(parse_mu_profile(args.mu_profile))
+        try:
+            task = task.with_friction(parse_mu_profile(args.mu_profile))
+        except InvalidInputError as exc:
+            raise _flag_named(exc, {"mu-profile": "--mu-profile"}) from None
     options: dict[str, object] = {}  # the factory refuses an option it does not take, by name
     if args.model is not None:
         options["model_file"] = args.model
@@ -475,8 +478,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("tubempc: interrupted", file=sys.stderr)
         return 1
     except Exception as exc:  # noqa: BLE001 - one line for the user, no traceback
-        if _caused_by_interrupt(exc):  # numba: "CPUDispatcher(...) returned a result with an
-            print("tubempc: interrupted", file=sys.stderr)  # exception set", from a Ctrl-C
+        if _caused_by_interrupt(exc):  # e.g. numba's "CPUDispatcher(...) returned a result
+            print("tubempc: interrupted", file=sys.stderr)  # with an exception set"
             return 1
         print(f"tubempc: failed: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 1

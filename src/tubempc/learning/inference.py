@@ -83,14 +83,14 @@ class ResidualModel:
                 f"must have {N_RESIDUAL} columns, got {self.w_scaler.mean.shape}")
         folded = list(layers)
         W0, b0 = folded[0]
-        folded[0] = (W0 / self.xi_scaler.std, b0 - W0 @ (self.xi_scaler.mean / self.xi_scaler.std))
         WL, bL = folded[-1]
-        folded[-1] = (self.w_scaler.std[:, None] * WL, self.w_scaler.std * bL + self.w_scaler.mean)
-        with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+        with np.errstate(over="ignore", invalid="ignore"):  # inf: a file's model is refused on
+            # loading (model_file), an in-memory one falls back in the controller
+            folded[0] = (W0 / self.xi_scaler.std,
+                         b0 - W0 @ (self.xi_scaler.mean / self.xi_scaler.std))
+            folded[-1] = (self.w_scaler.std[:, None] * WL,
+                          self.w_scaler.std * bL + self.w_scaler.mean)
             folded64, folded32 = _transposed(folded, np.float64), _transposed(folded, np.float32)
-        require(all(np.isfinite(a).all() for layer in (*folded64, *folded32) for a in layer),
-                "layers", "overflow: with the standardisation folded in, the weights exceed "
-                "float32's range (3.4e38)")
         object.__setattr__(self, "layers", layers)
         object.__setattr__(self, "_folded64", folded64)
         object.__setattr__(self, "_folded32", folded32)

@@ -177,5 +177,10 @@ def _build(tensors: dict[str, np.ndarray], info: ModelInfo) -> ResidualModel:
     require(not bad_dtype, "tensors", f"not floating point: {bad_dtype}")
     layers = tuple((tensors[f"layers.{i}.weight"], tensors[f"layers.{i}.bias"])
                    for i in range(n_layers))
-    return ResidualModel(layers, Standardiser(tensors["xi_mean"], tensors["xi_std"]),
-                         Standardiser(tensors["w_mean"], tensors["w_std"]), info)
+    model = ResidualModel(layers, Standardiser(tensors["xi_mean"], tensors["xi_std"]),
+                          Standardiser(tensors["w_mean"], tensors["w_std"]), info)
+    weights, biases = model.kernel_layers  # float32, the standardisation folded in
+    require(all(np.isfinite(a).all() for a in (*weights, *biases)), "layers",
+            "overflow: with the standardisation folded in, the weights exceed float32's "
+            "range (3.4e38)")
+    return model

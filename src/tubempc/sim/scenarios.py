@@ -80,8 +80,10 @@ class Scenario:
                 object.__setattr__(self, name, float(value))
         require(isinstance(self.id, str) and self.id != "", "id",
                 f"must be a non-empty string, got {self.id!r}")
-        require(self.kind in get_args(PathKind), "kind",
+        require(isinstance(self.kind, str) and self.kind in get_args(PathKind), "kind",
                 f"must be one of {get_args(PathKind)}, got {self.kind!r}")
+        require(isinstance(self.tuning, bool), "tuning", f"must be true or false, got "
+                f"{self.tuning!r}")
         check_positive(self.speed_kmh, "speed_kmh")
         lo_v, hi_v = SPEED_RANGE_KMH
         require(lo_v <= self.speed_kmh <= hi_v, "speed_kmh",
@@ -148,11 +150,11 @@ class Scenario:
         if self.friction is not None:
             at = self.change_station(path)
             geometry += (f", mu {self.mu:g} -> {self.friction.mu:g} ({self.friction.kind} at "
-                         f"s = {at:.0f} m{self._length_text()}; geometry scaled to mu "
-                         f"{self.mu_design:g})")
+                         f"s = {at:.0f} m{self._length_text()})")
         return (f"{self.id:<28} {use:<10} {self.speed_kmh:5.0f} km/h  mu {self.mu:<4}  "
                 f"severity {self.severity:.2f} (peak v^2 kappa {self.severity:.0%} of the steady "
-                f"limit)  {geometry}  - {self.summary}")
+                f"limit{'' if self.friction is None else f' at mu {self.mu_design:g}'})  "
+                f"{geometry}  - {self.summary}")
 
     def _length_text(self) -> str:
         f = self.friction

@@ -200,7 +200,7 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
     if not Path(path).is_file():
         raise InvalidInputError(f"{source}: no such file")
     try:
-        with np.load(path, allow_pickle=False) as f:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:  # closed on error
             meta = json.loads(str(f["meta"]))
             known = isinstance(meta, dict) and meta.get("format") == FORMAT
             arrays = {k: f[k] for k in ARRAYS} if known else {}

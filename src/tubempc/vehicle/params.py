@@ -13,7 +13,7 @@ from dataclasses import astuple, dataclass, fields, replace
 
 import numpy as np
 
-from tubempc.errors import plain, require
+from tubempc.errors import InvalidInputError, plain, require
 
 GRAVITY = 9.81  # [m/s^2]
 MU_MAX = 1.5  # [-] largest road friction coefficient accepted
@@ -123,7 +123,12 @@ class VehicleParams:
             require(isinstance(value, int | float) and not isinstance(value, bool), key,
                     f"must be a number, got {value!r}")
             changes[name] = float(value)
-        return replace(self, **changes)
+        try:
+            return replace(self, **changes)
+        except InvalidInputError as exc:  # name the key as given: "mass", not "m"
+            field, _, rest = str(exc).partition(": ")
+            given = next((k for k in overrides if PARAM_ALIASES.get(k, k) == field), field)
+            raise InvalidInputError(f"{given}: {rest}") from None
 
     def fingerprint(self) -> str:
         """SHA-256 (hex) of the field values as little-endian float64 (so 1530 and 1530.0 agree):
