@@ -140,7 +140,7 @@ def test_quick_ablation_end_to_end(tmp_path, capsys):
                 "tube-dnn+dagger", "tube-dnn+rigid-body", "tube-dnn+feedforward",
                 "tube-dnn+alpha=0.5", "std+rigid-body", "tube+rigid-body", "std+feedforward",
                 "tube+feedforward", notes["best"]):
-        assert set(table[row]) == set(TABLE_SCENARIOS)
+        assert set(table[row]) == set(TABLE_SCENARIOS[:2])  # the quick run's table_scenarios
         for sid, m in table[row].items():
             assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
     # The paper row is the main run's Tube-DNN-MPC: same model, same options, same metrics.
@@ -151,7 +151,8 @@ def test_quick_ablation_end_to_end(tmp_path, capsys):
     de = notes["dagger_errors"]
     assert de["rows"]["round1"] > 0 and len(de["dagger_model_on_its_own_states"]) == 4
     report = (out / "report.md").read_text()
-    assert "## Ablation" in report and "### `dlc-115-0.2`" in report
+    assert "## Ablation" in report and "### `dlc-100-0.3`" in report
+    assert "### `dlc-115-0.2`" not in report
     capsys.readouterr()
     # A second run reuses every ablation stage: no new artefact, the same table.
     stages = sorted((out / "stages").iterdir())

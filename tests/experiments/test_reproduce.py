@@ -83,17 +83,17 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
     table3 = report.split("## Table III: ")[1].split("\n## ")[0]
     assert "`nmpc`" not in table3 and "## Peers" in report and "| `nmpc` |" in report
     assert "Table III" in report and "Table IV" in report and "(9.70)" in report
-    # the friction study: every controller under every knowledge on the quick drop scenario
+    # the friction study: the quick run's three under every knowledge on one drop scenario
     friction = doc["friction"]["closed_loop"]
     assert set(friction) == {"dlc-80-0.85-drop-0.3"}
     for by in friction.values():
-        assert set(by) == everyone
+        assert set(by) == {"std", "tube", "tube-dnn"}
         for points in by.values():
             assert set(points) == {"oracle", "stale", "estimated"}
             assert points["oracle"]["mu_known_rmse"] == 0.0
             assert points["stale"]["mu_delay_s"] is None  # never: NaN in JSON is null
     section = report.split("## Friction that changes under the car")[1].split("\n## ")[0]
-    assert "| nmpc |" in section and ("found in" in section or "never found" in section)
+    assert "| tube-dnn |" in section and ("found in" in section or "never found" in section)
     assert load_config(quick_run / "config.toml") == quick_config()
 
 

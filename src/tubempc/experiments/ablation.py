@@ -450,7 +450,7 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
     table = {}
     for v in rows:
         log.info("ablation: table %s", v.name)
-        table[v.name] = metrics_of(inputs, v, TABLE_SCENARIOS)
+        table[v.name] = metrics_of(inputs, v, TABLE_SCENARIOS[:a.table_scenarios])
     notes: dict[str, object] = {
         "tuning_scenarios": tuning,
         "tuning_scores": {k: asdict(s) for k, s in scores.items()},
@@ -492,7 +492,7 @@ def verdict(table: dict[str, dict[str, dict[str, object]]], best: str,
     wins = {sid: bool(b[sid]["rmse_e_y_m"] < p[sid]["rmse_e_y_m"]  # type: ignore[operator]
                       and b[sid]["rmse_e_y_cg_m"] < p[sid]["rmse_e_y_cg_m"]  # type: ignore[operator]
                       and b[sid]["step_time_p99_ms"] < STEP_P99_LIMIT_MS)  # type: ignore[operator]
-            for sid in TABLE_SCENARIOS}
+            for sid in b}
     return {"bar": bar, "bar_met": bar_met, "wins_vs_paper": wins,
             "becomes_default": best != "tube-dnn-paper" and all(wins.values())}
 

@@ -110,6 +110,8 @@ class AblationConfig:
     iterations: int = 3  # solves per step of the consistent-residual ingredient
     alphas: tuple[float, ...] = (0.0, 0.5, 0.75, 0.97)  # filter coefficients tried
     tuning_scenarios: int = 7  # the first this many tuning scenarios score the choices
+    table_scenarios: int = 6  # the table runs on the first this many of the evaluation two,
+    # the matched two and the off-centre two (at least the evaluation two)
 
     def __post_init__(self) -> None:
         for name in ("retrain_epochs", "dagger_rounds", "dagger_episodes", "tuning_scenarios"):
@@ -122,6 +124,9 @@ class AblationConfig:
                     name, f"must be an integer >= {low}, got {value!r}")
         require(self.dagger_episodes >= 3, "dagger_episodes",
                 "needs >= 3 (train, validation, test)")
+        require(isinstance(self.table_scenarios, int) and not isinstance(self.table_scenarios, bool)
+                and 2 <= self.table_scenarios <= 6, "table_scenarios",
+                f"must be an integer in [2, 6], got {self.table_scenarios!r}")
         n_tuning = len(scenarios(tuning=True, friction=False))
         require(self.tuning_scenarios <= n_tuning, "tuning_scenarios",
                 f"there are {n_tuning} tuning scenarios, got {self.tuning_scenarios}")
@@ -184,6 +189,10 @@ class ReproduceConfig:
                 f"must be a list of scenario ids, got {self.scenarios!r}")
         object.__setattr__(self, "scenarios", tuple(self.scenarios))
         require(len(self.scenarios) >= 1, "scenarios", "needs at least one scenario")
+        simulated = {"std", "tube", "tube-dnn", *self.controllers.peers, *self.controllers.extra}
+        unknown = [c for c in self.friction.controllers if c not in simulated]
+        require(not unknown, "friction", f"controllers: {unknown[0] if unknown else ''!r} is "
+                "not simulated by this reproduction (the three, peers or extra)")
         for sid in self.scenarios:
             get_scenario(sid)
 
@@ -197,10 +206,11 @@ def quick_config() -> ReproduceConfig:
     return ReproduceConfig(DataConfig(episodes=12, w_phys_episodes=6),
                            TrainingConfig(epochs=4),
                            severity=SeverityConfig(CURVE_CONDITIONS[:2], (0.8, 1.2)),
-                           friction=FrictionConfig(DROP_SCENARIOS[:1]),
+                           friction=FrictionConfig(DROP_SCENARIOS[:1],
+                                                   controllers=("std", "tube", "tube-dnn")),
                            ablation=AblationConfig(retrain_epochs=4, patience=2, dagger_rounds=1,
                                                    dagger_episodes=3, alphas=(0.5,),
-                                                   tuning_scenarios=1))
+                                                   tuning_scenarios=1, table_scenarios=2))
 
 
 _SECTIONS = {"data": DataConfig, "train": TrainingConfig, "controllers": ControllerConfig,

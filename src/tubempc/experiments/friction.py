@@ -31,17 +31,21 @@ FRICTION_KEYS = ("rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m", "vi
 
 @dataclass(frozen=True)
 class FrictionConfig:
-    """Scenarios with a friction profile, and what the controllers are told of mu."""
+    """Scenarios with a friction profile, what the controllers are told of mu, and which
+    controllers (empty: every controller of the reproduction)."""
 
     scenarios: tuple[str, ...] = DROP_SCENARIOS
     knowledge: tuple[str, ...] = MU_KNOWLEDGE
+    controllers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        for name, allowed in (("scenarios", None), ("knowledge", MU_KNOWLEDGE)):
+        for name, allowed in (("scenarios", None), ("knowledge", MU_KNOWLEDGE),
+                              ("controllers", None)):
             value = getattr(self, name)
-            require(isinstance(value, tuple | list) and len(value) >= 1
+            require(isinstance(value, tuple | list) and (len(value) >= 1 or name == "controllers")
                     and all(isinstance(v, str) for v in value), name,
-                    f"must be a non-empty list of names, got {value!r}")
+                    f"must be a {'' if name == 'controllers' else 'non-empty '}list of names, "
+                    f"got {value!r}")
             object.__setattr__(self, name, tuple(value))
             if allowed is not None:
                 bad = [v for v in value if v not in allowed]

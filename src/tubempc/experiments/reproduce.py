@@ -193,8 +193,9 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
              len(config.friction.scenarios), len(controllers), len(config.friction.knowledge))
 
     def friction(tmp: str) -> None:
-        doc = {"closed_loop": friction_study(curve_controllers, plant, config.friction,
-                                             data_cfg.workers),
+        chosen = {c: o for c, o in curve_controllers.items()
+                  if not config.friction.controllers or c in config.friction.controllers}
+        doc = {"closed_loop": friction_study(chosen, plant, config.friction, data_cfg.workers),
                "network": network_under_wrong_mu(model, dataset),
                "scenarios": {sid: get_scenario(sid).describe()
                              for sid in config.friction.scenarios}}
