@@ -326,5 +326,7 @@ def test_operating_point_boxes_round_trip_and_pick_the_bin(tmp_path):
     np.testing.assert_allclose(ctrl.tube_for(obs).state_margin, tube.state_margin, rtol=1e-12)
     straight = replace(obs, x=np.zeros(4), rho=np.zeros(10))  # bin 0: far from the limit
     assert ctrl.tube_for(straight).state_margin[-1, 0] < ctrl.tube_at(25.0).state_margin[-1, 0]
+    save_bound(bound_from_samples("W_phys", w, NominalSettings(), VehicleParams(), {},
+                                  "two-track"), tmp_path / "global.json")  # no utilisation
     with pytest.raises(InvalidInputError, match="no boxes by operating point"):
-        make_controller("tube", operating_point=True, w_phys_file=str(default_w_phys_path()))
+        make_controller("tube", operating_point=True, w_phys_file=str(tmp_path / "global.json"))

@@ -144,7 +144,7 @@ def test_quick_ablation_end_to_end(tmp_path, capsys):
         for sid, m in table[row].items():
             assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
     # The paper row is the main run's Tube-DNN-MPC: same model, same options, same metrics.
-    for sid in doc["scenarios"]:
+    for sid in table["tube-dnn-paper"]:
         assert table["tube-dnn-paper"][sid]["rmse_e_y_m"] == \
             doc["scenarios"][sid]["tube-dnn"]["rmse_e_y_m"]
     assert notes["greedy_path"][0]["variant"] == "tube-dnn-paper"

@@ -137,10 +137,11 @@ def test_the_loop_tells_each_knowledge_and_steps_the_plant_on_the_road_mu():
 
 
 def test_estimated_mu_follows_a_drop_on_the_two_track_plant():
-    """The drop of dlc-100-0.85-drop-0.3 is found within 0.05 while the car still turns, and on
-    a constant road the estimate stays within 0.05 of the truth (RMSE)."""
-    drop = tubempc.run("tube-dnn", "dlc-100-0.85-drop-0.3", mu_knowledge="estimated").metrics
-    assert drop["mu_delay_s"] < 3.0 and not drop["diverged"]
+    """The drop of dlc-100-0.85-drop-0.3 is found within 0.05 once the car turns on the new mu
+    (Stanley: no learned model involved; 1.3 s in the committed run), and on a constant road
+    the estimate stays within 0.05 of the truth (RMSE)."""
+    drop = tubempc.run("stanley", "dlc-100-0.85-drop-0.3", mu_knowledge="estimated").metrics
+    assert drop["mu_delay_s"] < 2.0 and not drop["diverged"]
     steady = tubempc.run("std", "dlc-80-0.85", mu_knowledge="estimated").metrics
     assert steady["mu_known_rmse"] < 0.05
 
