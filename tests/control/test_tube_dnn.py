@@ -226,19 +226,19 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
         small_model_file):
     path, _, _ = small_model_file
     paper = make_controller("tube-dnn-paper", model_file=path)
-    dnn = make_controller("tube-dnn", model_file=path)
+    dnn = make_controller("tube-dnn", model_file=path, operating_point=False)
     assert paper.name == "tube-dnn-paper"
     obs = Observation(np.array([0.1, 0.01, 0.05, 0.02]), 22.0, 0.85, np.full(10, 0.002), 0.0, 0.0)
     for _ in range(3):  # the same commands and plans, step after step
         a, b = paper.step(obs), dnn.step(obs)
         assert a.steering == b.steering
         np.testing.assert_array_equal(a.diagnostics.x_pred, b.diagnostics.x_pred)
-    for option in ({"feedforward": True}, {"iterations": 2}):
+    for option in ({"feedforward": True}, {"iterations": 2}, {"operating_point": True}):
         with pytest.raises(InvalidInputError, match="not an option of the paper"):
             make_controller("tube-dnn-paper", model_file=path, **option)
     # Pinned, not inherited from tube-dnn's defaults.
     cfg = paper.config
-    assert (cfg.iterations, cfg.feedforward) == (1, False)
+    assert (cfg.iterations, cfg.feedforward, cfg.operating_point) == (1, False, False)
     assert type(paper).step is type(dnn).step  # the affine residual, not the LTV plan
     assert cfg.nominal.preview_kinematics == "paper"
     with pytest.raises(InvalidInputError, match="paper's preview kinematics"):
@@ -246,3 +246,32 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
                         nominal=NominalSettings(preview_kinematics="rigid-body"))
     assert make_controller("tube-dnn-paper", model_file=path,
                            nominal=NominalSettings()).name == "tube-dnn-paper"
+
+
+def test_tube_dnn_plans_with_the_operating_point_tube_by_default():
+    """The tuning rule's choice (docs/method.md): tube-dnn takes W_err's box of the step's
+    utilisation bin |v_x r| / (mu g), the paper's controller the global box (the packaged
+    model, whose bins hold enough samples to differ)."""
+    from tubempc.control.mpc import CONSTRAINED_STATES
+    from tubempc.control.tube import build_tube
+
+    dnn, paper = make_controller("tube-dnn"), make_controller("tube-dnn-paper")
+    assert dnn.config.operating_point and not paper.config.operating_point
+    cfg, v_x, mu = dnn.config, 22.0, 0.85
+    model = cfg.nominal.model(v_x, cfg.params)
+
+    def margin(w_bar):
+        return build_tube(model.A_d, model.B_d, w_bar, cfg.lqr, cfg.weights.N_c,
+                          CONSTRAINED_STATES).state_margin
+
+    margins = []
+    for utilisation in (0.1, 0.9):  # far from and near the limit
+        obs = Observation(np.array([0.0, 0.0, 0.0, utilisation * mu * 9.81 / v_x]), v_x, mu,
+                          np.zeros(10), 0.0, 0.0)
+        b = cfg.bound.operating_point.bin_of(utilisation)
+        margins.append(dnn.tube_for(obs).state_margin)
+        np.testing.assert_allclose(margins[-1], margin(
+            cfg.bound.horizon(cfg.statistic, cfg.weights.N_p, b)), rtol=1e-12)
+        np.testing.assert_allclose(paper.tube_for(obs).state_margin, margin(cfg.w_bar()),
+                                   rtol=1e-12)
+    assert not np.allclose(margins[0], margins[1])  # the bins' boxes differ

@@ -51,6 +51,10 @@ class TubeDNNConfig(TubeMPCConfig):
 
     model: ResidualModel
     alpha: float  # [-] Eq. (9); must be the one W_err was estimated with
+    # The tube of W_err's box at the step's operating point, not the global box: the default
+    # since the tuning rule chose it (docs/method.md, "The operating-point tube"); the paper's
+    # global box is `tube-dnn-paper`, or `operating_point = False`.
+    operating_point: bool = True
     # Beyond the paper (off by default; docs/method.md): re-evaluate the network along each new
     # plan and re-solve, up to `iterations` solves per step, until the planned inputs move less
     # than `tolerance` [rad]. (Planning with the network's Jacobian is `LinearisedTubeDNNMPC`.)
@@ -258,7 +262,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
 
 
 BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward", "nominal_state",
-                    "mu_margin_sigmas")
+                    "mu_margin_sigmas", "operating_point")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):
@@ -279,7 +283,8 @@ def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | Non
     nominal = options.get("nominal", NominalSettings())
     require(isinstance(nominal, NominalSettings) and nominal.preview_kinematics == "paper",
             "nominal", "the paper's Tube-DNN-MPC uses the paper's preview kinematics")
-    config = _config(model_file, alpha, {**options, "iterations": 1, "feedforward": False})
+    config = _config(model_file, alpha, {**options, "iterations": 1, "feedforward": False,
+                                         "operating_point": False})
     require(config.model.info.config.features == "paper", "model_file",
             "the paper's Tube-DNN-MPC takes a model of the paper's features (Eq. 7)")
     return PaperTubeDNNMPC(config)
