@@ -266,6 +266,20 @@ def test_config_workers_beyond_the_cpus_is_refused(tmp_path):
         load_config(path)
 
 
+def test_api_workers_beyond_the_cpus_are_capped_with_a_warning(monkeypatch, caplog):
+    """`collect_dataset(workers=64)` from the API forked 64 processes on 2 cores; now it uses
+    the CPUs there are (the data are the same for any number) and says so."""
+    from tubempc.training import collect
+
+    monkeypatch.setattr(collect.os, "cpu_count", lambda: 1)  # so the cap is one process
+    monkeypatch.setattr(collect.concurrent.futures, "ProcessPoolExecutor", None)  # never used
+    specs = collect.sample_episodes(collect.Envelope(), 1, 3)
+    with caplog.at_level("WARNING", logger="tubempc.training.collect"):
+        (data,) = collect.run_episodes(specs, 64, progress=False)
+    assert "workers = 64 exceeds the 1 CPUs of this machine: using 1" in caplog.text
+    assert len(data.x) > 100
+
+
 def test_register_controller_of_a_non_callable_is_refused():
     with pytest.raises(InvalidInputError, match="factory for 'not-callable' must be callable"):
         register_controller("not-callable", 5)  # type: ignore[arg-type]

@@ -15,6 +15,7 @@ import concurrent.futures
 import logging
 import math
 import multiprocessing
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -262,10 +263,16 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
                  params: VehicleParams = VehicleParams(), controller: str = "std",
                  options: Mapping[str, object] | None = None, progress: bool = True,
                  plant: PlantSpec = PlantSpec()) -> list[EpisodeData]:
-    """All episodes, in the order of `specs`, on `workers` processes (1: in this process), with
-    `controller` and its `options` in the loop (`run_episode`)."""
+    """All episodes, in the order of `specs`, on `workers` processes (1: in this process;
+    more than this machine's CPUs are capped to them, with a warning: the data are the same for
+    any number), with `controller` and its `options` in the loop (`run_episode`)."""
     require(isinstance(workers, int) and workers >= 1, "workers",
             f"must be a positive integer, got {workers!r}")
+    cpus = os.cpu_count() or 1
+    if workers > cpus:
+        log.warning("workers = %d exceeds the %d CPUs of this machine: using %d", workers, cpus,
+                    cpus)
+        workers = cpus
     bar = tqdm(total=len(specs), desc="episodes", unit="ep", disable=not progress)
     try:
         if workers == 1:
