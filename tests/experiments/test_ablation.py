@@ -104,10 +104,10 @@ def test_verdict_needs_the_paper_reduction_and_a_win_everywhere():
     ref = {k: "tube" for k in table}
     v = verdict(table, "tube-dnn+x", ref)
     assert v["bar"]["dlc-80-0.85"]["reduction_pct"] == pytest.approx(75.0)
-    assert v["bar_met"] and v["becomes_default"]
+    assert v["bar_met"] and v["wins_across_table"]
     table["tube-dnn+x"]["dlc-115-0.2"] = _metrics(0.05, 0.11)  # worse CG than the paper's
     v = verdict(table, "tube-dnn+x", ref)
-    assert v["bar_met"] and not v["wins_vs_paper"]["dlc-115-0.2"] and not v["becomes_default"]
+    assert v["bar_met"] and not v["wins_vs_paper"]["dlc-115-0.2"] and not v["wins_across_table"]
     table["tube-dnn+x"]["dlc-100-0.3"] = _metrics(0.12, 0.09)  # 40 % < 51.7 %
     assert not verdict(table, "tube-dnn+x", ref)["bar_met"]
 
@@ -130,8 +130,8 @@ def test_ablation_config_is_checked_by_name():
 
 
 @pytest.mark.slow
-def test_quick_ablation_end_to_end(tmp_path, capsys):
-    out = tmp_path / "run"
+def test_quick_ablation_end_to_end(quick_reproduction_copy, capsys):
+    out = quick_reproduction_copy  # the main run's stages are reused
     assert main(["reproduce", "--quick", "--ablation", "--out", str(out)]) == 0
     doc = json.loads((out / "results.json").read_text())
     table, notes = doc["ablation"], doc["ablation_notes"]
@@ -143,9 +143,10 @@ def test_quick_ablation_end_to_end(tmp_path, capsys):
         assert set(table[row]) == set(TABLE_SCENARIOS[:2])  # the quick run's table_scenarios
         for sid, m in table[row].items():
             assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
-    # The paper row is the main run's Tube-DNN-MPC: same model, same options, same metrics.
+    # The main run's Tube-DNN-MPC is the paper's plus its one default beyond the paper, the
+    # operating-point tube: same model, same options, same metrics as that row.
     for sid in table["tube-dnn-paper"]:
-        assert table["tube-dnn-paper"][sid]["rmse_e_y_m"] == \
+        assert table["tube-dnn+operating-point"][sid]["rmse_e_y_m"] == \
             doc["scenarios"][sid]["tube-dnn"]["rmse_e_y_m"]
     assert notes["greedy_path"][0]["variant"] == "tube-dnn-paper"
     de = notes["dagger_errors"]

@@ -26,11 +26,9 @@ def report_text(folder):
     return (folder / "report.md").read_text()
 
 
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("reproduction")
-    assert main(["reproduce", "--quick", "--out", str(out)]) == 0
-    return out
+@pytest.fixture
+def quick_run(quick_reproduction):
+    return quick_reproduction
 
 
 def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
@@ -97,14 +95,14 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
     assert load_config(quick_run / "config.toml") == quick_config()
 
 
-def test_second_run_reuses_every_stage(quick_run, caplog):
+def test_second_run_reuses_every_stage(quick_reproduction_copy, caplog):
     """Hardening (a cached stage printed its original compute time as if it ran now): a reused
     stage says it was reused and whose seconds those are."""
     import logging
 
     with caplog.at_level(logging.INFO):
-        assert main(["reproduce", "--quick", "--out", str(quick_run)]) == 0
-    doc = json.loads((quick_run / "results.json").read_text())
+        assert main(["reproduce", "--quick", "--out", str(quick_reproduction_copy)]) == 0
+    doc = json.loads((quick_reproduction_copy / "results.json").read_text())
     assert set(doc["cached_stages"]) == {"collect", "bound", "train", "simulate", "severity",
                                          "friction"}
     lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("stage train:")]
@@ -124,20 +122,34 @@ def test_quick_report_opens_with_a_smoke_test_banner(quick_run):
     assert smaller_than_full(ReproduceConfig()) == []
 
 
-def test_a_failing_stage_leaves_no_artefact_and_the_next_run_completes(tmp_path, monkeypatch):
+def test_a_failing_stage_leaves_no_artefact_and_the_next_run_completes(
+        quick_reproduction, tmp_path, monkeypatch):
+    """The training stage fails in a folder holding every other stage of the quick run (so only
+    the training is recomputed): no artefact of it, no results; the next run retrains to the
+    same model and completes."""
+    import shutil
+
     import tubempc.training.pipeline as pipeline
+
+    stages = tmp_path / "stages"
+    shutil.copytree(quick_reproduction / "stages", stages,
+                    ignore=shutil.ignore_patterns("train-*"))
+    before = sorted(p.name for p in stages.iterdir())
 
     def broken(*args, **kwargs):
         raise RuntimeError("interrupted")
 
     monkeypatch.setattr(pipeline, "train_model", broken)
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 1
-    stages = tmp_path / "stages"
-    assert list(stages.glob("collect-*.npz")) and list(stages.glob("bound-*.json"))
-    assert not list(stages.glob("train-*")) and not list(stages.glob("*.part"))
+    assert sorted(p.name for p in stages.iterdir()) == before  # nothing left by the failure
     assert not (tmp_path / "results.json").exists()
     monkeypatch.undo()
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
+    (model,) = stages.glob("train-*.safetensors")
+    (reference,) = (quick_reproduction / "stages").glob("train-*.safetensors")
+    assert model.read_bytes() == reference.read_bytes()
+    assert json.loads((tmp_path / "results.json").read_text())["scenarios"] == json.loads(
+        (quick_reproduction / "results.json").read_text())["scenarios"]
     doc = json.loads((tmp_path / "results.json").read_text())
     assert {"collect", "bound"} <= set(doc["cached_stages"]) and "train" not in doc["cached_stages"]
 

@@ -152,8 +152,11 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
         paper = PAPER_REDUCTION_PCT.get(paper_condition(sid))
         lines.append(f"| `{sid}` | {reduction_text(red)} | "
                      + ("-" if paper is None else reduction_text(paper)) + " |")
-    lines += ["", "`tube-dnn` above is the paper-faithful controller (also available as "
-              "`tube-dnn-paper`)" + _default_note(doc) + ".", ""]
+    lines += ["", "`tube-dnn` above is the paper's Tube-DNN-MPC with one default beyond the "
+              "paper: its tube follows the operating point (W_err's box of the step's "
+              "utilisation bin), chosen on the tuning scenarios by a rule written before the "
+              "run (docs/method.md); `tube-dnn-paper` is the paper's, with the global box"
+              + _default_note(doc) + ".", ""]
     lines += _claims(doc)
     lines += _peers_markdown(doc)
     lines += _severity_markdown(doc)
@@ -305,10 +308,10 @@ def _default_note(doc: dict) -> str:
         return " (run `reproduce --ablation` for the variants beyond the paper)"
     v = doc["ablation_notes"]["verdict"]
     best = doc["ablation_notes"]["best"]
-    if v["becomes_default"]:
-        return f"; the ablation's best variant `{best}` wins across its table"
-    return (f"; the ablation's best variant `{best}` does not win across its table, so the "
-            "default stays the paper's")
+    if v["wins_across_table"]:
+        return f"; the ablation's best variant `{best}` beats `tube-dnn-paper` across its table"
+    return (f"; the ablation's best variant `{best}` does not beat `tube-dnn-paper` across "
+            "its table")
 
 
 def ablation_markdown(doc: dict) -> list[str]:
@@ -350,7 +353,7 @@ def ablation_markdown(doc: dict) -> list[str]:
     lines += [f"- bar met: **{'yes' if v['bar_met'] else 'no'}**; wins against "
               "`tube-dnn-paper` on every condition (RMSE e_y and CG, p99 < 2 ms): "
               + ", ".join(f"`{k}` {'yes' if w else 'no'}" for k, w in v["wins_vs_paper"].items())
-              + f"; becomes the default: **{'yes' if v['becomes_default'] else 'no'}**", ""]
+              + f"; across the table: **{'yes' if v['wins_across_table'] else 'no'}**", ""]
     de = notes["dagger_errors"]
     lines += ["Data aggregation: one-step residual RMSE on the states the controllers visit "
               f"({de['rows']['round1']} rows of round 1, {de['rows']['fresh']} fresh rows with "
