@@ -104,10 +104,10 @@ def test_verdict_needs_the_paper_reduction_and_a_win_everywhere():
     ref = {k: "tube" for k in table}
     v = verdict(table, "tube-dnn+x", ref)
     assert v["bar"]["dlc-80-0.85"]["reduction_pct"] == pytest.approx(75.0)
-    assert v["bar_met"] and v["wins_across_table"]
+    assert v["bar_met"] and v["becomes_default"]
     table["tube-dnn+x"]["dlc-115-0.2"] = _metrics(0.05, 0.11)  # worse CG than the paper's
     v = verdict(table, "tube-dnn+x", ref)
-    assert v["bar_met"] and not v["wins_vs_paper"]["dlc-115-0.2"] and not v["wins_across_table"]
+    assert v["bar_met"] and not v["wins_vs_paper"]["dlc-115-0.2"] and not v["becomes_default"]
     table["tube-dnn+x"]["dlc-100-0.3"] = _metrics(0.12, 0.09)  # 40 % < 51.7 %
     assert not verdict(table, "tube-dnn+x", ref)["bar_met"]
 

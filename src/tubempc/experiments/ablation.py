@@ -477,8 +477,7 @@ def verdict(table: dict[str, dict[str, dict[str, object]]], best: str,
             tube_reference: dict[str, str]) -> dict[str, object]:
     """The issue's bar for the best variant, and whether it wins across the table against the
     paper's controller (lower RMSE e_y at the preview point and at the CG on every condition,
-    step p99 under the bar everywhere). `tube-dnn`'s defaults are chosen by the tuning rules of
-    docs/method.md, not by this table."""
+    step p99 under the bar everywhere), which alone would make it the default."""
     from tubempc.experiments.report import PAPER_REDUCTION_PCT
 
     tube = tube_reference[best]
@@ -495,7 +494,7 @@ def verdict(table: dict[str, dict[str, dict[str, object]]], best: str,
                       and b[sid]["step_time_p99_ms"] < STEP_P99_LIMIT_MS)  # type: ignore[operator]
             for sid in b}
     return {"bar": bar, "bar_met": bar_met, "wins_vs_paper": wins,
-            "wins_across_table": best != "tube-dnn-paper" and all(wins.values())}
+            "becomes_default": best != "tube-dnn-paper" and all(wins.values())}
 
 
 JACOBIAN_STEPS = (1e-3, 1e-4, 1e-3, 1e-4, 1e-4)  # central differences [m, rad, m/s, rad/s, rad]

@@ -308,7 +308,7 @@ def _default_note(doc: dict) -> str:
         return " (run `reproduce --ablation` for the variants beyond the paper)"
     v = doc["ablation_notes"]["verdict"]
     best = doc["ablation_notes"]["best"]
-    if v["wins_across_table"]:
+    if v["becomes_default"]:
         return f"; the ablation's best variant `{best}` beats `tube-dnn-paper` across its table"
     return (f"; the ablation's best variant `{best}` does not beat `tube-dnn-paper` across "
             "its table")
@@ -353,7 +353,9 @@ def ablation_markdown(doc: dict) -> list[str]:
     lines += [f"- bar met: **{'yes' if v['bar_met'] else 'no'}**; wins against "
               "`tube-dnn-paper` on every condition (RMSE e_y and CG, p99 < 2 ms): "
               + ", ".join(f"`{k}` {'yes' if w else 'no'}" for k, w in v["wins_vs_paper"].items())
-              + f"; across the table: **{'yes' if v['wins_across_table'] else 'no'}**", ""]
+              + f"; across the table: **{'yes' if v['becomes_default'] else 'no'}** (`becomes_default` "
+              "in results.json; `tube-dnn`'s defaults come from the tuning rules of "
+              "docs/method.md)", ""]
     de = notes["dagger_errors"]
     lines += ["Data aggregation: one-step residual RMSE on the states the controllers visit "
               f"({de['rows']['round1']} rows of round 1, {de['rows']['fresh']} fresh rows with "
