@@ -353,9 +353,9 @@ def ablation_markdown(doc: dict) -> list[str]:
     lines += [f"- bar met: **{'yes' if v['bar_met'] else 'no'}**; wins against "
               "`tube-dnn-paper` on every condition (RMSE e_y and CG, p99 < 2 ms): "
               + ", ".join(f"`{k}` {'yes' if w else 'no'}" for k, w in v["wins_vs_paper"].items())
-              + f"; across the table: **{'yes' if v['becomes_default'] else 'no'}** (`becomes_default` "
-              "in results.json; `tube-dnn`'s defaults come from the tuning rules of "
-              "docs/method.md)", ""]
+              + f"; across the table: **{'yes' if v['becomes_default'] else 'no'}** "
+              "(`becomes_default` in results.json; `tube-dnn`'s defaults come from the tuning "
+              "rules of docs/method.md)", ""]
     de = notes["dagger_errors"]
     lines += ["Data aggregation: one-step residual RMSE on the states the controllers visit "
               f"({de['rows']['round1']} rows of round 1, {de['rows']['fresh']} fresh rows with "
