@@ -263,7 +263,7 @@ def _checks(dnn: TubeDNNMPC, episodes: Episodes, problems: list[tuple], residual
         scale = max(scale, float(np.abs(exact).max()))
     bound_err = 0.0
     for obs in (o for ep in episodes for o in ep):
-        point = dnn.point_at(obs.v_x)
+        point = dnn.point_for(obs)  # the point the step plans with
         fast = dnn.bounds(obs, point)
         plain = dnn.tightened_bounds(obs, point.tube)  # type: ignore[arg-type]
         for name in ("u_lo", "u_hi", "y_lo", "y_hi", "du_max"):  # the arrays of QPBounds

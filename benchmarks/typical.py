@@ -57,7 +57,7 @@ class TypicalTubeDNN:
         """The QP in the sparse form cvxpy users write (states as variables, the dynamics as
         equalities): the same minimiser as the condensed one, and OSQP converges on it (on
         the condensed form it stalls at ~5e-3 rad)."""
-        cached = self._problems.get(id(point))
+        cached = self._problems.get(id(point.qp))  # the tube enters through parameters
         if cached is not None:
             return cached
         qp = point.qp
@@ -85,13 +85,13 @@ class TypicalTubeDNN:
         problem = cp.Problem(cp.Minimize(cost), cons)
         if not problem.is_dpp():  # would recompile on every solve: not the typical use
             raise RuntimeError("the typical problem is not DPP")
-        cached = self._problems[id(point)] = (problem, par, u, x)
+        cached = self._problems[id(point.qp)] = (problem, par, u, x)
         return cached
 
     def step(self, obs: Observation) -> np.ndarray | None:
         """One step; the shifted plan is kept (age + 1) when the solver fails."""
         ref = self.reference
-        point = ref.point_at(obs.v_x)
+        point = ref.point_for(obs)  # the tube ours plans with (its operating point's)
         N_p = ref.config.weights.N_p
         xi = horizon_features(obs.x, self._plan_x, self._plan_u, self._age + 1, obs.u_prev,
                               obs.v_x, obs.mu, N_p)
