@@ -9,7 +9,10 @@ Beyond the paper, a bound may also hold boxes by operating point (`OperatingPoin
 bin of the friction utilisation |v_x r| / (mu g) of the sample, each calibrated *jointly*: a
 quantile statistic qP is the box of per-component quantiles at the lowest common level p >= P
 that holds P % of the bin's samples in all four components at once (so that containment at the
-nominal level is what the box promises); `max` is the bin's max.
+nominal level is what the box promises); `max` is the bin's max. A second set of bins splits
+each utilisation bin by the sample's friction coefficient (`FRICTION_EDGES`), because the
+mismatch scales with mu: the same utilisation on mu 0.3 holds about half the yaw-rate error it
+holds on mu 0.85 (docs/method.md, "A tube that follows the operating point").
 
 The file is JSON (no code is executed on loading); it records the nominal-model settings and
 the vehicle-parameter fingerprint it was measured for, and loading it under others is an error;
@@ -35,6 +38,7 @@ from tubempc.vehicle.params import GRAVITY, VehicleParams
 
 STATISTICS = ("max", "q99.9", "q99.5", "q99", "q98", "q95", "q90")
 UTILISATION_EDGES = (0.2, 0.4, 0.6, 0.8, 1.0)  # [-] bin edges of |v_x r| / (mu g)
+FRICTION_EDGES = (0.45, 0.7)  # [-] friction bands of the bins by utilisation and friction
 MIN_BIN_SAMPLES = 100  # a bin with fewer takes the boxes of all samples (jointly calibrated)
 FORMAT = "tubempc-bound-1"
 DEFAULT_W_PHYS = "w_phys.json"  # in the package data
@@ -77,19 +81,25 @@ def joint_statistic(abs_w: np.ndarray, statistic: str) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class OperatingPointBins:
-    """Boxes per utilisation bin: bin b holds edges[b-1] <= u < edges[b] (first from 0, last
-    to infinity); per bin every statistic (jointly calibrated) and its sample count."""
+    """Boxes per operating-point bin: utilisation bin j holds edges[j-1] <= u < edges[j]
+    (first from 0, last to infinity); with `friction_edges`, each friction band f (the same
+    rule on mu) holds its own, bin f * (len(edges) + 1) + j. Per bin every statistic (jointly
+    calibrated) and its sample count."""
 
     edges: tuple[float, ...]
     w_bar: tuple[dict[str, np.ndarray], ...]  # per bin: statistic -> (n_rows, 4) read-only
     samples: tuple[int, ...]
+    friction_edges: tuple[float, ...] = ()  # [-] mu band edges; () = utilisation only
 
     def __post_init__(self) -> None:
-        require(len(self.edges) >= 1 and list(self.edges) == sorted(set(self.edges))
-                and all(e > 0 for e in self.edges), "operating_point",
-                f"edges must be positive and ascending, got {self.edges!r}")
-        require(len(self.w_bar) == len(self.samples) == len(self.edges) + 1, "operating_point",
-                f"needs {len(self.edges) + 1} bins for {len(self.edges)} edges")
+        require(len(self.edges) >= 1, "operating_point", "needs at least one edge")
+        for name, e in (("edges", self.edges), ("friction_edges", self.friction_edges)):
+            require(list(e) == sorted(set(e)) and all(x > 0 for x in e), "operating_point",
+                    f"{name} must be positive and ascending, got {e!r}")
+        n = (len(self.edges) + 1) * (len(self.friction_edges) + 1)
+        require(len(self.w_bar) == len(self.samples) == n, "operating_point",
+                f"needs {n} bins for {len(self.edges)} edges and {len(self.friction_edges)} "
+                "friction edges")
         bins = []
         for b, boxes in enumerate(self.w_bar):
             require(set(boxes) == set(STATISTICS), "operating_point",
@@ -105,9 +115,10 @@ class OperatingPointBins:
             bins.append(frozen)
         object.__setattr__(self, "w_bar", tuple(bins))
 
-    def bin_of(self, u: float) -> int:
-        """The bin of utilisation `u` [-]."""
-        return int(np.searchsorted(self.edges, u, side="right"))
+    def bin_of(self, u: float, mu: float) -> int:
+        """The bin of utilisation `u` [-] on friction coefficient `mu` [-]."""
+        band = int(np.searchsorted(self.friction_edges, mu, side="right"))
+        return band * (len(self.edges) + 1) + int(np.searchsorted(self.edges, u, side="right"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,6 +134,7 @@ class DisturbanceBound:
     source: str = "in-memory bound"  # where it was read from, for messages
     plant: str = LEGACY_PLANT  # the plant the samples came from (`sim.plants` registry name)
     operating_point: OperatingPointBins | None = None  # boxes by utilisation (module doc)
+    by_friction: OperatingPointBins | None = None  # boxes by utilisation and friction
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "w_bar", dict(self.w_bar))  # never alter the caller's dict
@@ -139,28 +151,36 @@ class DisturbanceBound:
                     "state units in one step: not a plausible mismatch (file altered?)")
             a.setflags(write=False)
             self.w_bar[key] = a
-        op = self.operating_point
-        require(op is None or (isinstance(op, OperatingPointBins)
-                               and all(v.shape == (self.rows, N_X) for b in op.w_bar
-                                       for v in b.values())), "operating_point",
-                f"must be OperatingPointBins with {self.rows} rows per box")
+        for op in (self.operating_point, self.by_friction):
+            require(op is None or (isinstance(op, OperatingPointBins)
+                                   and all(v.shape == (self.rows, N_X) for b in op.w_bar
+                                           for v in b.values())), "operating_point",
+                    f"must be OperatingPointBins with {self.rows} rows per box")
 
     @property
     def rows(self) -> int:
         """1 (one box for every horizon step) or N_p (one per step)."""
         return next(iter(self.w_bar.values())).shape[0]
 
-    def horizon(self, statistic: str, N_p: int, op_bin: int | None = None) -> np.ndarray:
+    def bins(self, by_friction: bool) -> OperatingPointBins:
+        """The boxes by utilisation, or by utilisation and friction."""
+        bins = self.by_friction if by_friction else self.operating_point
+        require(bins is not None, "friction_bands" if by_friction else "operating_point",
+                f"{self.source} holds no boxes by operating point"
+                f"{' and friction' if by_friction else ''} (measured before they existed: "
+                "measure it again, tubempc bound / train)")
+        return bins  # type: ignore[return-value]
+
+    def horizon(self, statistic: str, N_p: int, op_bin: int | None = None,
+                by_friction: bool = False) -> np.ndarray:
         """w_bar of `statistic` for the horizon steps i = 0..N_p-1, (N_p, 4): the global box
-        or, with `bin`, that operating-point bin's."""
+        or, with `op_bin`, that bin's of `bins(by_friction)`."""
         require(statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {statistic!r}")
         if op_bin is None:
             w = self.w_bar[statistic]
         else:
-            require(self.operating_point is not None, "operating_point",
-                    f"{self.source} has no boxes by operating point (measure it again)")
-            w = self.operating_point.w_bar[op_bin][statistic]  # type: ignore[union-attr]
+            w = self.bins(by_friction).w_bar[op_bin][statistic]
         if w.shape[0] == 1:
             return np.repeat(w, N_p, axis=0)
         require(w.shape[0] >= N_p, "N_p", f"the {self.name} bound covers {w.shape[0]} steps, "
@@ -182,32 +202,50 @@ class DisturbanceBound:
 def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
                        params: VehicleParams, provenance: dict[str, object],
                        plant: str = LEGACY_PLANT, utilisation: np.ndarray | None = None,
-                       edges: tuple[float, ...] = UTILISATION_EDGES) -> DisturbanceBound:
+                       mu: np.ndarray | None = None) -> DisturbanceBound:
     """Every statistic of |w|, w (n, 4) (one row) or (n, n_rows, 4), measured on `plant`;
     with the samples' `utilisation` (n,), also the jointly calibrated boxes per bin of
-    `edges` (a bin of fewer than MIN_BIN_SAMPLES takes those of all samples)."""
+    `UTILISATION_EDGES`, and with their `mu` (n,) those per bin and `FRICTION_EDGES` band (a
+    bin of fewer than MIN_BIN_SAMPLES samples takes the boxes of all samples)."""
     a = np.abs(np.asarray(w, dtype=np.float64))
     if a.ndim == 2:
         a = a[:, None, :]
     require(a.ndim == 3 and a.shape[2] == N_X, "w", f"must be (n, 4) or (n, rows, 4), "
             f"got {np.shape(w)}")
     stats = {s: bound_statistic(a, s) for s in STATISTICS}
-    bins = None
+    bins = by_friction = None
     if utilisation is not None:
-        u = np.asarray(utilisation, dtype=np.float64)
-        require(u.shape == (a.shape[0],) and bool(np.isfinite(u).all()), "utilisation",
-                f"must be finite, one per sample ({a.shape[0]},), got {u.shape}")
-        which = np.searchsorted(edges, u, side="right")
+        u = _per_sample(utilisation, "utilisation", a.shape[0])
         everything = {s: joint_statistic(a, s) for s in STATISTICS}
-        boxes, counts = [], []
-        for b in range(len(edges) + 1):
-            part = a[which == b]
-            counts.append(int(part.shape[0]))
-            boxes.append(everything if part.shape[0] < MIN_BIN_SAMPLES else
-                         {s: joint_statistic(part, s) for s in STATISTICS})
-        bins = OperatingPointBins(tuple(edges), tuple(boxes), tuple(counts))
+        bins = _bins(a, u, np.ones_like(u), (), everything)
+        if mu is not None:
+            by_friction = _bins(a, u, _per_sample(mu, "mu", a.shape[0]), FRICTION_EDGES,
+                                everything)
     return DisturbanceBound(name, stats, int(a.shape[0]), nominal, params.fingerprint(),
-                            dict(provenance), plant=plant, operating_point=bins)
+                            dict(provenance), plant=plant, operating_point=bins,
+                            by_friction=by_friction)
+
+
+def _per_sample(values: np.ndarray, name: str, n: int) -> np.ndarray:
+    v = np.asarray(values, dtype=np.float64)
+    require(v.shape == (n,) and bool(np.isfinite(v).all()), name,
+            f"must be finite, one per sample ({n},), got {v.shape}")
+    return v
+
+
+def _bins(a: np.ndarray, u: np.ndarray, mu: np.ndarray, friction_edges: tuple[float, ...],
+          everything: dict[str, np.ndarray]) -> OperatingPointBins:
+    """The jointly calibrated boxes of |w| `a` (n, rows, 4) per bin of (u, mu)."""
+    n_u = len(UTILISATION_EDGES) + 1
+    which = (np.searchsorted(friction_edges, mu, side="right") * n_u
+             + np.searchsorted(UTILISATION_EDGES, u, side="right"))
+    boxes, counts = [], []
+    for b in range(n_u * (len(friction_edges) + 1)):
+        part = a[which == b]
+        counts.append(int(part.shape[0]))
+        boxes.append(everything if part.shape[0] < MIN_BIN_SAMPLES else
+                     {s: joint_statistic(part, s) for s in STATISTICS})
+    return OperatingPointBins(UTILISATION_EDGES, tuple(boxes), tuple(counts), friction_edges)
 
 
 def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
@@ -222,13 +260,28 @@ def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
         "plant": bound.plant,
         "w_bar": {k: v.tolist() for k, v in bound.w_bar.items()},
         "provenance": bound.provenance,
-        **({} if bound.operating_point is None else {"operating_point": {
-            "variable": "|v_x r| / (mu g)", "calibration": "joint",
-            "edges": list(bound.operating_point.edges),
-            "samples": list(bound.operating_point.samples),
-            "w_bar": [{k: v.tolist() for k, v in b.items()}
-                      for b in bound.operating_point.w_bar]}}),
+        **{key: _bins_doc(bins) for key, bins in (("operating_point", bound.operating_point),
+                                                   ("by_friction", bound.by_friction))
+           if bins is not None},
     }
+
+
+def _bins_doc(bins: OperatingPointBins) -> dict[str, object]:
+    return {"variable": "|v_x r| / (mu g)", "calibration": "joint", "edges": list(bins.edges),
+            **({"friction_edges": list(bins.friction_edges)} if bins.friction_edges else {}),
+            "samples": list(bins.samples),
+            "w_bar": [{k: v.tolist() for k, v in b.items()} for b in bins.w_bar]}
+
+
+def _bins_from_doc(op: dict[str, object] | None) -> OperatingPointBins | None:
+    if op is None:
+        return None
+    return OperatingPointBins(
+        tuple(float(e) for e in op["edges"]),  # type: ignore[attr-defined]
+        tuple({k: np.asarray(v, dtype=np.float64) for k, v in b.items()}
+              for b in op["w_bar"]),  # type: ignore[attr-defined]
+        tuple(int(n) for n in op["samples"]),  # type: ignore[attr-defined]
+        tuple(float(e) for e in op.get("friction_edges", ())))  # type: ignore[attr-defined]
 
 
 def bound_from_doc(doc: object, source: str) -> DisturbanceBound:
@@ -241,14 +294,10 @@ def bound_from_doc(doc: object, source: str) -> DisturbanceBound:
         plant = doc.get("plant", LEGACY_PLANT)
         if not isinstance(plant, str) or not plant:
             raise InvalidInputError(f"{source}: plant must be a non-empty string, got {plant!r}")
-        op = doc.get("operating_point")
-        bins = None if op is None else OperatingPointBins(
-            tuple(float(e) for e in op["edges"]),
-            tuple({k: np.asarray(v, dtype=np.float64) for k, v in b.items()}
-                  for b in op["w_bar"]), tuple(int(n) for n in op["samples"]))
         return DisturbanceBound(str(doc["name"]), w_bar, int(doc["samples"]), settings,
                                 str(doc["params_fingerprint"]), dict(doc["provenance"]),
-                                source, plant, bins)
+                                source, plant, _bins_from_doc(doc.get("operating_point")),
+                                _bins_from_doc(doc.get("by_friction")))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise InvalidInputError(f"{source}: malformed ({type(exc).__name__}: {exc})") from None
 

@@ -262,7 +262,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
 
 
 BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward", "nominal_state",
-                    "mu_margin_sigmas", "operating_point")
+                    "mu_margin_sigmas", "operating_point", "friction_bands")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):

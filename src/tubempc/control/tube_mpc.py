@@ -18,7 +18,9 @@ The box: the paper's is one global W. Beyond the paper, `operating_point = True`
 step the box of the operating-point bin (`control.bound.OperatingPointBins`) of the largest
 utilisation the step expects, max(|v_x r|, v_x^2 max_j |rho_j|) / (mu g) (the yaw rate now and
 the previewed path's demand), for the whole horizon: narrow far from the limit, wide near it.
-One tube per speed and bin, built on first use (or by `prepare`).
+With `friction_bands` as well, the bin of that utilisation within the band of the mu the
+controller knows (the boxes by utilisation and friction): on low friction the same utilisation
+holds a smaller mismatch. One tube per speed and bin, built on first use (or by `prepare`).
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class TubeMPCConfig(MPCConfig):
     nominal_state: str = "measured"  # "measured" (the paper) or "propagated" (module doc)
     operating_point: bool = False  # the tube of the bound's box at the step's operating point
     # (its utilisation bin, `control.bound.OperatingPointBins`; module doc), not the global box
+    friction_bands: bool = False  # with operating_point: the bins by utilisation and friction
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -83,9 +86,12 @@ class TubeMPCConfig(MPCConfig):
                 f"must be one of {', '.join(NOMINAL_STATES)}, got {self.nominal_state!r}")
         require(isinstance(self.operating_point, bool), "operating_point",
                 f"must be true or false, got {self.operating_point!r}")
-        require(not self.operating_point or self.bound.operating_point is not None,
-                "operating_point", f"{self.bound.source} holds no boxes by operating point "
-                "(measured before they existed: measure it again, tubempc bound / train)")
+        require(isinstance(self.friction_bands, bool), "friction_bands",
+                f"must be true or false, got {self.friction_bands!r}")
+        require(self.operating_point or not self.friction_bands, "friction_bands",
+                "needs operating_point = true")
+        if self.operating_point:
+            self.bound.bins(self.friction_bands)  # refuses a bound that holds none
         self.bound.check_settings(self.nominal, self.params)
 
     def w_bar(self) -> np.ndarray:
@@ -121,33 +127,36 @@ class TubeMPC(CondensedMPC):
         return self.point_for(obs).tube  # type: ignore[return-value]  # never None here
 
     def point_for(self, obs: Observation) -> SpeedPoint:
-        """The speed point of `obs.v_x` and, with `operating_point`, of the utilisation bin of
-        max(|v_x r|, v_x^2 max_j |rho_j|) / (mu g) (now and along the previewed path)."""
+        """The speed point of `obs.v_x` and, with `operating_point`, of the bin of utilisation
+        max(|v_x r|, v_x^2 max_j |rho_j|) / (mu g) (now and along the previewed path) and,
+        with `friction_bands`, of mu."""
         if not self.config.operating_point:
             return self.point_at(obs.v_x)
-        bins = self.config.bound.operating_point
+        mu = max(obs.mu, MU_FLOOR)
         demand = max(abs(obs.v_x * float(obs.x[3])),
                      obs.v_x**2 * float(np.abs(obs.rho).max(initial=0.0)))
-        b = bins.bin_of(demand / (max(obs.mu, MU_FLOOR) * GRAVITY))  # type: ignore[union-attr]
+        b = self.config.bound.bins(self.config.friction_bands).bin_of(demand / (mu * GRAVITY), mu)
         key = (grid_key(obs.v_x, self.config.speed_grid), b)
         point = self._op_points.get(key)
         if point is None:
-            point = self._op_points[key] = self._build_point(
-                key[0] * self.config.speed_grid,
-                self.config.bound.horizon(self.config.statistic, self.config.weights.N_p, b))
+            point = self._op_points[key] = self._build_op_point(*key)
         return point
 
     def prepare(self, v_lo: float, v_hi: float) -> None:
         """`CondensedMPC.prepare`, and with `operating_point` the points of every bin."""
         super().prepare(v_lo, v_hi)
         if self.config.operating_point:
-            grid, N_p = self.config.speed_grid, self.config.weights.N_p
-            n_bins = len(self.config.bound.operating_point.edges) + 1  # type: ignore[union-attr]
+            grid = self.config.speed_grid
+            n_bins = len(self.config.bound.bins(self.config.friction_bands).w_bar)
             for key in range(grid_key(v_lo, grid), grid_key(v_hi, grid) + 1):
                 for b in range(n_bins):
                     if (key, b) not in self._op_points:
-                        self._op_points[(key, b)] = self._build_point(
-                            key * grid, self.config.bound.horizon(self.config.statistic, N_p, b))
+                        self._op_points[(key, b)] = self._build_op_point(key, b)
+
+    def _build_op_point(self, speed_key: int, op_bin: int) -> SpeedPoint:
+        c = self.config
+        return self._build_point(speed_key * c.speed_grid, c.bound.horizon(
+            c.statistic, c.weights.N_p, op_bin, c.friction_bands))
 
     def measured_on(self) -> dict[str, str]:
         """The plant the bound's samples came from, by the file they were read from."""

@@ -328,7 +328,8 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
                    plant: PlantSpec = PlantSpec()) -> DisturbanceBound:
     """W_phys: every statistic of the raw one-step mismatch |w_k| (Eq. 6, no learning) over
     `n_episodes` episodes of `envelope` on `plant`, with its provenance and the boxes by the
-    samples' utilisation |v_x r| / (mu g) at step k (`control.bound.OperatingPointBins`)."""
+    samples' utilisation |v_x r| / (mu g) at step k, and by it and mu
+    (`control.bound.OperatingPointBins`)."""
     from tubempc._version import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
@@ -336,6 +337,7 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
                         params=params, progress=progress, plant=plant)
     w = np.vstack([one_step_mismatch(d, nominal, params) for d in data])
     u = np.concatenate([utilisation(d.v_x[:-1], d.x[:-1, 3], d.mu[:-1]) for d in data])
+    mu = np.concatenate([d.mu[:-1] for d in data])
     provenance = {
         "what": "componentwise statistics of |x_{k+1} - A_d x_k - B_d u_k - E_d rho_k| "
                 "(u_k commanded), Std MPC plus steering excitation in the loop",
@@ -344,7 +346,7 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
         "tubempc_version": __version__, "plant": plant_record(plant),
     }
     return bound_from_samples("W_phys", w, nominal, params, provenance,
-                              provenance["plant"]["name"], u)  # type: ignore[index]
+                              provenance["plant"]["name"], u, mu)  # type: ignore[index]
 
 
 def plant_record(plant: PlantSpec) -> dict[str, str]:

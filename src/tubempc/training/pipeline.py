@@ -21,7 +21,7 @@ from tubempc.training.w_err import (
     least_squares_fit,
     least_squares_predict,
     open_loop_error,
-    residual_error_utilisation,
+    residual_error_operating_point,
     residual_errors,
 )
 from tubempc.vehicle.nominal import NominalSettings
@@ -82,7 +82,7 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
         "what": "statistics of |w_{k+i} - W_f(k)[i]| per horizon step i on validation "
                 "episodes, features along the recorded plans, filtered as in the loop",
         "alpha": alpha, "data_hash": ds.content_hash}, model.info.plant,
-        residual_error_utilisation(ds, rows["val"], N_p))
+        residual_error_operating_point(ds, rows["val"], N_p))
     errors_test = residual_errors(model, ds, rows["test"], alpha, N_p, params)
     xi = ds.features(model.info.config.features)
     beta = least_squares_fit(xi[rows["train"]], ds.w[rows["train"]])

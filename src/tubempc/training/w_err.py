@@ -64,23 +64,26 @@ def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, 
 
 def estimate_w_err(errors_val: np.ndarray, nominal: NominalSettings, params: VehicleParams,
                    provenance: dict[str, object], plant: str,
-                   utilisation_val: np.ndarray | None = None) -> DisturbanceBound:
+                   operating_point_val: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> DisturbanceBound:
     """W_err per horizon step, every statistic of |errors| (m, N_p, 4) from validation data
-    collected on `plant`; with the rows' utilisation (m,), also the boxes by operating
-    point."""
-    return bound_from_samples("W_err", errors_val, nominal, params, provenance, plant,
-                              utilisation_val)
+    collected on `plant`; with the rows' (utilisation, mu), each (m,), also the boxes by
+    operating point and by operating point and friction."""
+    u, mu = (None, None) if operating_point_val is None else operating_point_val
+    return bound_from_samples("W_err", errors_val, nominal, params, provenance, plant, u, mu)
 
 
-def residual_error_utilisation(ds: Dataset, rows: np.ndarray, N_p: int) -> np.ndarray:
-    """|v_x r| / (mu g) at step k of each row of `residual_errors(.., rows, .., N_p, ..)`, in
-    its order (m,)."""
-    out = []
+def residual_error_operating_point(ds: Dataset, rows: np.ndarray, N_p: int
+                                   ) -> tuple[np.ndarray, np.ndarray]:
+    """|v_x r| / (mu g) and mu at step k of each row of `residual_errors(.., rows, .., N_p,
+    ..)`, in its order, each (m,)."""
+    u, mu = [np.empty(0)], [np.empty(0)]
     for ep in np.unique(ds.episode[rows]):
         idx = np.flatnonzero(ds.episode == ep)
         xi = ds.xi[idx[:max(0, len(idx) - N_p + 1)]]  # the steps whose horizon fits
-        out.append(utilisation(xi[:, Feature.V_X], xi[:, Feature.R], xi[:, Feature.MU]))
-    return np.concatenate(out) if out else np.empty(0)
+        u.append(utilisation(xi[:, Feature.V_X], xi[:, Feature.R], xi[:, Feature.MU]))
+        mu.append(xi[:, Feature.MU])
+    return np.concatenate(u), np.concatenate(mu)
 
 
 def coverage(errors: np.ndarray, w_bar: np.ndarray) -> np.ndarray:
