@@ -310,7 +310,7 @@ def test_operating_point_boxes_round_trip_and_pick_the_bin(tmp_path):
     assert op.edges == UTILISATION_EDGES and sum(op.samples) == 3000
     widths = [box["q90"][0, 0] for box in op.w_bar]
     assert widths == sorted(widths) and widths[-1] > 3 * widths[0]
-    assert [op.bin_of(x) for x in (0.0, 0.19, 0.2, 0.99, 1.0, 5.0)] == [0, 0, 1, 4, 5, 5]
+    assert [op.bin_of(x, 0.3) for x in (0.0, 0.19, 0.2, 0.99, 1.0, 5.0)] == [0, 0, 1, 4, 5, 5]
     save_bound(b, tmp_path / "w.json")
     again = load_bound(tmp_path / "w.json")
     for x, y in zip(again.operating_point.w_bar, op.w_bar, strict=True):
@@ -318,7 +318,7 @@ def test_operating_point_boxes_round_trip_and_pick_the_bin(tmp_path):
     # the controller plans with the tube of the bin of max(|v r|, v^2 max|rho|) / (mu g)
     ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), operating_point=True)
     obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, 0.5, np.full(10, 0.001), 0.0, 0.0)
-    expected = op.bin_of(max(25.0 * 0.1, 25.0**2 * 0.001) / (0.5 * 9.81))
+    expected = op.bin_of(max(25.0 * 0.1, 25.0**2 * 0.001) / (0.5 * 9.81), 0.5)
     assert expected == 2
     model = nominal_model(25.0)
     tube = build_tube(model.A_d, model.B_d, b.horizon("q90", 10, expected), LQRWeights(),
@@ -330,3 +330,64 @@ def test_operating_point_boxes_round_trip_and_pick_the_bin(tmp_path):
                                   "two-track"), tmp_path / "global.json")  # no utilisation
     with pytest.raises(InvalidInputError, match="no boxes by operating point"):
         make_controller("tube", operating_point=True, w_phys_file=str(tmp_path / "global.json"))
+
+
+def test_boxes_by_utilisation_and_friction_are_each_cells_joint_box_and_the_controller_picks_them(
+        tmp_path):
+    """Each (utilisation, friction band) bin holds the joint box of exactly its samples
+    (selected here by hand, independently of the bin arithmetic); the controller with
+    friction_bands plans with the tube of the mu it knows."""
+    from tubempc.control.bound import (
+        FRICTION_EDGES,
+        UTILISATION_EDGES,
+        bound_from_samples,
+        joint_statistic,
+        save_bound,
+    )
+
+    rng = np.random.default_rng(1)
+    n = 12000
+    u, mu = rng.uniform(0.0, 1.3, n), rng.uniform(0.2, 1.0, n)
+    w = rng.normal(size=(n, 4)) * (mu * (0.01 + 0.05 * u))[:, None]  # scales with mu
+    b = bound_from_samples("W_phys", w, NominalSettings(), VehicleParams(), {}, "two-track",
+                           u, mu)
+    fb = b.by_friction
+    assert fb.friction_edges == FRICTION_EDGES and fb.edges == UTILISATION_EDGES
+    assert len(fb.w_bar) == 18 and sum(fb.samples) == n
+    u_lo, u_hi = (0.0, *UTILISATION_EDGES), (*UTILISATION_EDGES, np.inf)
+    mu_lo, mu_hi = (0.0, *FRICTION_EDGES), (*FRICTION_EDGES, np.inf)
+    for f in range(3):
+        for j in range(6):
+            cell = (u >= u_lo[j]) & (u < u_hi[j]) & (mu >= mu_lo[f]) & (mu < mu_hi[f])
+            k = fb.bin_of(0.5 * (u_lo[j] + min(u_hi[j], 2.0)),
+                          0.5 * (mu_lo[f] + min(mu_hi[f], 1.0)))
+            assert k == f * 6 + j and fb.samples[k] == cell.sum()
+            np.testing.assert_array_equal(fb.w_bar[k]["q90"],
+                                          joint_statistic(np.abs(w[cell])[:, None], "q90"))
+    # the same utilisation holds a smaller box on low friction
+    low, high = (fb.w_bar[fb.bin_of(0.9, m)]["q90"][0, 3] for m in (0.3, 0.85))
+    assert low < 0.6 * high
+    save_bound(b, tmp_path / "w.json")
+    again = load_bound(tmp_path / "w.json")
+    assert again.by_friction.friction_edges == FRICTION_EDGES
+    for x, y in zip(again.by_friction.w_bar, fb.w_bar, strict=True):
+        np.testing.assert_array_equal(x["q95"], y["q95"])
+    ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), operating_point=True,
+                           friction_bands=True)
+    model = nominal_model(25.0)
+    for mu_known in (0.3, 0.85):
+        obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, mu_known, np.zeros(10), 0.0, 0.0)
+        k = fb.bin_of(25.0 * 0.1 / (mu_known * 9.81), mu_known)
+        tube = build_tube(model.A_d, model.B_d, b.horizon("q90", 10, k, by_friction=True),
+                          LQRWeights(), ctrl.config.weights.N_c, CONSTRAINED_STATES)
+        np.testing.assert_allclose(ctrl.tube_for(obs).state_margin, tube.state_margin,
+                                   rtol=1e-12)
+    with pytest.raises(InvalidInputError, match="friction_bands: needs operating_point"):
+        make_controller("tube", w_phys_file=str(tmp_path / "w.json"), friction_bands=True)
+    save_bound(bound_from_samples("W_phys", w, NominalSettings(), VehicleParams(), {},
+                                  "two-track", u), tmp_path / "no_mu.json")
+    assert load_bound(tmp_path / "no_mu.json").by_friction is None
+    with pytest.raises(InvalidInputError,
+                       match="friction_bands.*no boxes by operating point and friction"):
+        make_controller("tube", w_phys_file=str(tmp_path / "no_mu.json"), operating_point=True,
+                        friction_bands=True)

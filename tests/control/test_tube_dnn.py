@@ -233,7 +233,8 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
         a, b = paper.step(obs), dnn.step(obs)
         assert a.steering == b.steering
         np.testing.assert_array_equal(a.diagnostics.x_pred, b.diagnostics.x_pred)
-    for option in ({"feedforward": True}, {"iterations": 2}, {"operating_point": True}):
+    for option in ({"feedforward": True}, {"iterations": 2}, {"operating_point": True},
+                   {"friction_bands": True}):
         with pytest.raises(InvalidInputError, match="not an option of the paper"):
             make_controller("tube-dnn-paper", model_file=path, **option)
     # Pinned, not inherited from tube-dnn's defaults.
@@ -257,6 +258,7 @@ def test_tube_dnn_plans_with_the_operating_point_tube_by_default():
 
     dnn, paper = make_controller("tube-dnn"), make_controller("tube-dnn-paper")
     assert dnn.config.operating_point and not paper.config.operating_point
+    assert not dnn.config.friction_bands  # the rule of this round kept the bins by utilisation
     cfg, v_x, mu = dnn.config, 22.0, 0.85
     model = cfg.nominal.model(v_x, cfg.params)
 
@@ -268,7 +270,7 @@ def test_tube_dnn_plans_with_the_operating_point_tube_by_default():
     for utilisation in (0.1, 0.9):  # far from and near the limit
         obs = Observation(np.array([0.0, 0.0, 0.0, utilisation * mu * 9.81 / v_x]), v_x, mu,
                           np.zeros(10), 0.0, 0.0)
-        b = cfg.bound.operating_point.bin_of(utilisation)
+        b = cfg.bound.operating_point.bin_of(utilisation, mu)
         margins.append(dnn.tube_for(obs).state_margin)
         np.testing.assert_allclose(margins[-1], margin(
             cfg.bound.horizon(cfg.statistic, cfg.weights.N_p, b)), rtol=1e-12)

@@ -23,7 +23,7 @@ from tubempc.experiments.config import AblationConfig, config_from_dict
 PAPER = Variant("tube-dnn")
 GAIN = {"iterations": 0.4, "linearise": 2.0, "dagger": -1.0, "rigid-body": 3.0,
         "feedforward": 2.5, "alpha": 0.2, "operating-point": -0.5,
-        "propagated": 0.3}  # synthetic RMSE reductions [cm]
+        "operating-point-friction": -0.2, "propagated": 0.3}  # synthetic RMSE reductions [cm]
 
 
 def _on(v: Variant) -> set[str]:
@@ -33,8 +33,9 @@ def _on(v: Variant) -> set[str]:
 def _has(v: Variant, ingredient: str) -> bool:
     return {"iterations": v.iterations > 1, "linearise": v.linearise, "dagger": v.dagger,
             "rigid-body": v.rigid_body, "feedforward": v.feedforward,
-            "alpha": v.alpha is not None, "operating-point": v.operating_point,
-            "propagated": v.propagated}[ingredient]
+            "alpha": v.alpha is not None,
+            "operating-point": v.operating_point and not v.friction_bands,
+            "operating-point-friction": v.friction_bands, "propagated": v.propagated}[ingredient]
 
 
 def _score(v: Variant) -> Score:
@@ -62,7 +63,8 @@ def test_greedy_takes_the_best_admissible_ingredient_until_none_helps():
             v = _add(v, i)
         return v
 
-    subsets = [s for s in subsets if variant(s).compatible]  # propagated: not with iterations
+    subsets = [s for s in subsets if variant(s).compatible  # propagated: not with iterations
+               and not {"operating-point", "operating-point-friction"} <= s]  # one box or other
 
     def rmse(s: set[str]) -> float:
         return _score(variant(s)).rmse_e_y_m

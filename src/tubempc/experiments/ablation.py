@@ -5,8 +5,9 @@ residual (`iterations`), the learned linearisation (`linearise`), data aggregati
 rounds of collection with the Tube-DNN-MPC in the loop, retrained on the union), the rigid-body
 preview kinematics (`rigid-body`: data, model and W_err of that nominal model), the steady-state
 feedforward (`feedforward`), the filter coefficient (`alpha`, W_err re-estimated), the tube of
-the operating point (`operating-point`: W_phys / W_err boxes by utilisation bin) and the
-propagated nominal state (`propagated`; not with `iterations` or `linearise`). Every
+the operating point (`operating-point`: W_phys / W_err boxes by utilisation bin;
+`operating-point-friction`: by utilisation bin and friction band) and the propagated nominal
+state (`propagated`; not with `iterations` or `linearise`). Every
 choice is made on the tuning scenarios with rules fixed in this file before any result was seen:
 the alpha ingredient takes the alpha with the best tuning score, and the best combination grows
 greedily from the paper's controller. The table is then run on the two evaluation scenarios and
@@ -43,7 +44,7 @@ log = logging.getLogger(__name__)
 
 TABLE_SCENARIOS = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS)
 INGREDIENTS = ("iterations", "linearise", "dagger", "rigid-body", "feedforward", "alpha",
-               "operating-point", "propagated")
+               "operating-point", "operating-point-friction", "propagated")
 STEP_P99_LIMIT_MS = 2.0  # the real-time bar
 BASELINES = ("std", "tube")
 
@@ -60,6 +61,7 @@ class Variant:
     linearise: bool = False
     alpha: float | None = None  # None: the reproduction's alpha
     operating_point: bool = False
+    friction_bands: bool = False  # with operating_point: the boxes by utilisation and friction
     propagated: bool = False
 
     @property
@@ -75,7 +77,9 @@ class Variant:
                                  ("linearise", self.linearise), ("dagger", self.dagger),
                                  ("rigid-body", self.rigid_body),
                                  ("feedforward", self.feedforward),
-                                 ("operating-point", self.operating_point),
+                                 ("operating-point", self.operating_point
+                                  and not self.friction_bands),
+                                 ("operating-point-friction", self.friction_bands),
                                  ("propagated", self.propagated)) if on]
         if self.alpha is not None:
             parts.append(f"alpha={self.alpha:g}")
@@ -91,7 +95,10 @@ class Variant:
                 "rigid-body": lambda: replace(self, rigid_body=True),
                 "feedforward": lambda: replace(self, feedforward=True),
                 "alpha": lambda: replace(self, alpha=alpha),
-                "operating-point": lambda: replace(self, operating_point=True),
+                "operating-point": lambda: replace(self, operating_point=True,
+                                                   friction_bands=False),
+                "operating-point-friction": lambda: replace(self, operating_point=True,
+                                                            friction_bands=True),
                 "propagated": lambda: replace(self, propagated=True)}[ingredient]()
 
 
@@ -334,7 +341,7 @@ def controller_for(inputs: Inputs, v: Variant) -> Controller:
     if v.controller == "std":
         return make_controller("std", nominal=nominal, feedforward=v.feedforward)
     options = {**_tube_options(inputs), "nominal": nominal, "feedforward": v.feedforward,
-               "operating_point": v.operating_point,
+               "operating_point": v.operating_point, "friction_bands": v.friction_bands,
                "nominal_state": "propagated" if v.propagated else "measured"}
     if v.controller == "tube":
         return make_controller("tube", w_phys_file=w_phys_file(inputs, v.rigid_body), **options)
@@ -446,7 +453,9 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         rows.append(best)
     rows += [Variant(c, **kw) for kw in ({}, {"rigid_body": True}, {"feedforward": True})
              for c in BASELINES]
-    rows += [Variant("tube", operating_point=True), Variant("tube", propagated=True)]
+    rows += [Variant("tube", operating_point=True),
+             Variant("tube", operating_point=True, friction_bands=True),
+             Variant("tube", propagated=True)]
     table = {}
     for v in rows:
         log.info("ablation: table %s", v.name)

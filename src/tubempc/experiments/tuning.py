@@ -15,7 +15,8 @@ training episodes on the residual's held-out error and on W_err,
 `python -m tubempc.experiments.tuning nominal` the tube controllers' nominal state, re-initialised
 or propagated (docs/method.md, "The tube and the Tube-MPC"),
 `python -m tubempc.experiments.tuning operating-point W_PHYS MODEL` the global box against the
-operating point's, and the rule's choice (same section).
+boxes by utilisation and by utilisation and friction, and the rule's choice for `tube-dnn`
+(same section).
 """
 
 from __future__ import annotations
@@ -207,26 +208,59 @@ def _print_friction() -> None:
         print(f"chosen for {c}: k = {choose_margin(rows, c)['k']:g}")
 
 
+BOXES = {"global": {"operating_point": False},
+         "by utilisation": {"operating_point": True, "friction_bands": False},
+         "by utilisation and friction": {"operating_point": True, "friction_bands": True}}
+LOW_FRICTION = 0.5  # [-] the rule's low-friction tuning scenarios lie below this mu
+TIE_M = 0.001  # [m] a score this close to a simpler candidate's goes to the simpler
+
+
+def _box_row(controller: str, box: str, files: dict[str, str]) -> dict[str, object]:
+    rows = [(sc.mu, simulate(make_controller(controller, **BOXES[box], **files), sc).metrics)
+            for sc in scenarios(tuning=True, friction=False)]
+    worse = [(mu, max(float(m["rmse_e_y_m"]), float(m["rmse_e_y_cg_m"]))) for mu, m in rows]  # type: ignore[arg-type]
+    return {"controller": controller, "box": box,
+            "score_m": float(np.mean([np.mean([w for mu, w in worse if mu < LOW_FRICTION]),
+                                      np.mean([w for mu, w in worse if mu >= LOW_FRICTION])])),
+            "mean_worse_m": float(np.mean([w for _, w in worse])),
+            "diverged": sum(bool(m["diverged"]) for _, m in rows),
+            "violation_steps": int(sum(int(m["violation_steps"]) for _, m in rows)),  # type: ignore[call-overload]
+            "rmse_e_y_m": float(np.mean([m["rmse_e_y_m"] for _, m in rows])),  # type: ignore[misc]
+            "rmse_e_y_cg_m": float(np.mean([m["rmse_e_y_cg_m"] for _, m in rows])),  # type: ignore[misc]
+            "slack_share": float(np.mean([m["slack_steps"] / m["steps"] for _, m in rows])),  # type: ignore[operator]
+            "containment_i1": float(np.mean([m["tube_containment_i1"] for _, m in rows]))}  # type: ignore[misc]
+
+
+def choose_box(rows: Sequence[dict[str, object]]) -> str:
+    """The rule of docs/method.md ("Boxes by utilisation and friction"), `rows` in the order
+    of `BOXES` (global first): eligible if no divergence and no more violation steps than the
+    global box; the lowest score, a score within TIE_M of a simpler candidate's to the
+    simpler."""
+    ref = int(rows[0]["violation_steps"])  # type: ignore[call-overload]
+    eligible = [r for r in rows if int(r["diverged"]) == 0  # type: ignore[call-overload]
+                and int(r["violation_steps"]) <= ref]  # type: ignore[call-overload]
+    if not eligible:
+        return str(rows[0]["box"])
+    best = min(float(r["score_m"]) for r in eligible)  # type: ignore[arg-type]
+    return str(next(r["box"] for r in eligible if float(r["score_m"]) <= best + TIE_M))  # type: ignore[arg-type]
+
+
 def _print_operating_point(argv: Sequence[str]) -> None:
     files = {"tube": {"w_phys_file": argv[0]}, "tube-dnn": {"model_file": argv[1]}}
-    print("| controller | box | RMSE e_y [cm] | RMSE e_y CG [cm] | mean worse [cm] | diverged "
-          "| slack steps | containment at i = 1 |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
-    for c in ("tube", "tube-dnn"):
-        rows = {}
-        for op in (False, True):
-            m = [simulate(make_controller(c, operating_point=op, **files[c]), sc).metrics
-                 for sc in scenarios(tuning=True, friction=False)]
-            rows[op] = (float(np.mean([max(r["rmse_e_y_m"], r["rmse_e_y_cg_m"]) for r in m])),
-                        sum(bool(r["diverged"]) for r in m))
-            print(f"| {c} | {'operating point' if op else 'global'} "
-                  f"| {100 * np.mean([r['rmse_e_y_m'] for r in m]):.2f} "
-                  f"| {100 * np.mean([r['rmse_e_y_cg_m'] for r in m]):.2f} "
-                  f"| {100 * rows[op][0]:.2f} | {rows[op][1]} "
-                  f"| {np.mean([r['slack_steps'] / r['steps'] for r in m]):.0%} "
-                  f"| {np.mean([r['tube_containment_i1'] for r in m]):.2f} |")
-        chosen = rows[True][1] <= rows[False][1] and rows[True][0] < rows[False][0]
-        print(f"rule for {c}: {'operating point' if chosen else 'global box'}")
+    grid = [(c, box) for c in ("tube", "tube-dnn") for box in BOXES]
+    ctx = multiprocessing.get_context("fork")
+    with concurrent.futures.ProcessPoolExecutor(2, mp_context=ctx) as pool:
+        rows = list(pool.map(_box_row, *zip(*grid, strict=True),
+                             [files[c] for c, _ in grid]))
+    print("| controller | box | RMSE e_y [cm] | RMSE e_y CG [cm] | mean worse [cm] "
+          "| score [cm] | diverged | violation steps | slack steps | containment at i = 1 |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['controller']} | {r['box']} | {100 * r['rmse_e_y_m']:.2f} "  # type: ignore[operator]
+              f"| {100 * r['rmse_e_y_cg_m']:.2f} | {100 * r['mean_worse_m']:.2f} "  # type: ignore[operator]
+              f"| {100 * r['score_m']:.2f} | {r['diverged']} | {r['violation_steps']} "  # type: ignore[operator]
+              f"| {r['slack_share']:.0%} | {r['containment_i1']:.2f} |")
+    print(f"rule for tube-dnn: {choose_box([r for r in rows if r['controller'] == 'tube-dnn'])}")
 
 
 def _print_nominal() -> None:
