@@ -5,6 +5,7 @@ another plant."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -53,13 +54,33 @@ def test_stub_plant_and_own_controller_run_through_reproduce(tmp_path):
     assert "`examples.own_controller:make_preview_lqr`" in (out / "report.md").read_text()
 
 
+def _small_config(tmp_path, plant: str) -> str:
+    """`_quick_config` cut to one scenario, one severity and the Std MPC in the friction study:
+    the same stages, a fifth of the closed loops."""
+    lines = Path(_quick_config(tmp_path, plant, [])).read_text().splitlines()
+    for key, value in (("scenarios", '["dlc-100-0.3"]'), ("conditions", '["dlc-100-0.3"]'),
+                       ("severities", "[1.0]"), ("controllers", '["std"]')):
+        first = next(i for i, line in enumerate(lines) if line.startswith(f"{key} = "))
+        lines[first] = f"{key} = {value}"  # the first: the run's scenarios, not the friction's
+    text = "\n".join(lines)
+    path = tmp_path / "small.toml"
+    path.write_text(text)
+    return str(path)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("plant", ["commonroad-std", "commonroad-mb"])
 def test_commonroad_plants_train_and_run_the_tube_dnn(tmp_path, plant):
-    """`reproduce --quick --plant` trains a model on the CommonRoad plant; `simulate` runs the
-    Tube-DNN-MPC with it there and refuses it on the two-track plant, naming the file."""
+    """`reproduce --plant` trains a model on the CommonRoad plant (`--quick` as documented on
+    the single-track model; the multi-body one, 4x slower to simulate, on `_small_config`);
+    `simulate` runs the Tube-DNN-MPC with it there and refuses it on the two-track plant,
+    naming the file."""
     out = tmp_path / plant
-    assert main(["reproduce", "--quick", "--plant", plant, "--out", str(out)]) == 0
+    args = (["--quick", "--plant", plant] if plant == "commonroad-std"
+            else ["--config", _small_config(tmp_path, plant)])
+    assert main(["reproduce", *args, "--out", str(out)]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["plant"]["name"] == plant
     model = next((out / "stages").glob("train-*.safetensors"))
     metrics = tmp_path / "m.json"
     assert main(["simulate", "--plant", plant, "--controller", "tube-dnn", "--scenario",
