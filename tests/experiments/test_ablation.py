@@ -2,10 +2,12 @@
 
 import itertools
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from tubempc.control.bound import load_bound, save_bound
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.ablation import (
     INGREDIENTS,
@@ -178,3 +180,51 @@ def test_plant_jacobian_finds_the_term_eq_2a_omits():
     np.testing.assert_allclose(J[0, 2:4], diff[0, 2:4], rtol=0.1)
     # A shift along e_y changes nothing on a straight road: no residual slope at all.
     np.testing.assert_allclose(J[:, 0], 0.0, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_every_ablation_artefact_comes_from_the_reproductions_plant(tmp_path):
+    """On another plant (a third party's, as module:factory) the ablation's own collection, its
+    W_phys, its DAgger round and its closed loops all run on that plant: each file names it,
+    and `simulate` (which refuses a file measured on another plant) runs the Tube-MPC and the
+    DAgger Tube-DNN-MPC built on them there."""
+    from tubempc.experiments.ablation import (
+        Inputs,
+        Variant,
+        base_data,
+        metrics_of,
+        model_and_data,
+        w_phys_file,
+    )
+    from tubempc.experiments.config import quick_config
+    from tubempc.learning.config import TrainingConfig
+    from tubempc.learning.model_file import save_model
+    from tubempc.training.collect import Envelope, PlantSpec, measure_w_phys
+    from tubempc.training.dataset import collect_dataset, load_dataset, save_dataset
+    from tubempc.training.pipeline import train_model
+    from tubempc.vehicle import NominalSettings, VehicleParams
+
+    plant, name = PlantSpec("tests.sim.stub_plant:make_linear_plant"), "linear-single-track"
+    nominal, params = NominalSettings(), VehicleParams()
+    cfg = quick_config()
+    cfg = replace(cfg, data=replace(cfg.data, episodes=10, w_phys_episodes=3, workers=1),
+                  train=TrainingConfig(hidden=(16, 16), epochs=2),
+                  ablation=replace(cfg.ablation, retrain_epochs=2, dagger_episodes=3))
+    data, model, w_phys = tmp_path / "data.npz", tmp_path / "model.safetensors", \
+        tmp_path / "w_phys.json"
+    ds = collect_dataset(n_episodes=10, seed=0, workers=1, progress=False, plant=plant)
+    save_dataset(ds, data)
+    save_model(model, train_model(ds, cfg.train, progress=False)[0])
+    save_bound(measure_w_phys(Envelope(), 3, 0, progress=False, plant=plant), w_phys)
+    inputs = Inputs(tmp_path / "stages", "test", cfg, data, model, w_phys, plant)
+
+    rigid_body = NominalSettings(preview_kinematics="rigid-body")
+    assert load_dataset(base_data(inputs, True), rigid_body, params).meta["plant"]["name"] \
+        == name
+    assert load_bound(w_phys_file(inputs, True)).plant == name
+    dagger_model, dagger_data = model_and_data(inputs, False, True)
+    rounds = load_dataset(dagger_data, nominal, params)
+    assert rounds.meta["plant"]["name"] == name and len(rounds.w) > len(ds.w)
+    for v in (Variant("tube", rigid_body=True), Variant("tube-dnn", dagger=True)):
+        m = metrics_of(inputs, v, ["dlc-100-0.3"])["dlc-100-0.3"]
+        assert m["plant"] == name and m["variant"] == v.name and m["steps"] > 100

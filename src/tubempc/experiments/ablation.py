@@ -11,7 +11,8 @@ state (`propagated`; not with `iterations` or `linearise`). Every
 choice is made on the tuning scenarios with rules fixed in this file before any result was seen:
 the alpha ingredient takes the alpha with the best tuning score, and the best combination grows
 greedily from the paper's controller. The table is then run on the two evaluation scenarios and
-the two off-centre ones. Every artefact is a cached stage of `reproduce`.
+the two off-centre ones, all on the reproduction's plant (`Inputs.plant`). Every artefact is a
+cached stage of `reproduce`.
 """
 
 from __future__ import annotations
@@ -30,12 +31,14 @@ from tubempc.control.interface import Controller
 from tubempc.experiments.config import ReproduceConfig
 from tubempc.experiments.stages import cached_stage, file_hash, stage_key
 from tubempc.learning.config import TrainingConfig
+from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import (
     EVALUATION_SCENARIOS,
     MATCHED_SCENARIOS,
     OFF_CENTRE_SCENARIOS,
     scenarios,
 )
+from tubempc.training.collect import PlantSpec
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
@@ -162,6 +165,7 @@ class Inputs:
     dataset_path: Path  # the main collection
     model_path: Path  # the main (paper) model
     w_phys_path: Path
+    plant: PlantSpec = PlantSpec()  # the plant of every closed loop and collection
     force: bool = False  # redo every stage
     cache: dict[str, object] = field(default_factory=dict, compare=False)  # memo of this run
 
@@ -231,7 +235,8 @@ def _collect_rb(inputs: Inputs) -> Path:
                                                    inputs.code), ".npz",
         lambda tmp: save_dataset(collect_dataset(n_episodes=d.episodes, seed=d.seed,
                                                  workers=d.workers, nominal=_nominal(True),
-                                                 progress=False), tmp), inputs.force)
+                                                 progress=False, plant=inputs.plant), tmp),
+        inputs.force)
     _note(inputs, "collect", seconds, cached)
     return path
 
@@ -259,7 +264,7 @@ def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path
                 ds = load_dataset(data, nominal, VehicleParams())
                 save_dataset(aggregate(ds, model, a.dagger_episodes, d.seed + r, d.workers,
                                        nominal=nominal, options=_tube_options(inputs),
-                                       progress=False), tmp)
+                                       progress=False, plant=inputs.plant), tmp)
 
             name = f"ablation-dagger-{tag}-{r}"
             data, seconds, cached = cached_stage(inputs.stages, name,
@@ -328,7 +333,8 @@ def _w_phys_rb(inputs: Inputs) -> Path:
         stage_key("ablation-bound-rb", d.w_phys_episodes, d.w_phys_seed, inputs.code), ".json",
         lambda tmp: save_bound(measure_w_phys(Envelope(), d.w_phys_episodes, d.w_phys_seed,
                                               d.workers, nominal=_nominal(True),
-                                              progress=False), tmp), inputs.force)
+                                              progress=False, plant=inputs.plant), tmp),
+        inputs.force)
     _note(inputs, "bound", seconds, cached)
     return path
 
@@ -364,7 +370,8 @@ def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]
     out: dict[str, dict[str, object]] = {}
     for sid in scenario_ids:
         def run(tmp: str, sid: str = sid) -> None:
-            result = simulate(controller_for(inputs, v), get_scenario(sid))
+            result = simulate(controller_for(inputs, v), get_scenario(sid),
+                              plant=inputs.plant.make())
             Path(tmp).write_text(json.dumps(dict(result.metrics, variant=v.name)))
 
         files = [] if v.controller == "std" else [
@@ -401,7 +408,7 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
         ".npz", lambda tmp: save_dataset(collect_dataset(
             n_episodes=a.dagger_episodes, seed=seed, workers=d.workers, controller="tube-dnn",
             options={**_tube_options(inputs), "model_file": str(final)},
-            progress=False), tmp), inputs.force)
+            progress=False, plant=inputs.plant), tmp), inputs.force)
     _note(inputs, "collect", seconds, cached)
     first_round = inputs.cache["rounds"]["paper"][0]  # type: ignore[index]
     paper = load_model(inputs.model_path, nominal, params)
@@ -467,7 +474,8 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         "rows": [v.name for v in rows],
         "tube_reference": {v.name: Variant("tube", rigid_body=v.rigid_body).name for v in rows},
         "dagger_errors": dagger_errors(inputs),
-        "jacobian_check": plant_jacobian_check(inputs.model_path, inputs.dataset_path),
+        "jacobian_check": (plant_jacobian_check(inputs.model_path, inputs.dataset_path)
+                           if inputs.plant == PlantSpec(DEFAULT_PLANT) else None),
         "stage_seconds": dict(inputs.cache.get("seconds", {})),  # type: ignore[call-overload]
         "cached_stages": sorted(inputs.cache.get("cached", set())),  # type: ignore[call-overload]
     }
@@ -549,7 +557,8 @@ def plant_residual_jacobian(xi: np.ndarray, nominal: NominalSettings = NominalSe
 
 def plant_jacobian_check(model_path: Path, dataset_path: Path, n_samples: int = 200,
                          seed: int = 0) -> dict[str, object]:
-    """The network's Jacobian d w_hat / d (x, u) against `plant_residual_jacobian` at
+    """The network's Jacobian d w_hat / d (x, u) against `plant_residual_jacobian` (the
+    built-in two-track plant with Table I's parameters: it sets that plant's hidden states) at
     `n_samples` feature rows drawn from the test episodes: medians over the rows of
     |J_net - J_plant| (the learned slopes' error) and of |J_plant| (what planning with A_d,
     B_d alone misses), and per input both as a share of the column norm of [A_d, B_d]."""

@@ -366,14 +366,23 @@ def ablation_markdown(doc: dict) -> list[str]:
         lines.append(f"| {key.replace('_', ' ')} | "
                      + " | ".join(f"{x:.3g}" for x in de[key]) + " |")
     jc = notes["jacobian_check"]
-    lines += ["", f"Learned linearisation against the plant ({jc['rows']} test rows; "
-              "ablation.py: plant_jacobian_check): per input, the column norm of the median "
-              "|J_net - J_plant| and of the median |J_plant| as a share of [A_d, B_d]'s:", "",
-              "| | " + " | ".join(jc["inputs"]) + " |", "|---|" + "---:|" * len(jc["inputs"]),
-              "| network's slope error | " + " | ".join(f"{x:.3f}" for x in
-                                                      jc["gap_share_by_input"]) + " |",
-              "| plant's correction to A_d, B_d | " + " | ".join(
-                  f"{x:.3f}" for x in jc["plant_share_by_input"]) + " |"]
+    if jc is None:  # it sets the two-track plant's hidden states: not run on another plant
+        lines += ["", "Learned linearisation against the plant: not checked on this plant "
+                  "(ablation.py: plant_jacobian_check steps the built-in two-track plant)."]
+    else:
+        lines += _jacobian_lines(jc)
     lines += ["", "Ablation stage seconds: " + ", ".join(
         f"{k} {s:.0f}" for k, s in notes["stage_seconds"].items()) + ".", ""]
     return lines
+
+
+def _jacobian_lines(jc: dict) -> list[str]:
+    """The ablation's check of the learned slopes against the plant's (`jacobian_check`)."""
+    return ["", f"Learned linearisation against the plant ({jc['rows']} test rows; "
+            "ablation.py: plant_jacobian_check): per input, the column norm of the median "
+            "|J_net - J_plant| and of the median |J_plant| as a share of [A_d, B_d]'s:", "",
+            "| | " + " | ".join(jc["inputs"]) + " |", "|---|" + "---:|" * len(jc["inputs"]),
+            "| network's slope error | " + " | ".join(f"{x:.3f}" for x in
+                                                    jc["gap_share_by_input"]) + " |",
+            "| plant's correction to A_d, B_d | " + " | ".join(
+                f"{x:.3f}" for x in jc["plant_share_by_input"]) + " |"]

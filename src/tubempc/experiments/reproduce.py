@@ -41,7 +41,6 @@ from tubempc.experiments.stages import (
     versions,
 )
 from tubempc.sim.closed_loop import SimResult, simulate
-from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import get_scenario
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -88,9 +87,6 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
 
     nominal, params = NominalSettings(), VehicleParams()
     plant = PlantSpec(config.plant)
-    if ablation and plant.name != DEFAULT_PLANT:
-        raise InvalidInputError(f"--ablation: runs on the {DEFAULT_PLANT} plant only, "
-                                f"not {plant.name!r}")
     _check_extra_controllers((*config.controllers.peers, *config.controllers.extra),
                              plant_record(plant)["name"])
     stages = out / "stages"
@@ -239,10 +235,12 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         from tubempc.experiments.ablation import Inputs, run_ablation
 
         log.info("stage 7/7: ablation")
-        # ablation.py defines its artefacts, so its source joins the code in their keys
-        ablation_code = stage_key(code, file_hash(Path(inspect.getfile(run_ablation))))
+        # ablation.py defines its artefacts, so its source joins the code in their keys, and
+        # so does the plant they all run on
+        ablation_code = stage_key(code, file_hash(Path(inspect.getfile(run_ablation))),
+                                  plant.name)
         doc.update(run_ablation(Inputs(stages, ablation_code, config, data_path, model_path,
-                                       w_phys_path, force)))
+                                       w_phys_path, plant, force)))
         notes = doc["ablation_notes"]
         for stage, s in notes["stage_seconds"].items():  # type: ignore[index]
             seconds[f"ablation-{stage}"] = s
