@@ -3,6 +3,7 @@
 import itertools
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -228,3 +229,17 @@ def test_every_ablation_artefact_comes_from_the_reproductions_plant(tmp_path):
     for v in (Variant("tube", rigid_body=True), Variant("tube-dnn", dagger=True)):
         m = metrics_of(inputs, v, ["dlc-100-0.3"])["dlc-100-0.3"]
         assert m["plant"] == name and m["variant"] == v.name and m["steps"] > 100
+
+
+def test_report_says_when_the_jacobian_check_was_not_run():
+    """The committed runs: on the two-track plant the report has the learned slopes' table; on
+    CommonRoad's plant (`jacobian_check` null) one sentence saying it was not checked."""
+    from tubempc.experiments.report import ablation_markdown
+
+    root = Path(__file__).resolve().parents[2] / "docs"
+    for run, checked in (("reproduction", True), ("reproduction-commonroad-std", False)):
+        doc = json.loads((root / run / "results.json").read_text())
+        text = "\n".join(ablation_markdown(doc))
+        assert (doc["ablation_notes"]["jacobian_check"] is not None) == checked
+        assert ("| network's slope error |" in text) == checked
+        assert ("not checked on this plant" in text) == (not checked)
