@@ -283,9 +283,16 @@ def load_factory(spec: str, what: str) -> Callable[..., Any]:
     if os.getcwd() not in sys.path:
         sys.path.insert(0, os.getcwd())
     try:
-        factory = getattr(importlib.import_module(module), attribute)
-    except ImportError as exc:
+        imported = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
         raise InvalidInputError(f"{what}: cannot import {module!r} ({exc})") from None
+    except Exception as exc:  # the user's module raised (SyntaxError included): their line
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise InvalidInputError(f"{what}: importing module {module!r} failed: "
+                                f"{type(exc).__name__}: {first} (-v shows the traceback)"
+                                ) from exc
+    try:
+        factory = getattr(imported, attribute)
     except AttributeError:
         raise InvalidInputError(f"{what}: module {module!r} has no {attribute!r}") from None
     if not callable(factory):

@@ -15,11 +15,20 @@ from tubempc.errors import InvalidInputError
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)  # read the process umask (there is no getter)
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the installed package: never written
+
+
+def _refuse_inside_package(p: Path, name: str, path: str | os.PathLike[str]) -> None:
+    if p == PACKAGE_ROOT or PACKAGE_ROOT in p.parents:
+        raise InvalidInputError(f"{name}: {str(path)!r} is inside the installed tubempc "
+                                "package, whose files no command replaces; write elsewhere")
 
 
 def check_output_dir(path: str | os.PathLike[str], name: str = "--out") -> Path:
-    """Check, without creating anything, that `path` is or can become a writable folder."""
+    """Check, without creating anything, that `path` is or can become a writable folder
+    outside the installed package."""
     p = Path(path).resolve()
+    _refuse_inside_package(p, name, path)
     existing = next(q for q in (p, *p.parents) if q.exists())
     if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         raise InvalidInputError(f"{name}: cannot write folder {str(path)!r}")
@@ -27,11 +36,14 @@ def check_output_dir(path: str | os.PathLike[str], name: str = "--out") -> Path:
 
 
 def check_output_file(path: str | os.PathLike[str], name: str,
-                      inputs: Sequence[str | os.PathLike[str] | None] = ()) -> Path:
+                      inputs: Sequence[str | os.PathLike[str] | None] = (),
+                      force: bool | None = None) -> Path:
     """Check, without creating anything, that `path` can be written as a file: not a folder,
-    not an existing non-regular file (a device node is never replaced), and none of the
-    command's `inputs` (an input is never overwritten by an output)."""
+    not an existing non-regular file (a device node is never replaced), outside the installed
+    package, none of the command's `inputs` (an input is never overwritten by an output), and,
+    unless `force` is None (a result that may be rewritten) or True, not an existing file."""
     p = Path(path).resolve()
+    _refuse_inside_package(p, name, path)
     if p.is_dir():
         raise InvalidInputError(f"{name}: {str(path)!r} is a folder, not a file")
     if p.exists() and not p.is_file():
@@ -40,6 +52,8 @@ def check_output_file(path: str | os.PathLike[str], name: str,
         if source is not None and Path(source).resolve() == p:
             raise InvalidInputError(f"{name}: {str(path)!r} is also an input of this command; "
                                     "write elsewhere")
+    if force is False and p.exists():
+        raise InvalidInputError(f"{name}: {str(path)!r} exists; pass --force to replace it")
     check_output_dir(p.parent, name)
     return p
 

@@ -1,4 +1,7 @@
-"""Command line: parses arguments, calls the library, maps errors to exit codes (0, 1, 2)."""
+"""Command line: parses arguments, calls the library, maps errors to exit codes (0, 1, 2).
+
+Nothing numerical is imported before the arguments are parsed: the thread count (`--threads`)
+is set first (`tubempc.processes`), and `--help`, `--version` answer at once."""
 
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ import os
 import signal
 import sys
 import threading
+import traceback
 from collections.abc import Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -16,9 +20,7 @@ from typing import TYPE_CHECKING
 
 from tubempc._version import __version__
 from tubempc.errors import InvalidInputError
-from tubempc.learning.features import FEATURE_SETS
-from tubempc.sim.plants import DEFAULT_PLANT
-from tubempc.sim.scenarios import scenarios
+from tubempc.processes import DEFAULT_THREADS, set_threads
 from tubempc.training.checkpoint import EVERY_EPOCHS, EVERY_SECONDS
 
 if TYPE_CHECKING:
@@ -36,6 +38,11 @@ METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [c
 COUNT_ROWS = ("violation_steps", "clipped_steps", "slack_steps", "fallback_steps",
               "infeasible_steps", "steps", "diverged")
 
+DEFAULT_PLANT = "two-track"  # `sim.plants.DEFAULT_PLANT`, named here so --help imports nothing
+# The bounds on work, checked before any is done; --unbounded goes past them.
+MAX_EPISODES = 100_000  # collect, bound: about an hour per worker on our plant
+USER_FLAGS = {"controller": "--controller", "plant": "--plant", "features": "--features"}
+
 log = logging.getLogger("tubempc")
 
 
@@ -47,6 +54,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from tubempc.sim.scenarios import scenarios
+
     for s in scenarios():
         print(s.describe())
     return 0
@@ -180,7 +189,8 @@ def _cmd_bound(args: argparse.Namespace) -> int:
     from tubempc.experiments.artifacts import check_output_file, write_all_atomic
     from tubempc.training.collect import Envelope, measure_w_phys
 
-    out = check_output_file(args.out, "--out")
+    out = check_output_file(args.out, "--out", force=args.force)
+    _check_episodes(args)
     bound = measure_w_phys(Envelope(), args.episodes, args.seed, args.workers,
                            plant=_plant_spec(args.plant))
     write_all_atomic({out: lambda tmp: save_bound(bound, tmp)})
@@ -197,13 +207,18 @@ def _cmd_bound(args: argparse.Namespace) -> int:
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from tubempc.experiments.artifacts import check_output_file, write_all_atomic
-    from tubempc.training.collect import Envelope
+    from tubempc.training.collect import Envelope, discard_journal
     from tubempc.training.dataset import collect_dataset, save_dataset
 
-    out = check_output_file(args.out, "--out")
+    out = check_output_file(args.out, "--out", force=args.force)
+    _check_episodes(args)
+    if args.force:  # redo: episodes kept by an interrupted run are not reused
+        discard_journal(out.with_name(out.name + ".partial"))
     ds = collect_dataset(Envelope(), args.episodes, args.seed, args.workers,
-                         plant=_plant_spec(args.plant))
+                         plant=_plant_spec(args.plant),
+                         journal=out.with_name(out.name + ".partial"))
     write_all_atomic({out: lambda tmp: save_dataset(ds, tmp)})
+    discard_journal(out.with_name(out.name + ".partial"))
     splits = ds.meta["splits"]
     print(f"{len(ds.xi)} steps from {args.episodes} episodes (seed {args.seed}); episodes "
           f"train/val/test {'/'.join(str(len(v)) for v in splits.values())}; "  # type: ignore[attr-defined]
@@ -223,7 +238,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.vehicle.nominal import NominalSettings
     from tubempc.vehicle.params import VehicleParams
 
-    out = check_output_file(args.out, "--out", (args.data,))
+    out = check_output_file(args.out, "--out", (args.data,), force=args.force)
     nominal, params = NominalSettings(), VehicleParams()
     ds = load_dataset(args.data, nominal, params)
     recorded = ds.meta["plant"]["name"]  # type: ignore[index]
@@ -231,7 +246,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--data: {args.data!r} was collected on plant {recorded!r}, "
                                 f"not {args.plant!r} (--plant)")
     config = TrainingConfig(epochs=args.epochs, seed=args.seed, patience=args.patience,
-                            features=args.features)
+                            features=args.features)  # "features: ..." names --features
     checkpoint = Checkpointing(out.with_name(out.name + ".checkpoint"), args.checkpoint_every,
                                args.checkpoint_seconds)
     model, report = train_model(ds, config, nominal, params, checkpoint=checkpoint)
@@ -240,6 +255,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(training_report_table(report))
     log.info("wrote %s", out)
     return 0
+
+
+def _check_episodes(args: argparse.Namespace) -> None:
+    """--episodes within `MAX_EPISODES` unless --unbounded (checked before any work)."""
+    if args.episodes > MAX_EPISODES and not args.unbounded:
+        raise InvalidInputError(f"--episodes: {args.episodes} exceeds the bound of "
+                                f"{MAX_EPISODES} episodes (about an hour per worker); pass "
+                                "--unbounded to go past it")
 
 
 def training_report_table(report: TrainingReport) -> str:
@@ -357,6 +380,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="tubempc", description="Learning-augmented tube model predictive "
                      "control for road vehicles.")
     parser.add_argument("--version", action="version", version=f"tubempc {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="tracebacks of failures, debug log")
+    parser.add_argument("--threads", type=_int_arg("--threads", 1), default=DEFAULT_THREADS,
+                        metavar="N", help="BLAS/OpenMP/torch threads per process, workers "
+                                          "included (docs/benchmarks.md)")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     sub.add_parser("scenarios", help="list the registered scenarios").set_defaults(
         func=_cmd_scenarios)
@@ -408,9 +436,10 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--patience", type=_int_arg("--patience", 0), default=0,
                      help="stop after this many epochs without a better validation loss "
                           "(0: never; default: %(default)s)")
-    trn.add_argument("--features", choices=tuple(FEATURE_SETS), default="paper",
-                     help="network inputs: the paper's Eq. 7, or with the actual steering "
-                          "angle and the previewed curvature (default: %(default)s)")
+    trn.add_argument("--features", default="paper", metavar="{paper,mismatch}",
+                     help="network inputs: the paper's Eq. 7 (paper), or with the actual "
+                          "steering angle and the previewed curvature (mismatch) "
+                          "(default: %(default)s)")
     trn.add_argument("--checkpoint-every", type=_int_arg("--checkpoint-every", 1),
                      default=EVERY_EPOCHS, metavar="EPOCHS",
                      help="write OUT.checkpoint at least every this many epochs; a rerun "
@@ -440,6 +469,19 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--report", default=None, metavar="DIR",
                      help="redraw the tables, summary and figures of a sweep folder")
     swp.set_defaults(func=_cmd_sweep)
+    for command in (bnd, col, trn):
+        command.add_argument("--force", action="store_true",
+                             help="replace an existing --out (else refused)")
+    for command in (bnd, col, swp):
+        command.add_argument("--unbounded", action="store_true",
+                             help="go past the bounds on work (episodes, grid cases)")
+    for command in sub.choices.values():  # also before the command: tubempc -v --threads 2 ..
+        command.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                             help="tracebacks of failures, debug log")
+        command.add_argument("--threads", type=_int_arg("--threads", 1),
+                             default=argparse.SUPPRESS, metavar="N",
+                             help="BLAS/OpenMP/torch threads per process, workers included "
+                                  f"(default: {DEFAULT_THREADS}; docs/benchmarks.md)")
     for command in (sim, bnd, col, trn, rep):  # reproduce: the config's plant unless given
         command.add_argument("--plant", default=None if command is rep else DEFAULT_PLANT,
                              help="plant name (see 'tubempc plants') or module:factory "
@@ -464,15 +506,21 @@ def _show_defaults(parser: argparse.ArgumentParser) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `tubempc` console script."""
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    verbose = False
     try:
         with _sigterm_as_interrupt():
             args = build_parser().parse_args(argv)
+            verbose = args.verbose
+            logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                                format="%(message)s")
+            set_threads(args.threads)  # before the command imports a numerical library
             if args.command is None:
                 raise InvalidInputError("missing command; see 'tubempc --help'")
             return args.func(args)
     except InvalidInputError as exc:
-        print(f"tubempc: error: {_one_line(exc)}", file=sys.stderr)
+        if verbose and exc.__cause__ is not None:  # a user's module that failed to import
+            traceback.print_exception(exc.__cause__)
+        print(f"tubempc: error: {_one_line(_flag_named(exc, USER_FLAGS))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("tubempc: interrupted", file=sys.stderr)
@@ -481,6 +529,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if _caused_by_interrupt(exc):  # e.g. numba's "CPUDispatcher(...) returned a result
             print("tubempc: interrupted", file=sys.stderr)  # with an exception set"
             return 1
+        if verbose:
+            traceback.print_exception(exc)
         print(f"tubempc: failed: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 1
 

@@ -24,7 +24,6 @@ import itertools
 import json
 import logging
 import math
-import multiprocessing
 import os
 import tempfile
 from collections import OrderedDict
@@ -43,6 +42,7 @@ from tubempc.control import ConstraintSet, LQRWeights, MPCWeights, make_controll
 from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import read_toml, write_all_atomic
 from tubempc.experiments.stages import code_fingerprint
+from tubempc.processes import process_pool, stop_pool
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.friction import check_knowledge, parse_mu_profile
 from tubempc.sim.plants import make_plant
@@ -377,15 +377,14 @@ def run_local(todo: Sequence[tuple[Case, str]], workers: int) -> Iterator[dict[s
         for case, cid in todo:
             yield run_case(case, cid)
         return
-    ctx = multiprocessing.get_context("fork")  # the workers never use torch
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with process_pool(workers) as pool:
         futures = [pool.submit(run_case, case, cid) for case, cid in todo]
         try:
             for f in concurrent.futures.as_completed(futures):
                 yield f.result()
-        finally:
-            for f in futures:
-                f.cancel()
+        except BaseException:  # Ctrl-C, SIGTERM, a failed case: stop the workers now
+            stop_pool(pool)
+            raise
 
 
 def _ray(todo: Sequence[tuple[Case, str]], workers: int, address: str | None

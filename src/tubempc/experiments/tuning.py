@@ -21,10 +21,8 @@ boxes by utilisation and by utilisation and friction, and the rule's choice for 
 
 from __future__ import annotations
 
-import concurrent.futures
 import itertools
 import math
-import multiprocessing
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -34,6 +32,7 @@ import numpy as np
 from tubempc.control import make_controller
 from tubempc.control.bound import STATISTICS
 from tubempc.control.tube import LQRWeights
+from tubempc.processes import process_pool
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import get_scenario, scenarios
 from tubempc.vehicle.nominal import NominalSettings
@@ -71,8 +70,7 @@ def tube_sweep(R_values: Sequence[float] = LQR_R, statistics: Sequence[str] = ST
                workers: int = 2) -> list[dict[str, float | str]]:
     """Tube-MPC over all tuning scenarios per (LQR R, statistic): means of the metrics."""
     grid = [(R, s) for s in statistics for R in R_values]
-    ctx = multiprocessing.get_context("fork")
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with process_pool(workers) as pool:
         return list(pool.map(_tube_row, *zip(*grid, strict=True)))
 
 
@@ -142,8 +140,7 @@ def peer_sweep(peers: Sequence[str] = tuple(PEER_GRIDS), workers: int = 2
                ) -> list[dict[str, object]]:
     """Every peer's grid point over all tuning scenarios (means of the metrics)."""
     grid = [(peer, options) for peer in peers for options in PEER_GRIDS[peer]]
-    ctx = multiprocessing.get_context("fork")
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with process_pool(workers) as pool:
         return list(pool.map(_peer_row, *zip(*grid, strict=True)))
 
 
@@ -248,8 +245,7 @@ def choose_box(rows: Sequence[dict[str, object]]) -> str:
 def _print_operating_point(argv: Sequence[str]) -> None:
     files = {"tube": {"w_phys_file": argv[0]}, "tube-dnn": {"model_file": argv[1]}}
     grid = [(c, box) for c in ("tube", "tube-dnn") for box in BOXES]
-    ctx = multiprocessing.get_context("fork")
-    with concurrent.futures.ProcessPoolExecutor(2, mp_context=ctx) as pool:
+    with process_pool(2) as pool:
         rows = list(pool.map(_box_row, *zip(*grid, strict=True),
                              [files[c] for c, _ in grid]))
     print("| controller | box | RMSE e_y [cm] | RMSE e_y CG [cm] | mean worse [cm] "

@@ -12,12 +12,14 @@ number of workers.
 from __future__ import annotations
 
 import concurrent.futures
+import hashlib
+import json
 import logging
 import math
-import multiprocessing
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -26,6 +28,7 @@ from tubempc.control import make_controller
 from tubempc.control.bound import DisturbanceBound, bound_from_samples, utilisation
 from tubempc.control.interface import Command, Controller, Observation, Preparable
 from tubempc.errors import InvalidInputError, require
+from tubempc.processes import process_pool, stop_pool
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.friction import PROFILE_KINDS, FrictionProfile
 from tubempc.sim.plants import DEFAULT_PLANT, Plant, make_plant, plant_identity
@@ -262,10 +265,13 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
                  nominal: NominalSettings = NominalSettings(),
                  params: VehicleParams = VehicleParams(), controller: str = "std",
                  options: Mapping[str, object] | None = None, progress: bool = True,
-                 plant: PlantSpec = PlantSpec()) -> list[EpisodeData]:
+                 plant: PlantSpec = PlantSpec(), journal: Path | None = None
+                 ) -> list[EpisodeData]:
     """All episodes, in the order of `specs`, on `workers` processes (1: in this process;
     more than this machine's CPUs are capped to them, with a warning: the data are the same for
-    any number), with `controller` and its `options` in the loop (`run_episode`)."""
+    any number), with `controller` and its `options` in the loop (`run_episode`). With a
+    `journal` folder, each finished episode is kept there as it ends and a rerun of the same
+    episodes (an interrupted one) takes those from it: the result is bit-identical."""
     require(isinstance(workers, int) and workers >= 1, "workers",
             f"must be a positive integer, got {workers!r}")
     cpus = os.cpu_count() or 1
@@ -273,38 +279,94 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
         log.warning("workers = %d exceeds the %d CPUs of this machine: using %d", workers, cpus,
                     cpus)
         workers = cpus
-    bar = tqdm(total=len(specs), desc="episodes", unit="ep", disable=not progress)
+    kept = (EpisodeJournal(journal, specs, (hold_s, nominal, params, controller,
+                                            sorted((options or {}).items()), plant))
+            if journal is not None else None)
+    done: dict[int, EpisodeData] = kept.load() if kept is not None else {}
+    todo = [spec for spec in specs if spec.index not in done]
+    if done:
+        log.info("resuming: %d of %d episodes kept in %s", len(done), len(specs), journal)
+
+    def finished(data: EpisodeData) -> None:
+        done[data.spec.index] = data
+        if kept is not None:
+            kept.add(data)
+        bar.update()
+
+    bar = tqdm(total=len(specs), initial=len(done), desc="episodes", unit="ep",
+               disable=not progress)
     try:
-        if workers == 1:
-            out = []
-            for spec in specs:
-                out.append(run_episode(spec, hold_s, nominal, params, controller, options,
-                                       plant))
-                bar.update()
-            return out
-        # fork: works from scripts without a __main__ guard; the workers never use torch
-        ctx = multiprocessing.get_context("fork")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = [pool.submit(run_episode, spec, hold_s, nominal, params, controller,
-                                   options, plant) for spec in specs]
-            try:
-                for _ in concurrent.futures.as_completed(futures):
-                    bar.update()
-            except BaseException:  # Ctrl-C, SIGTERM: stop now, not after the queued episodes
-                stop_pool(pool)
-                raise
-            return [f.result() for f in futures]
+        if workers == 1 or len(todo) <= 1:
+            for spec in todo:
+                finished(run_episode(spec, hold_s, nominal, params, controller, options, plant))
+        else:
+            with process_pool(workers) as pool:
+                futures = [pool.submit(run_episode, spec, hold_s, nominal, params, controller,
+                                       options, plant) for spec in todo]
+                try:
+                    for f in concurrent.futures.as_completed(futures):
+                        finished(f.result())
+                except BaseException:  # Ctrl-C, SIGTERM: stop now, not after the queue
+                    stop_pool(pool)
+                    raise
     finally:
         bar.close()
+    return [done[spec.index] for spec in specs]
 
 
-def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
-    """Cancel the queued tasks of `pool` and terminate its workers at once (an interrupted
-    run must not go on computing episodes nobody will read)."""
-    processes = list((pool._processes or {}).values())  # noqa: SLF001 - no public handle
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:  # SIGKILL: a worker turns SIGTERM into an exception it survives
-        process.kill()
+class EpisodeJournal:
+    """A folder of finished episodes (one .npz each, read without pickle) and a manifest with
+    the hash of everything that defines them; episodes of another collection are refused."""
+
+    def __init__(self, folder: Path, specs: Sequence[EpisodeSpec], settings: object) -> None:
+        self.folder = folder
+        self.specs = {spec.index: spec for spec in specs}
+        self.key = hashlib.sha256(repr((tuple(specs), settings)).encode()).hexdigest()
+
+    def load(self) -> dict[int, EpisodeData]:
+        """The episodes kept so far by index (none if the folder is new)."""
+        manifest = self.folder / "manifest.json"
+        if not manifest.exists():
+            self.folder.mkdir(parents=True, exist_ok=True)
+            manifest.write_text(json.dumps({"key": self.key}), encoding="utf-8")
+            return {}
+        try:
+            key = json.loads(manifest.read_text(encoding="utf-8"))["key"]
+        except (OSError, ValueError, KeyError, TypeError):
+            key = None
+        if key != self.key:
+            raise InvalidInputError(f"--out: {str(self.folder)!r} holds the episodes of another "
+                                    "collection (other settings); remove it to start afresh")
+        return dict(self._read(p) for p in sorted(self.folder.glob("episode-*.npz")))
+
+    def add(self, data: EpisodeData) -> None:
+        """Keep one finished episode (written atomically: a kill leaves no partial file)."""
+        arrays = {f.name: getattr(data, f.name) for f in fields(EpisodeData)
+                  if f.name not in ("spec", "lost_control")}
+        target = self.folder / f"episode-{data.spec.index:07d}.npz"
+        tmp = target.with_suffix(".part")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, lost_control=np.bool_(data.lost_control), **arrays)
+        os.replace(tmp, target)
+
+    def _read(self, path: Path) -> tuple[int, EpisodeData]:
+        index = int(path.stem.removeprefix("episode-"))
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            lost = bool(arrays.pop("lost_control"))
+            return index, EpisodeData(self.specs[index], lost_control=lost, **arrays)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise InvalidInputError(f"--out: kept episode {str(path)!r} is unreadable "
+                                    f"({type(exc).__name__}); remove it") from None
+
+
+def discard_journal(folder: Path) -> None:
+    """Delete an `EpisodeJournal` folder once the collection it served is saved."""
+    if folder.is_dir():
+        for p in folder.iterdir():
+            p.unlink()
+        folder.rmdir()
 
 
 def one_step_mismatch(data: EpisodeData, nominal: NominalSettings, params: VehicleParams,

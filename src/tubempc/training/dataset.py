@@ -112,15 +112,17 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
                     workers: int = 1, *, nominal: NominalSettings = NominalSettings(),
                     params: VehicleParams = VehicleParams(), controller: str = "std",
                     options: Mapping[str, object] | None = None,
-                    progress: bool = True, plant: PlantSpec = PlantSpec()) -> Dataset:
+                    progress: bool = True, plant: PlantSpec = PlantSpec(),
+                    journal: Path | None = None) -> Dataset:
     """Run `n_episodes` episodes of `envelope` on `plant` (`controller` with `options` plus
-    excitation; default the Std MPC) and tabulate them."""
+    excitation; default the Std MPC) and tabulate them; with a `journal` folder an interrupted
+    collection resumes from the episodes it finished (`collect.run_episodes`)."""
     from tubempc._version import __version__
 
     specs = sample_episodes(envelope, n_episodes, seed, params)
     data = run_episodes(specs, workers, hold_s=envelope.excitation_hold_s, nominal=nominal,
                         params=params, controller=controller, options=options,
-                        progress=progress, plant=plant)
+                        progress=progress, plant=plant, journal=journal)
     parts = [episode_rows(d, nominal, params) for d in data]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in ARRAYS}
     meta: dict[str, object] = {
