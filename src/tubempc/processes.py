@@ -53,6 +53,12 @@ def configured_threads() -> int:
     return int(text) if text.isdigit() and int(text) >= 1 else DEFAULT_THREADS
 
 
+def thread_environment() -> dict[str, str]:
+    """The environment that gives a worker started elsewhere (a Ray task) this process's
+    thread count."""
+    return {name: str(configured_threads()) for name in THREAD_VARIABLES}
+
+
 def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     """A fork pool of `workers` processes, each with this process's thread count, dying with
     this process whatever kills it (Linux: prctl PDEATHSIG) and exiting on SIGTERM.

@@ -104,7 +104,7 @@ def test_ctrl_c_during_collect_stops_the_workers_at_once(tmp_path, sig):
     assert stopped_in < 5.0  # 400 episodes on two workers take about a minute
     time.sleep(0.5)
     assert [w for w in workers if Path(f"/proc/{w}").exists()] == []
-    assert list(tmp_path.iterdir()) == []
+    assert [p.name for p in tmp_path.iterdir()] == ["d.npz.partial"]  # the episodes kept
 
 
 def test_systemerror_of_a_compiled_function_interrupted_by_ctrl_c_says_interrupted(

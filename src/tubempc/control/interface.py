@@ -154,6 +154,14 @@ class FromOptions:
         return cls(**options)
 
 
+def refuse_fixed(options: Mapping[str, object], source: str, *names: str) -> None:
+    """Refuse, by name, an option that a factory sets itself from its `source` option (a
+    grid's `model` beside the factory's model file)."""
+    clash = sorted(set(options) & set(names))
+    if clash:
+        raise InvalidInputError(f"{clash[0]}: set by the factory from {source}; not an option")
+
+
 @functools.cache
 def _field_hints(cls: type) -> dict[str, object]:
     """The resolved annotations of `cls`'s fields (those that resolve at run time: names

@@ -39,7 +39,7 @@ from tubempc.control.bound import (
 )
 from tubempc.control.condensed import MPCSolution
 from tubempc.control.constraint_rows import QPBounds
-from tubempc.control.interface import Command, Fallback, Observation
+from tubempc.control.interface import Command, Fallback, Observation, refuse_fixed
 from tubempc.control.mpc import (
     CONSTRAINED_STATES,
     MU_FLOOR,
@@ -243,6 +243,7 @@ class TubeMPC(CondensedMPC):
 def make_tube_mpc(w_phys_file: str | Path | None = None, **options: object) -> TubeMPC:
     """Factory for the registry: W_phys from `w_phys_file` (default: the packaged file);
     other options are `TubeMPCConfig` fields (e.g. `statistic`, `lqr`)."""
+    refuse_fixed(options, "w_phys_file", "bound")
     path = (default_w_phys_path() if w_phys_file is None
             else Path(check_path(w_phys_file, "w_phys_file")))
     return TubeMPC(TubeMPCConfig.from_options(bound=load_bound(path), **options))

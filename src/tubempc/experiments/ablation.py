@@ -393,11 +393,9 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
     """One-step residual RMSE per component on the states the controllers visit: the paper
     model on the first round's data (its own states), and the paper model and the final
     DAgger model on a fresh collection with the final DAgger model in the loop."""
-    from tubempc.learning.model_file import load_model
-    from tubempc.training.dataset import collect_dataset, load_dataset, save_dataset
+    from tubempc.training.dataset import collect_dataset, save_dataset
 
     a, d = inputs.config.ablation, inputs.config.data
-    nominal, params = NominalSettings(), VehicleParams()
     final, _ = model_and_data(inputs, False, True)
     seed = d.seed + a.dagger_rounds + 1
     name = "ablation-dagger-measure"
@@ -411,10 +409,27 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
             progress=False, plant=inputs.plant), tmp), inputs.force)
     _note(inputs, "collect", seconds, cached)
     first_round = inputs.cache["rounds"]["paper"][0]  # type: ignore[index]
+    name = "ablation-dagger-errors"
+    key = stage_key(name, file_hash(path), file_hash(final), file_hash(inputs.model_path),
+                    file_hash(first_round), file_hash(inputs.dataset_path), inputs.code)
+    errors, seconds, cached = cached_stage(
+        inputs.stages, name, key, ".json", lambda tmp: Path(tmp).write_text(json.dumps(
+            _dagger_rmse(inputs, path, final, first_round))), inputs.force)
+    _note(inputs, "dagger-errors", seconds, cached)
+    return json.loads(errors.read_text())
+
+
+def _dagger_rmse(inputs: Inputs, fresh_path: Path, final: Path, first_round: Path
+                 ) -> dict[str, object]:
+    """`dagger_errors`' figures from its collections and models."""
+    from tubempc.learning.model_file import load_model
+    from tubempc.training.dataset import load_dataset
+
+    nominal, params = NominalSettings(), VehicleParams()
     paper = load_model(inputs.model_path, nominal, params)
     dagger = load_model(final, nominal, params)
     round1 = load_dataset(first_round, nominal, params)
-    fresh = load_dataset(path, nominal, params)
+    fresh = load_dataset(fresh_path, nominal, params)
     main = load_dataset(inputs.dataset_path, nominal, params)
     round1_rows = round1.episode >= int(main.meta["episodes"])  # type: ignore[call-overload]
 

@@ -26,6 +26,7 @@ from tubempc.training.checkpoint import EVERY_EPOCHS, EVERY_SECONDS
 if TYPE_CHECKING:
     from tubempc.training.collect import PlantSpec
     from tubempc.training.pipeline import TrainingReport
+    from tubempc.vehicle.calibration import Car
     from tubempc.vehicle.params import VehicleParams
 
 METRIC_ROWS = (("rmse_e_y_m", "RMSE e_y [cm]", 100), ("max_e_y_m", "max |e_y| [cm]", 100),
@@ -98,6 +99,35 @@ def _plant_params(pairs: Sequence[str] | None) -> VehicleParams | None:
         raise InvalidInputError(f"--plant-param {exc}") from None
 
 
+def _car(args: argparse.Namespace) -> Car:
+    """The car `--vehicle` names (table1 or a calibration file), refused as `--vehicle`."""
+    from tubempc.vehicle.calibration import resolve_car
+
+    try:
+        return resolve_car(args.vehicle)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"--vehicle: {exc}") from None
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from tubempc.experiments.artifacts import check_output_file, write_all_atomic
+    from tubempc.experiments.calibrate import fit_markdown, identification_figure, identify_car
+    from tubempc.vehicle.calibration import car_to_toml
+
+    out = check_output_file(args.out, "--out")
+    params = _plant_params(args.plant_param)  # validated: every pair is KEY=number
+    overrides = {k: float(v) for k, _, v in (p.partition("=") for p in args.plant_param or ())}
+    car, ident = identify_car(args.plant, params, overrides, args.seed, out.name)
+    figure = out.with_name(out.stem + "-fit.png")
+    fig = identification_figure(ident)
+    text = fit_markdown(ident)
+    write_all_atomic({out: lambda tmp: Path(tmp).write_text(car_to_toml(car, text)),
+                      figure: lambda tmp: fig.savefig(tmp, dpi=110, format="png")})
+    print(text)
+    log.info("wrote %s and %s", out, figure)
+    return 0
+
+
 SCENARIO_FLAGS = {"speed_kmh": "--speed-kmh", "mu": "--mu", "severity": "--severity"}
 
 
@@ -108,7 +138,10 @@ def _flag_named(exc: InvalidInputError, flags: dict[str, str]) -> InvalidInputEr
 
 
 def _metrics_table(m: dict[str, object]) -> str:
-    lines = [f"| {m['controller']} on {m['scenario']} ({m['speed_kmh']:.0f} km/h, mu {m['mu']}, "
+    road = (f"mu {m['mu']}" if m["mu_profile"] == "constant" else
+            f"mu {m['mu']} then {m['mu_profile']}, path sized to mu {m['mu_design']}, "
+            f"controller told {m['mu_knowledge']}")
+    lines = [f"| {m['controller']} on {m['scenario']} ({m['speed_kmh']:.0f} km/h, {road}, "
              f"plant {m['plant']}) | value |", "|---|---:|"]
     lines += [f"| {label} | {float(m[key]) * scale:.2f} |" for key, label, scale in METRIC_ROWS]
     lines += [f"| {key} | {m[key]} |" for key in COUNT_ROWS]
@@ -142,7 +175,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             task = task.with_friction(parse_mu_profile(args.mu_profile))
         except InvalidInputError as exc:
             raise _flag_named(exc, {"mu-profile": "--mu-profile"}) from None
-    options: dict[str, object] = {}  # the factory refuses an option it does not take, by name
+    from tubempc.experiments.calibrate import controller_options
+
+    # the car's params and nominal settings (none for table1); the factory refuses an option
+    # it does not take, by name
+    options: dict[str, object] = controller_options(_car(args))
     if args.model is not None:
         options["model_file"] = args.model
     if args.w_phys is not None:
@@ -191,7 +228,9 @@ def _cmd_bound(args: argparse.Namespace) -> int:
 
     out = check_output_file(args.out, "--out", force=args.force)
     _check_episodes(args)
+    car = _car(args)
     bound = measure_w_phys(Envelope(), args.episodes, args.seed, args.workers,
+                           nominal=car.nominal(), params=car.params,
                            plant=_plant_spec(args.plant))
     write_all_atomic({out: lambda tmp: save_bound(bound, tmp)})
     lines = [f"W_phys on {bound.plant}: {bound.samples} steps, {args.episodes} episodes, "
@@ -214,7 +253,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     _check_episodes(args)
     if args.force:  # redo: episodes kept by an interrupted run are not reused
         discard_journal(out.with_name(out.name + ".partial"))
+    car = _car(args)
     ds = collect_dataset(Envelope(), args.episodes, args.seed, args.workers,
+                         nominal=car.nominal(), params=car.params,
                          plant=_plant_spec(args.plant),
                          journal=out.with_name(out.name + ".partial"))
     write_all_atomic({out: lambda tmp: save_dataset(ds, tmp)})
@@ -235,11 +276,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.training.checkpoint import Checkpointing
     from tubempc.training.dataset import load_dataset
     from tubempc.training.pipeline import train_model
-    from tubempc.vehicle.nominal import NominalSettings
-    from tubempc.vehicle.params import VehicleParams
 
     out = check_output_file(args.out, "--out", (args.data,), force=args.force)
-    nominal, params = NominalSettings(), VehicleParams()
+    car = _car(args)
+    nominal, params = car.nominal(), car.params
     ds = load_dataset(args.data, nominal, params)
     recorded = ds.meta["plant"]["name"]  # type: ignore[index]
     if recorded != make_plant(args.plant).name:
@@ -299,6 +339,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
               else quick_config() if args.quick else ReproduceConfig())
     if args.plant is not None:
         config = replace(config, plant=args.plant)
+    if args.vehicle is not None:
+        config = replace(config, vehicle=args.vehicle)
     out = check_output_dir(args.out)
     doc = reproduce(out, config, force=args.force, ablation=args.ablation)
     for sid, red in doc["reduction_vs_tube_pct"].items():  # type: ignore[attr-defined]
@@ -331,7 +373,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return 0
     if args.grid is None or args.out is None:
         raise InvalidInputError("--grid and --out are required (or --report DIR)")
-    cases = load_grid(args.grid)
+    cases = load_grid(args.grid, args.unbounded)
     out = check_output_dir(args.out)
     done = sweep(cases, out, backend=args.backend, workers=args.workers, address=args.address)
     rate = 60.0 * done.ran / done.seconds if done.ran else 0.0
@@ -448,6 +490,14 @@ def build_parser() -> argparse.ArgumentParser:
                      default=int(EVERY_SECONDS), metavar="S",
                      help="... and at least every S seconds (default: %(default)s)")
     trn.set_defaults(func=_cmd_train)
+    idf = sub.add_parser("identify", help="identify the plant's single-track car and write "
+                         "a calibration file (car.toml)")
+    idf.add_argument("--out", required=True, help="the calibration file to write (TOML); "
+                     "the fit figure goes beside it (OUT-fit.png)")
+    idf.add_argument("--seed", type=_int_arg("--seed", 0), default=0)
+    idf.add_argument("--plant-param", action="append", metavar="KEY=VALUE",
+                     help="override a vehicle parameter of the plant (repeatable)")
+    idf.set_defaults(func=_cmd_identify)
     rep = sub.add_parser("reproduce", help="the paper's experiments end to end (cached)")
     rep.add_argument("--out", default="reproduction", help="output folder (default: %(default)s)")
     rep.add_argument("--quick", action="store_true", help="small data, few epochs (< 60 s)")
@@ -482,7 +532,15 @@ def build_parser() -> argparse.ArgumentParser:
                              default=argparse.SUPPRESS, metavar="N",
                              help="BLAS/OpenMP/torch threads per process, workers included "
                                   f"(default: {DEFAULT_THREADS}; docs/benchmarks.md)")
-    for command in (sim, bnd, col, trn, rep):  # reproduce: the config's plant unless given
+    for command in (sim, bnd, col, trn, rep, swp):  # the car the controllers predict with
+        command.add_argument("--vehicle", default=None, metavar="FILE|table1",
+                             help="calibration file from 'tubempc identify', or table1 (the "
+                                  "paper's car) " + ("(default: the configuration's, auto)"
+                                                     if command is rep else
+                                                     "(default: the grid's, else table1)"
+                                                     if command is swp
+                                                     else "(default: table1)"))
+    for command in (sim, bnd, col, trn, rep, idf):  # reproduce: the config's plant unless given
         command.add_argument("--plant", default=None if command is rep else DEFAULT_PLANT,
                              help="plant name (see 'tubempc plants') or module:factory "
                                   + ("(default: the configuration's, else two-track)"

@@ -42,7 +42,7 @@ from tubempc.control import ConstraintSet, LQRWeights, MPCWeights, make_controll
 from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import read_toml, write_all_atomic
 from tubempc.experiments.stages import code_fingerprint
-from tubempc.processes import process_pool, stop_pool
+from tubempc.processes import process_pool, stop_pool, thread_environment
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.friction import check_knowledge, parse_mu_profile
 from tubempc.sim.plants import make_plant
@@ -65,6 +65,7 @@ GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity"
 CONTROLLER_CACHE = 16  # controllers kept per worker (their QPs and tubes are reused)
 MIN_DURATION = 1.0  # [s] shortest closed loop a case may ask for
 MAX_RANGE_POINTS = 10_000  # values a {start, stop, step} range may expand to
+MAX_CASES = 20_000  # cases a grid may hold (the product of its axes), unless unbounded
 
 
 @dataclass(frozen=True)
@@ -147,19 +148,22 @@ def _numbers(value: object, name: str, integer: bool = False) -> list[Any]:
     return list(value)  # type: ignore[arg-type]
 
 
-def cases_from_grid(doc: Mapping[str, Any], source: str = "grid") -> list[Case]:
-    """The cases of a parsed grid document; every key and value is checked by name."""
+def cases_from_grid(doc: Mapping[str, Any], source: str = "grid", unbounded: bool = False
+                    ) -> list[Case]:
+    """The cases of a parsed grid document; every key and value is checked by name, and the
+    number of cases (the product of the axes) by `MAX_CASES` before any is built, unless
+    `unbounded`."""
     unknown = sorted(set(doc) - GRID_KEYS)
     if unknown:
         raise InvalidInputError(f"{source}: unknown key {unknown[0]!r}; known: "
                                 f"{', '.join(sorted(GRID_KEYS))}")
     try:
-        return _cases(doc)
+        return _cases(doc, unbounded)
     except InvalidInputError as exc:
         raise InvalidInputError(f"{source}: {exc}") from None
 
 
-def _cases(doc: Mapping[str, Any]) -> list[Case]:
+def _cases(doc: Mapping[str, Any], unbounded: bool) -> list[Case]:
     controllers = {}
     for e in _entries(doc.get("controllers"), "controllers"):
         extra = sorted(set(e) - {"name", "label", "options"})
@@ -195,6 +199,11 @@ def _cases(doc: Mapping[str, Any]) -> list[Case]:
     require(duration is None or (isinstance(duration, int | float)
                                  and not isinstance(duration, bool) and duration >= MIN_DURATION),
             "duration_s", f"must be a number >= {MIN_DURATION} s, got {duration!r}")
+    count = math.prod(map(len, (controllers, plants, scenarios, *axes.values(), seeds,
+                                profiles, knowledge)))
+    require(unbounded or count <= MAX_CASES, "grid",
+            f"{count} cases exceed the bound of {MAX_CASES}; split the grid or pass "
+            "--unbounded to go past it")
     combos = [dict(controller=c, plant=p, scenario=s, speed_kmh=v, mu=m, severity=f, seed=n,
                    mu_profile=fp, mu_knowledge=kn)
               for c, p, s, v, m, f, n, fp, kn in itertools.product(
@@ -252,10 +261,10 @@ def _strings(value: object, name: str) -> list[Any]:
     return list(value)  # type: ignore[arg-type]
 
 
-def load_grid(path: str | os.PathLike[str]) -> list[Case]:
-    """The cases of a grid file."""
+def load_grid(path: str | os.PathLike[str], unbounded: bool = False) -> list[Case]:
+    """The cases of a grid file (`cases_from_grid`)."""
     source = f"grid {str(path)!r}"
-    return cases_from_grid(read_toml(path, source), source)
+    return cases_from_grid(read_toml(path, source), source, unbounded)
 
 
 def task(case: Case):  # noqa: ANN201 - a Scenario
@@ -397,9 +406,11 @@ def _ray(todo: Sequence[tuple[Case, str]], workers: int, address: str | None
     started = not ray.is_initialized()
     if started:
         if address is None:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": thread_environment()})
         else:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False,
+                     runtime_env={"env_vars": thread_environment()})
     try:
         # Each file an option names goes to the object store once, not with every case.
         paths = {json.loads(c.controller_options)[k] for c, _ in todo for k in FILE_OPTIONS

@@ -171,6 +171,7 @@ def friction_metrics(log: pd.DataFrame, scenario: Scenario, mu_knowledge: str
     error = (log["mu_known"] - log["mu"]).to_numpy()
     return {
         "mu_profile": "constant" if f is None else f.spec(),
+        "mu_design": float(scenario.mu_design),  # the mu the path is sized to (the lowest)
         "mu_end": float(scenario.mu if f is None else f.mu),
         "mu_knowledge": mu_knowledge,
         "mu_known_rmse": float(np.sqrt(np.mean(error**2))) if len(log) else float("nan"),
