@@ -161,8 +161,17 @@ class Scenario:
         return "" if f is None or f.kind == "step" else f" over {f.length_m:g} m"
 
     def with_friction(self, friction: FrictionProfile | None) -> Scenario:
-        """The same task on a road with the friction profile `friction` (None: constant)."""
-        return replace(self, friction=friction)
+        """The same task on a road with the friction profile `friction` (None: constant),
+        its path sized to the lowest mu on the road (`mu_design`). A change that begins or,
+        for a patch or ramp, ends beyond the path's end is refused ("mu-profile: ...")."""
+        task = replace(self, friction=friction)
+        if friction is not None and friction.station_m is not None:
+            length = task.path().length
+            end = friction.station_m + (0.0 if friction.kind == "step" else friction.length_m)
+            require(end < length, "mu-profile",
+                    f"the change ({friction.spec()}) reaches s = {end:g} m, beyond the path's "
+                    f"end at {length:.0f} m (sized to mu {task.mu_design:g})")
+        return task
 
     def with_overrides(self, speed_kmh: float | None = None, mu: float | None = None,
                        severity: float | None = None) -> Scenario:
