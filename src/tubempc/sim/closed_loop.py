@@ -27,7 +27,12 @@ from tubempc.errors import InvalidInputError, NumericalError
 from tubempc.reference.paths import Path
 from tubempc.reference.preview import curvature_preview, tracking_errors
 from tubempc.sim.friction import MuEstimator, MuKnowledge, change_delay, check_knowledge
-from tubempc.sim.metrics import compute_metrics, tube_metrics
+from tubempc.sim.metrics import (
+    compute_metrics,
+    prediction_error,
+    prediction_metrics,
+    tube_metrics,
+)
 from tubempc.sim.plants import Plant, make_plant
 from tubempc.sim.scenarios import Scenario, scenario_duration
 
@@ -149,6 +154,8 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
     metrics = compute_metrics(log, controller.name, scenario, plant.name, constraints,
                               diverged)
     metrics.update(friction_metrics(log, scenario, mu_knowledge))
+    metrics.update(prediction_metrics(prediction_error(
+        log[["e_y", "e_phi", "v_y", "r"]].to_numpy(), plan_array)))
     half_width = None
     if isinstance(controller, HasTube) and len(log):
         tubes = tubes[:len(log)]

@@ -146,3 +146,34 @@ def tube_metrics(log: pd.DataFrame, plans: np.ndarray, tubes: Sequence[Tube], re
         "rate_tightening_i1_frac": float(reference.rate_margin[j1] / du_max),
         "rate_tightening_iN_frac": float(reference.rate_margin[-1] / du_max),
     }
+
+
+PREDICTED_STATES = (("e_y", "m"), ("e_phi", "rad"), ("v_y", "mps"), ("r", "radps"))  # x
+
+
+def prediction_error(x: np.ndarray, plans: np.ndarray) -> np.ndarray:
+    """Open-loop error of each step's plan against what the plant then did: RMSE over the
+    steps k of plans[k, i] - x[k + i], per horizon step i = 1..N_p (rows) and state (columns),
+    (N_p, 4) in the units of x. `x` (T, 4) the measured tracking states, `plans`
+    (T, N_p+1, 4) the predictions (NaN rows: a step without a plan, not counted); a row is
+    NaN where no step has both."""
+    T, n_1, _ = plans.shape
+    out = np.full((n_1 - 1, x.shape[1]), np.nan)
+    for i in range(1, min(n_1, T)):
+        err = plans[:T - i, i] - x[i:]
+        ok = np.isfinite(err).all(axis=1)
+        if ok.any():
+            out[i - 1] = np.sqrt(np.mean(err[ok] ** 2, axis=0))
+    return out
+
+
+def prediction_metrics(curve: np.ndarray) -> dict[str, float]:
+    """`pred_rmse_<state>_i1_<unit>` and `..._iN_<unit>` (N: the plan's horizon) of a
+    `prediction_error` curve; none if no step planned (a controller without a model)."""
+    if not np.isfinite(curve).any():
+        return {}
+    out: dict[str, float] = {}
+    for j, (name, unit) in enumerate(PREDICTED_STATES):
+        out[f"pred_rmse_{name}_i1_{unit}"] = float(curve[0, j])
+        out[f"pred_rmse_{name}_iN_{unit}"] = float(curve[-1, j])
+    return out
