@@ -164,7 +164,11 @@ def test_quick_ablation_end_to_end(quick_reproduction_copy, capsys):
     stages = sorted((out / "stages").iterdir())
     assert main(["reproduce", "--quick", "--ablation", "--out", str(out)]) == 0
     assert sorted((out / "stages").iterdir()) == stages
-    assert json.loads((out / "results.json").read_text())["ablation"] == table
+    again = json.loads((out / "results.json").read_text())
+    assert again["ablation"] == table
+    # dagger_errors was recomputed on every run (issue 33): now a stage of its own, reused
+    assert "ablation-dagger-errors" in again["cached_stages"]
+    assert again["ablation_notes"]["dagger_errors"] == de
 
 
 def test_plant_jacobian_finds_the_term_eq_2a_omits():
