@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -165,3 +166,12 @@ def test_help_gives_the_defaults(command, shown, capsys):
     out = capsys.readouterr().out
     for text in shown:
         assert text in out, (text, out)
+
+
+def test_docs_cli_md_is_the_parsers_help():
+    """docs/cli.md is generated from the parser, so it cannot drift from the flags."""
+    from tubempc.experiments.cli import cli_reference
+
+    committed = (Path(__file__).resolve().parents[2] / "docs" / "cli.md").read_text()
+    assert committed == cli_reference(), ("docs/cli.md is stale; regenerate it (see "
+                                          "tubempc.experiments.cli.cli_reference)")
