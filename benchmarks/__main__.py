@@ -15,8 +15,10 @@ import time
 from collections.abc import Sequence
 from importlib.metadata import version
 
+from benchmarks import load
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import check_output_file, json_writer, write_all_atomic
+from tubempc.processes import configured_threads, set_threads
 
 
 class _Parser(argparse.ArgumentParser):
@@ -29,11 +31,13 @@ def _settings(quick: bool) -> dict[str, object]:
         return {"min_steps": 1, "max_steps_per_episode": 25, "paced_steps": 10,
                 "pace_s": 0.002, "plant_s": 5.0, "closed_loop_repeats": 1,
                 "collect_episodes": 2, "train_rows": 2048, "train_epochs": 1,
-                "sweep_cases": 4}
+                "sweep_cases": 4, "load_grid": {**load.QUICK_GRID, "controllers": ["std"],
+                                                "scenarios": ["dlc-80-0.85"],
+                                                "severity": [0.8]}, "load_warm": False}
     return {"min_steps": 2000, "max_steps_per_episode": None, "paced_steps": 400,
             "pace_s": 0.005, "plant_s": 200.0, "closed_loop_repeats": 3,
             "collect_episodes": 16, "train_rows": 60_961, "train_epochs": 3,
-            "sweep_cases": 360}
+            "sweep_cases": 360, "load_grid": load.QUICK_GRID, "load_warm": True}
 
 
 def run(quick: bool) -> dict[str, object]:
@@ -50,13 +54,17 @@ def run(quick: bool) -> dict[str, object]:
     training = throughput.training(episodes, cfg["train_rows"],  # type: ignore[arg-type]
                                    cfg["train_epochs"])  # type: ignore[arg-type]
     sweep = throughput.sweep(cfg["sweep_cases"])  # type: ignore[arg-type]
-    out.update(plant=plant, collect=collect, training=training, sweep=sweep)
+    loaded = {"step.tube-dnn": load.step(warm=bool(cfg["load_warm"])),
+              "training": load.training(episodes, cfg["train_rows"],  # type: ignore[arg-type]
+                                        cfg["train_epochs"]),  # type: ignore[arg-type]
+              "quick_sweep": load.quick_sweep(grid=cfg["load_grid"])}  # type: ignore[arg-type]
+    out.update(plant=plant, collect=collect, training=training, sweep=sweep, load=loaded)
     out["settings"] = {**cfg, "quick": quick, "wall_s": time.perf_counter() - t0,
                        "machine": f"{platform.processor() or platform.machine()}, "
                                   f"{os.cpu_count()} CPUs, Python {platform.python_version()}",
                        "versions": {p: version(p) for p in
                                     ("tubempc", "numpy", "daqp", "torch", "cvxpy", "osqp",
-                                     "clarabel", "casadi")}}
+                                     "clarabel", "casadi", "comma-deps-acados")}}
     return out
 
 
@@ -87,6 +95,8 @@ def table(r: dict) -> str:
               f"| speedup vs typical (Clarabel), p50 | {r['speedup_vs_typical_clarabel']:.1f}x |",
               f"| overhead vs floor, p50 | {r['overhead_vs_floor']:.2f}x |",
               f"| speedup vs nmpc (CasADi + IPOPT), p50 | {r['speedup_vs_nmpc']:.0f}x |",
+              f"| speedup vs acados-nmpc (acados RTI + HPIPM), p50 | "
+              f"{r['speedup_vs_acados_nmpc']:.1f}x |",
               f"| paper's {PAPER_MEAN_MS} ms mean / our mean | "
               f"{r['speedup_vs_paper_mean']:.0f}x |",
               "", "| throughput | value |", "|---|---|",
@@ -106,6 +116,20 @@ def table(r: dict) -> str:
               f"{r['sweep']['episodes_per_min_ray']:.0f} ({r['sweep']['ray_over_local']:.2f}x; "
               f"{r['sweep']['episodes_per_min_ray_with_start']:.0f} with its "
               f"{r['sweep']['ray_start_s']:.1f}-s start) |",
+              "", "| beside one CPU-bound process | alone | loaded | ratio |", "|---|---|---|---|",
+              f"| tube-dnn step p99 (simulate's JSON) [ms] | "
+              f"{r['load']['step.tube-dnn']['p99_ms_alone']:.3f} | "
+              f"{r['load']['step.tube-dnn']['p99_ms_loaded']:.3f} | "
+              f"{r['load']['step.tube-dnn']['p99_loaded_over_alone']:.2f}x |",
+              f"| training, samples/s | {r['load']['training']['samples_per_s_alone']:.0f} | "
+              f"{r['load']['training']['samples_per_s_loaded']:.0f} | "
+              f"{r['load']['training']['loaded_over_alone']:.2f}x |",
+              f"| quick sweep, local pool [s] | {r['load']['quick_sweep']['local_s_alone']:.1f} "
+              f"| {r['load']['quick_sweep']['local_s_loaded']:.1f} | "
+              f"{r['load']['quick_sweep']['local_loaded_over_alone']:.2f}x |",
+              f"| quick sweep, Ray [s] | {r['load']['quick_sweep']['ray_s_alone']:.1f} | "
+              f"{r['load']['quick_sweep']['ray_s_loaded']:.1f} | local/Ray loaded "
+              f"{r['load']['quick_sweep']['local_over_ray_loaded']:.2f}x |",
               "", "| check | max error | tolerance | ok |", "|---|---|---|---|"]
     lines += [f"| {c['check']} | {c['max_abs_error']:.2e} | {c['tolerance']:.0e} | "
               f"{'yes' if c['ok'] else 'NO'} |" for c in r["checks"]]
@@ -124,6 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InvalidInputError as exc:
         print(f"benchmarks: error: {exc}", file=sys.stderr)
         return 2
+    set_threads(configured_threads())  # one thread unless OMP_NUM_THREADS says otherwise
     try:
         results = run(args.quick)
         print(table(results))

@@ -42,9 +42,10 @@ def _pair(measure: Callable[[], float]) -> tuple[float, float]:
     return alone, loaded
 
 
-def step(controller: str = "tube-dnn") -> dict[str, float]:
+def step(controller: str = "tube-dnn", warm: bool = True) -> dict[str, float]:
     """`tubempc simulate --controller C --scenario dlc-80-0.85 --json F` (its defaults,
-    threads included) alone and loaded: the JSON's step-time p50 and p99 [ms]."""
+    threads included) alone and loaded: the JSON's step-time p50 and p99 [ms]; `warm`: one
+    unmeasured run first (numba's cache, the packaged model's first read)."""
     runs: list[dict[str, float]] = []
 
     def once() -> float:
@@ -56,8 +57,9 @@ def step(controller: str = "tube-dnn") -> dict[str, float]:
             runs.append(json.loads(out.read_text()))
         return float(runs[-1]["step_time_p99_ms"])
 
-    once()  # warm: numba's cache and the packaged model's first read
-    runs.clear()
+    if warm:
+        once()
+        runs.clear()
     alone, loaded = _pair(once)
     return {"p99_ms_alone": alone, "p99_ms_loaded": loaded, "p99_loaded_over_alone":
             loaded / alone, "p50_ms_alone": float(runs[0]["step_time_p50_ms"]),
@@ -73,7 +75,7 @@ def training(episodes: list, rows: int, epochs: int) -> dict[str, float]:
             "loaded_over_alone": loaded / alone}
 
 
-def quick_sweep(workers: int = 2) -> dict[str, float]:
+def quick_sweep(workers: int = 2, grid: dict[str, object] = QUICK_GRID) -> dict[str, float]:
     """The quick grid (12 cases) on the local pool and on a local Ray, alone and loaded:
     wall seconds of each sweep into a fresh store (Ray's start excluded; each backend warmed
     by one unmeasured sweep first, so that no measurement pays for compiling the plant)."""
@@ -81,7 +83,7 @@ def quick_sweep(workers: int = 2) -> dict[str, float]:
 
     from tubempc.experiments.sweep import cases_from_grid, sweep
 
-    cases = cases_from_grid(QUICK_GRID)
+    cases = cases_from_grid(grid)
     out: dict[str, float] = {"cases": float(len(cases)), "workers": float(workers)}
 
     def timed(backend: str) -> float:

@@ -14,6 +14,15 @@ from tubempc.training.network import build_mlp, train_residual_model
 from tubempc.vehicle import NominalSettings, VehicleParams
 
 
+@pytest.fixture(autouse=True, scope="session")
+def private_cache(tmp_path_factory):
+    """Generated solvers (acados-nmpc) go to a folder of the session, never ~/.cache."""
+    patch = pytest.MonkeyPatch()
+    patch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
+    yield
+    patch.undo()
+
+
 def synthetic_data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """xi (n, 7) on vehicle-like scales and a smooth nonlinear w (n, 4) on per-step scales."""
     rng = np.random.default_rng(seed)

@@ -46,6 +46,13 @@ def test_quick_benchmark_checks_pass_and_json_is_complete(tmp_path):
     assert set(r["step"]) == set(controller_names())
     assert all(_positive(s["p50_us"]) and _positive(s["p99_us"]) for s in r["step"].values())
     assert _positive(r["speedup_vs_nmpc"])
+    assert _positive(r["speedup_vs_acados_nmpc"])
+    load = r["load"]  # alone and beside a CPU-bound process, in the same run
+    assert all(_positive(load["step.tube-dnn"][k]) for k in ("p99_ms_alone", "p99_ms_loaded"))
+    assert all(_positive(load["training"][k]) for k in ("samples_per_s_alone",
+                                                        "samples_per_s_loaded"))
+    assert all(_positive(load["quick_sweep"][f"{b}_s_{w}"]) for b in ("local", "ray")
+               for w in ("alone", "loaded"))
     # the interior-point peer solves every step; the ADMM peer's failures (its iteration limit
     # on corridor-exhausted steps) are reported in the table, not asserted
     assert r["typical_clarabel"]["failures"] == 0 and r["typical"]["failures"] >= 0

@@ -1,5 +1,6 @@
 """Control: the condensed MPC QP, its solver adapter, and the controllers behind one interface."""
 
+from tubempc.control.acados_nmpc import AcadosNMPC, make_acados_nmpc
 from tubempc.control.condensed import CondensedQP, MPCSolution, build_condensed_qp
 from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.geometric import PurePursuit, Stanley, make_pure_pursuit, make_stanley
@@ -60,6 +61,8 @@ register_controller("preview-lqr", make_preview_lqr, "peer: gain-scheduled LQR w
                     "curvature preview, unconstrained (Tomizuka 1976)")
 register_controller("nmpc", make_nmpc, "peer: nonlinear MPC, Magic Formula single-track "
                     "model with actuator, IPOPT (extra 'nmpc')")
+register_controller("acados-nmpc", make_acados_nmpc, "peer: the nmpc problem by acados' "
+                    "real-time iteration, HPIPM, generated code cached (extra 'acados')")
 
 __all__ = [
     "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback",
@@ -68,8 +71,33 @@ __all__ = [
     "QPResult", "QPStatus", "StdMPC", "Tube", "TubeDNNConfig", "TubeDNNMPC", "TubeMPC",
     "TubeMPCConfig", "build_condensed_qp", "build_tube", "controller_names", "lifted_matrices",
     "make_controller", "make_tube_dnn", "make_tube_mpc", "register_controller", "solve_qp",
-    "controller_summary", "register_preset", "NMPC", "PreviewLQR", "PurePursuit", "Stanley",
+    "controller_summary", "register_preset", "NMPC", "AcadosNMPC", "PreviewLQR", "PurePursuit",
+    "Stanley",
     "PEERS",
 ]
 
-PEERS = ("pure-pursuit", "stanley", "preview-lqr", "nmpc")  # the peers of the reproduce report
+# the peers of the reproduce report
+PEERS = ("pure-pursuit", "stanley", "preview-lqr", "nmpc", "acados-nmpc")
+# The tube designs of issue 30 (docs/method.md, "A tube that follows the plan and fits"); the
+# "+uncut" presets pin the designs before it (exhausted bounds met with slack or floored).
+register_preset("tube+uncut", "tube", "Tube-MPC, global box, tightening not cut to fit",
+                operating_point=False, follow_plan=False, fit_share=None)
+register_preset("tube-dnn+uncut", "tube-dnn", "Tube-DNN-MPC, one box by utilisation for the "
+                "horizon, tightening not cut to fit", operating_point=True, follow_plan=False,
+                friction_bands=False, fit_share=None)
+register_preset("tube+fit", "tube", "Tube-MPC, global box, tightening cut to fit half the room",
+                fit_share=0.5)
+register_preset("tube+plan-fit", "tube", "Tube-MPC, box per horizon step from the plan's "
+                "operating point, cut to fit", operating_point=True, follow_plan=True,
+                fit_share=0.5)
+register_preset("tube+plan-friction-fit", "tube", "Tube-MPC, box per horizon step by "
+                "utilisation and friction, cut to fit", operating_point=True, follow_plan=True,
+                friction_bands=True, fit_share=0.5)
+register_preset("tube-dnn+fit", "tube-dnn", "Tube-DNN-MPC, global box, tightening cut to fit",
+                operating_point=False, fit_share=0.5)
+register_preset("tube-dnn+plan-fit", "tube-dnn", "Tube-DNN-MPC, box per horizon step from the "
+                "plan's operating point, cut to fit", operating_point=True, follow_plan=True,
+                fit_share=0.5)
+register_preset("tube-dnn+plan-friction-fit", "tube-dnn", "Tube-DNN-MPC, box per horizon step "
+                "by utilisation and friction, cut to fit", operating_point=True,
+                follow_plan=True, friction_bands=True, fit_share=0.5)

@@ -101,7 +101,7 @@ def single_track_rhs(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre
                       (u - delta) / p.steer_tau)
 
 
-def _rk4(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre: Any, p: VehicleParams,
+def rk4_step(ca: Any, z: Any, u: Any, v_x: Any, mu: Any, rho: Any, L_pre: Any, p: VehicleParams,
          h: float) -> Any:
     """One classical Runge-Kutta step of length h [s] of `single_track_rhs`, u and rho held."""
     k1 = single_track_rhs(ca, z, u, v_x, mu, rho, L_pre, p)
@@ -160,7 +160,7 @@ class NMPC:
         for i in range(N):
             z = Z[:, i]
             for _ in range(SUBSTEPS):  # RK4, u and rho held
-                z = _rk4(ca, z, U[i], v_x, mu, rho[i], L_pre, p, h)
+                z = rk4_step(ca, z, U[i], v_x, mu, rho[i], L_pre, p, h)
             g.append(Z[:, i + 1] - z)
             lbg += [0.0] * N_Z
             ubg += [0.0] * N_Z

@@ -2,7 +2,8 @@
 
 `python -m tubempc.experiments.tuning preview` prints the preview-time sweep of docs/method.md,
 `python -m tubempc.experiments.tuning tube` the sweep that chose the tube's statistic and LQR,
-`python -m tubempc.experiments.tuning peers` the peers' gain grids and their choice,
+`python -m tubempc.experiments.tuning peers [PEER ...]` the peers' gain grids and their choice
+(every peer, or those named),
 `python -m tubempc.experiments.tuning features DATA.npz OUTDIR [PAPER_MODEL]` trains the
 `mismatch` feature set (and the paper's, unless its model is given) and applies the rule of
 docs/method.md ("Features that explain the mismatch"),
@@ -121,6 +122,7 @@ PEER_GRIDS: dict[str, list[dict[str, object]]] = {
         (0.5, 1.0, 2.0, 4.0, 8.0, 16.0), (0.0, 0.05, 0.15), (True, False))],
     "preview-lqr": [{"r_scale": r} for r in (1.0, 0.3, 0.1, 0.03, 0.01, 0.003, 0.001)],
     "nmpc": [{"r_scale": r} for r in (1.0, 0.1, 0.01)],
+    "acados-nmpc": [{"r_scale": r} for r in (1.0, 0.1, 0.01)],  # nmpc's grid: the same problem
 }
 
 
@@ -151,8 +153,8 @@ def choose_peer(rows: Sequence[dict[str, object]], peer: str) -> dict[str, objec
                key=lambda r: (int(r["diverged"]), float(r["mean_worse_rmse_m"])))  # type: ignore[call-overload]
 
 
-def _print_peers() -> None:
-    rows = peer_sweep()
+def _print_peers(peers: Sequence[str]) -> None:
+    rows = peer_sweep(tuple(peers) or tuple(PEER_GRIDS))
     print("| peer | options | diverged | mean max(preview, CG) [cm] | RMSE e_y [cm] "
           "| RMSE e_y CG [cm] | violation steps |")
     print("|---|---|---|---|---|---|---|")
@@ -161,7 +163,7 @@ def _print_peers() -> None:
               f"| {100 * float(r['mean_worse_rmse_m']):.2f} "  # type: ignore[arg-type]
               f"| {100 * float(r['rmse_e_y_m']):.2f} "  # type: ignore[arg-type]
               f"| {100 * float(r['rmse_e_y_cg_m']):.2f} | {r['violation_steps']} |")  # type: ignore[arg-type]
-    for peer in PEER_GRIDS:
+    for peer in dict.fromkeys(str(r["peer"]) for r in rows):
         print(f"chosen for {peer}: {choose_peer(rows, peer)['options']}")
 
 
@@ -459,7 +461,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args[0] == "operating-point":
         _print_operating_point(args[1:])
         return
-    {"preview": _print_preview, "tube": _print_tube, "peers": _print_peers,
+    if args[0] == "peers":
+        _print_peers(args[1:])
+        return
+    {"preview": _print_preview, "tube": _print_tube,
      "friction": _print_friction, "nominal": _print_nominal}[args[0]]()
 
 
