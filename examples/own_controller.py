@@ -13,7 +13,8 @@ from tubempc.control import Command, Observation
 from tubempc.control.lqr import dlqr
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import get_scenario
-from tubempc.vehicle import NominalSettings, VehicleParams
+from tubempc.vehicle import VehicleParams
+from tubempc.vehicle.nominal import NominalSettings
 
 
 class PreviewLQR:
@@ -22,8 +23,10 @@ class PreviewLQR:
     name = "preview-lqr-example"
     horizon = 1  # it reads the curvature at the preview point only
 
-    def __init__(self, Q: tuple[float, ...] = (1.0, 1.0, 0.01, 0.01), R: float = 100.0) -> None:
-        self.nominal, self.params = NominalSettings(), VehicleParams()
+    def __init__(self, Q: tuple[float, ...] = (1.0, 1.0, 0.01, 0.01), R: float = 100.0,
+                 params: VehicleParams = VehicleParams(),  # the car `--vehicle` names
+                 nominal: NominalSettings = NominalSettings()) -> None:
+        self.nominal, self.params = nominal, params
         self.Q, self.R, self._cache = np.diag(Q), np.array([[R]]), {}
 
     def reset(self) -> None:

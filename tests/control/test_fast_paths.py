@@ -103,7 +103,7 @@ def test_cached_bounds_equal_the_plain_ones(name):
 def test_cached_bounds_keep_the_floor_and_the_exhausted_corridor():
     big = bound_from_samples("W_phys", np.tile([0.2, 0.0084, 0.55, 0.29], (5, 1)),
                              NominalSettings(), VehicleParams(), {"test": True})
-    ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max"))
+    ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max", fit_share=None))  # uncut
     obs = Observation(np.zeros(4), 22.2, 0.85, np.zeros(10), 0.0, 0.0)
     point = ctrl.point_at(22.2)
     fast, plain = ctrl.bounds(obs, point), ctrl.tightened_bounds(obs, point.tube)

@@ -137,7 +137,7 @@ def _bound(w_row, nominal=NominalSettings(), params=VehicleParams()):
 
 
 def test_tightened_bounds_subtract_the_margins():
-    ctrl = make_controller("tube")
+    ctrl = make_controller("tube+uncut")  # the margins whole (the default cuts them to fit)
     obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0, 0.0)
     tube = ctrl.tube_at(V)
     b = ctrl.tightened_bounds(obs, tube)
@@ -153,7 +153,7 @@ def test_tightened_bounds_subtract_the_margins():
 
 def test_a_huge_bound_floors_the_input_authority_and_says_so():
     big = _bound([0.2, 0.0084, 0.55, 0.29])  # the scratch prototype's componentwise max
-    ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max"))
+    ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max", fit_share=None))  # uncut
     obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0, 0.0)
     b = ctrl.tightened_bounds(obs, ctrl.tube_at(V))
     u_hi, y_hi, du, floored = b.u_hi, b.y_hi, b.du_max, b.floored
@@ -316,7 +316,8 @@ def test_operating_point_boxes_round_trip_and_pick_the_bin(tmp_path):
     for x, y in zip(again.operating_point.w_bar, op.w_bar, strict=True):
         np.testing.assert_array_equal(x["q95"], y["q95"])
     # the controller plans with the tube of the bin of max(|v r|, v^2 max|rho|) / (mu g)
-    ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), operating_point=True)
+    ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), operating_point=True,
+                           fit_share=None)  # the margins uncut
     obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, 0.5, np.full(10, 0.001), 0.0, 0.0)
     expected = op.bin_of(max(25.0 * 0.1, 25.0**2 * 0.001) / (0.5 * 9.81), 0.5)
     assert expected == 2
@@ -373,7 +374,7 @@ def test_boxes_by_utilisation_and_friction_are_each_cells_joint_box_and_the_cont
     for x, y in zip(again.by_friction.w_bar, fb.w_bar, strict=True):
         np.testing.assert_array_equal(x["q95"], y["q95"])
     ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), operating_point=True,
-                           friction_bands=True)
+                           friction_bands=True, fit_share=None)
     model = nominal_model(25.0)
     for mu_known in (0.3, 0.85):
         obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, mu_known, np.zeros(10), 0.0, 0.0)

@@ -249,16 +249,19 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
                            nominal=NominalSettings()).name == "tube-dnn-paper"
 
 
-def test_tube_dnn_plans_with_the_operating_point_tube_by_default():
-    """The tuning rule's choice (docs/method.md): tube-dnn takes W_err's box of the step's
-    utilisation bin |v_x r| / (mu g), the paper's controller the global box (the packaged
-    model, whose bins hold enough samples to differ)."""
+def test_tube_dnn_plans_with_the_operating_point_tube_as_an_option():
+    """With `operating_point` (the default until the tube that fits, docs/method.md) tube-dnn
+    takes W_err's box of the step's utilisation bin |v_x r| / (mu g), the paper's controller
+    the global box (the packaged model, whose bins hold enough samples to differ); the
+    default now is the paper's global box cut to fit, the paper's controller uncut."""
     from tubempc.control.mpc import CONSTRAINED_STATES
     from tubempc.control.tube import build_tube
 
-    dnn, paper = make_controller("tube-dnn"), make_controller("tube-dnn-paper")
-    assert dnn.config.operating_point and not paper.config.operating_point
-    assert not dnn.config.friction_bands  # the rule of this round kept the bins by utilisation
+    default, paper = make_controller("tube-dnn"), make_controller("tube-dnn-paper")
+    assert not default.config.operating_point and default.config.fit_share == 0.5
+    assert paper.config.fit_share is None and not paper.config.operating_point
+    dnn = make_controller("tube-dnn", operating_point=True, fit_share=None)
+    assert not dnn.config.friction_bands
     cfg, v_x, mu = dnn.config, 22.0, 0.85
     model = cfg.nominal.model(v_x, cfg.params)
 

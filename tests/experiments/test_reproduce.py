@@ -93,6 +93,13 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
     section = report.split("## Friction that changes under the car")[1].split("\n## ")[0]
     assert "| tube-dnn |" in section and ("found in" in section or "never found" in section)
     assert load_config(quick_run / "config.toml") == quick_config()
+    # calibration: on the built-in plant the paper's car is used, and the rule ran and says why
+    cal = doc["calibration"]
+    assert cal["used"] == "table1" and cal["preview_kinematics"] == "paper"
+    assert cal["identified"]["C_f"]["value"] == pytest.approx(-5.0e4, rel=0.1)
+    assert cal["plant_true"]["C_f"] == -5.0e4
+    assert cal["choice"]["preview_kinematics"] == "paper" and cal["choice"]["reason"]
+    assert "## Calibration" in report and (quick_run / "calibration.png").stat().st_size > 0
 
 
 def test_second_run_reuses_every_stage(quick_reproduction_copy, caplog):
@@ -103,8 +110,8 @@ def test_second_run_reuses_every_stage(quick_reproduction_copy, caplog):
     with caplog.at_level(logging.INFO):
         assert main(["reproduce", "--quick", "--out", str(quick_reproduction_copy)]) == 0
     doc = json.loads((quick_reproduction_copy / "results.json").read_text())
-    assert set(doc["cached_stages"]) == {"collect", "bound", "train", "simulate", "severity",
-                                         "friction"}
+    assert set(doc["cached_stages"]) == {"calibrate", "collect", "bound", "train", "simulate",
+                                         "severity", "friction"}
     lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("stage train:")]
     assert lines and all("up to date (reused; it took" in m and "when computed" in m
                          for m in lines)

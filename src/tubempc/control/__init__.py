@@ -86,18 +86,35 @@ register_preset("tube-dnn+uncut", "tube-dnn", "Tube-DNN-MPC, one box by utilisat
                 "horizon, tightening not cut to fit", operating_point=True, follow_plan=False,
                 friction_bands=False, fit_share=None)
 register_preset("tube+fit", "tube", "Tube-MPC, global box, tightening cut to fit half the room",
-                fit_share=0.5)
+                fit_share=0.5,
+                fit_path_room=True)
 register_preset("tube+plan-fit", "tube", "Tube-MPC, box per horizon step from the plan's "
                 "operating point, cut to fit", operating_point=True, follow_plan=True,
-                fit_share=0.5)
+                fit_share=0.5,
+                fit_path_room=True)
 register_preset("tube+plan-friction-fit", "tube", "Tube-MPC, box per horizon step by "
                 "utilisation and friction, cut to fit", operating_point=True, follow_plan=True,
-                friction_bands=True, fit_share=0.5)
+                friction_bands=True, fit_share=0.5,
+                fit_path_room=True)
 register_preset("tube-dnn+fit", "tube-dnn", "Tube-DNN-MPC, global box, tightening cut to fit",
-                operating_point=False, fit_share=0.5)
+                operating_point=False, fit_share=0.5,
+                fit_path_room=True)
 register_preset("tube-dnn+plan-fit", "tube-dnn", "Tube-DNN-MPC, box per horizon step from the "
                 "plan's operating point, cut to fit", operating_point=True, follow_plan=True,
-                fit_share=0.5)
+                fit_share=0.5,
+                fit_path_room=True)
 register_preset("tube-dnn+plan-friction-fit", "tube-dnn", "Tube-DNN-MPC, box per horizon step "
                 "by utilisation and friction, cut to fit", operating_point=True,
-                follow_plan=True, friction_bands=True, fit_share=0.5)
+                follow_plan=True, friction_bands=True, fit_share=0.5,
+                fit_path_room=True)
+register_preset("tube+fit-bound", "tube", "Tube-MPC, global box, cut to fit half of each whole "
+                "bound", operating_point=False, fit_share=0.5, fit_path_room=False)
+register_preset("tube+plan-fit-bound", "tube", "Tube-MPC, box per horizon step, cut to fit "
+                "half of each whole bound", operating_point=True, follow_plan=True,
+                fit_share=0.5, fit_path_room=False)
+register_preset("tube-dnn+fit-bound", "tube-dnn", "Tube-DNN-MPC, global box, cut to fit half "
+                "of each whole bound", operating_point=False, fit_share=0.5,
+                fit_path_room=False)
+register_preset("tube-dnn+plan-fit-bound", "tube-dnn", "Tube-DNN-MPC, box per horizon step, "
+                "cut to fit half of each whole bound", operating_point=True, follow_plan=True,
+                fit_share=0.5, fit_path_room=False)

@@ -33,6 +33,7 @@ import numpy as np
 
 from tubempc.errors import InvalidInputError, require
 from tubempc.learning.inference import ResidualModel
+from tubempc.vehicle.calibration import car_label
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import GRAVITY, VehicleParams
 
@@ -195,8 +196,10 @@ class DisturbanceBound:
                 raise InvalidInputError(f"{self.source}: measured for {key} = {theirs!r}, "
                                         f"but the controller uses {ours!r}")
         if params.fingerprint() != self.params_fingerprint:
-            raise InvalidInputError(f"{self.source}: measured for other vehicle parameters "
-                                    "(fingerprint differs)")
+            raise InvalidInputError(f"{self.source}: measured for other vehicle parameters: "
+                                    f"{car_label(self.params_fingerprint)}, the controller "
+                                    f"predicts with {car_label(params.fingerprint())} "
+                                    "(measure it with 'tubempc bound --vehicle')")
 
 
 def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,

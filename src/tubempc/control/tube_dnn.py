@@ -20,7 +20,7 @@ import numpy as np
 from tubempc.control.bound import w_err_of
 from tubempc.control.condensed import MPCSolution
 from tubempc.control.constraint_rows import QPBounds
-from tubempc.control.interface import Command, Fallback, Observation
+from tubempc.control.interface import Command, Fallback, Observation, refuse_fixed
 from tubempc.control.ltv import solve_ltv
 from tubempc.control.mpc import SpeedPoint, check_observation
 from tubempc.control.qp import QPStatus
@@ -51,10 +51,10 @@ class TubeDNNConfig(TubeMPCConfig):
 
     model: ResidualModel
     alpha: float  # [-] Eq. (9); must be the one W_err was estimated with
-    # The tube of W_err's box at the step's operating point, not the global box: the default
-    # since the tuning rule chose it (docs/method.md, "The operating-point tube"); the paper's
-    # global box is `tube-dnn-paper`, or `operating_point = False`.
-    operating_point: bool = True
+    # The global box of W_err cut to fit (`fit_share`, as the Tube-MPC's): the default since
+    # the rule of docs/method.md ("A tube that follows the plan and fits", round 2) chose it
+    # over the boxes by utilisation (`operating_point = True`, the default before).
+    operating_point: bool = False
     # Beyond the paper (off by default; docs/method.md): re-evaluate the network along each new
     # plan and re-solve, up to `iterations` solves per step, until the planned inputs move less
     # than `tolerance` [rad]. (Planning with the network's Jacobian is `LinearisedTubeDNNMPC`.)
@@ -245,6 +245,7 @@ def make_tube_dnn_ltv(model_file: str | Path | None = None, alpha: float | None 
 
 def _config(model_file: str | Path | None, alpha: float | None,
             options: dict[str, object]) -> TubeDNNConfig:
+    refuse_fixed(options, "model_file", "model", "bound")
     path = (default_model_path() if model_file is None
             else Path(check_path(model_file, "model_file")))
     # The settings the model must match (unknown option names are refused by from_options).
@@ -262,7 +263,8 @@ def _config(model_file: str | Path | None, alpha: float | None,
 
 
 BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward", "nominal_state",
-                    "mu_margin_sigmas", "operating_point", "friction_bands")
+                    "mu_margin_sigmas", "operating_point", "friction_bands", "follow_plan",
+                    "fit_share")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):
@@ -284,7 +286,7 @@ def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | Non
     require(isinstance(nominal, NominalSettings) and nominal.preview_kinematics == "paper",
             "nominal", "the paper's Tube-DNN-MPC uses the paper's preview kinematics")
     config = _config(model_file, alpha, {**options, "iterations": 1, "feedforward": False,
-                                         "operating_point": False})
+                                         "operating_point": False, "fit_share": None})
     require(config.model.info.config.features == "paper", "model_file",
             "the paper's Tube-DNN-MPC takes a model of the paper's features (Eq. 7)")
     return PaperTubeDNNMPC(config)

@@ -21,6 +21,19 @@ the previewed path's demand), for the whole horizon: narrow far from the limit, 
 With `friction_bands` as well, the bin of that utilisation within the band of the mu the
 controller knows (the boxes by utilisation and friction): on low friction the same utilisation
 holds a smaller mismatch. One tube per speed and bin, built on first use (or by `prepare`).
+
+Two designs beyond that (docs/method.md, "A tube that follows the plan and fits"):
+`follow_plan = True` (with `operating_point`) takes the box of horizon step i from the operating
+point the plan predicts at i: utilisation max(|v_x r_i|, v_x^2 |rho_i|) / (mu g), r_0 measured,
+r_i (i >= 1) from the previous plan shifted to now (held past its end), rho_i previewed, mu as
+the controller knows it; the margins of that box sequence are one product with the speed's
+`TubeMaps`. `fit_share = s` holds each bound's tightening, from the first horizon step where it
+would take more than s of the room the path leaves in the bound (the corridor whole, the
+yaw-rate bound less v_x |rho_i|, or whole with `fit_path_room = False`, the steering and
+increment bounds whole), at the margin of the
+step before (`control.tube.cut_to_fit`: the tightened set of the last step that fits is the
+terminal condition of the rest), so no bound is exhausted or floored; the steps that hold one
+are counted (`tube_held_steps`).
 """
 
 from __future__ import annotations
@@ -28,6 +41,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,7 +63,7 @@ from tubempc.control.mpc import (
     check_observation,
 )
 from tubempc.control.qp import QPStatus
-from tubempc.control.tube import LQRWeights, Tube, build_tube
+from tubempc.control.tube import LQRWeights, Tube, TubeMaps, build_tube, cut_to_fit, tube_of
 from tubempc.errors import check_path, require
 from tubempc.vehicle.params import GRAVITY
 from tubempc.vehicle.speed_grid import grid_key
@@ -71,6 +85,16 @@ class TubeMPCConfig(MPCConfig):
     operating_point: bool = False  # the tube of the bound's box at the step's operating point
     # (its utilisation bin, `control.bound.OperatingPointBins`; module doc), not the global box
     friction_bands: bool = False  # with operating_point: the bins by utilisation and friction
+    follow_plan: bool = False  # with operating_point: the box of horizon step i is that of the
+    # operating point the plan predicts at i (module doc), not one bin for the whole horizon
+    # (without operating_point the global box is every step's: nothing to follow)
+    # [-] each bound's tightening is held from the first horizon step where it would exceed
+    # this share of the bound's room (`cut_to_fit`); None: an exhausted state bound becomes 0
+    # and an input bound is held at `min_authority`. 0.5 with the whole bound as the room:
+    # chosen by the rule of docs/method.md ("A tube that follows the plan and fits", round 2)
+    fit_share: float | None = 0.5
+    fit_path_room: bool = False  # with fit_share: the yaw-rate room is the bound less the
+    # path's steady yaw rate v_x |rho_i| (True) or the whole bound (False)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -90,13 +114,42 @@ class TubeMPCConfig(MPCConfig):
                 f"must be true or false, got {self.friction_bands!r}")
         require(self.operating_point or not self.friction_bands, "friction_bands",
                 "needs operating_point = true")
+        require(isinstance(self.follow_plan, bool), "follow_plan",
+                f"must be true or false, got {self.follow_plan!r}")
+        require(isinstance(self.fit_path_room, bool), "fit_path_room",
+                f"must be true or false, got {self.fit_path_room!r}")
+        require(self.nominal_state == "measured" or not self.follows_plan, "follow_plan",
+                "plans from the measurement only (nominal_state = 'measured')")
+        require(self.fit_share is None or (isinstance(self.fit_share, int | float)
+                                           and 0.0 < self.fit_share <= 1.0 - self.min_authority),
+                "fit_share", f"must be None or lie in (0, 1 - min_authority], got "
+                f"{self.fit_share!r}")
         if self.operating_point:
             self.bound.bins(self.friction_bands)  # refuses a bound that holds none
         self.bound.check_settings(self.nominal, self.params)
 
+    @property
+    def follows_plan(self) -> bool:
+        """Whether the boxes change along the horizon: `follow_plan` with the boxes by
+        operating point (the global box is that of every operating point)."""
+        return self.operating_point and self.follow_plan
+
     def w_bar(self) -> np.ndarray:
         """The boxes of the horizon steps i = 0..N_p-1, (N_p, 4)."""
         return self.bound.horizon(self.statistic, self.weights.N_p)
+
+
+class StepTube(NamedTuple):
+    """The tube one step planned with, when it depends on more than the speed point."""
+
+    obs: Observation  # the step's observation (identity: the step it belongs to)
+    w_bar: np.ndarray | None  # (N_p, 4) the step's boxes (None: the speed point's)
+    bins: tuple[int, ...]  # their operating-point bins per horizon step (() with w_bar None)
+    state_margin: np.ndarray  # (N_p, n_c) applied (after `cut_to_fit`)
+    input_margin: np.ndarray  # (N_c,) [rad] applied
+    rate_margin: np.ndarray  # (N_c,) [rad] applied
+    held_from: tuple[int, ...]  # per bound (e_y, r, steering, rate), `Tube.held_from`
+    bounds: QPBounds
 
 
 class TubeMPC(CondensedMPC):
@@ -111,11 +164,22 @@ class TubeMPC(CondensedMPC):
         self._w_bar = config.w_bar()
         self._nominal_next: tuple[np.ndarray, float] | None = None  # x_bar_k+1|k, u_bar_k
         self._op_points: dict[tuple[int, int], SpeedPoint] = {}  # (speed key, bin) -> point
+        self._maps: dict[int, TubeMaps] = {}  # speed key -> margins of any box sequence
+        self._sets: dict[tuple[int, tuple[int, ...]], Tube] = {}  # (speed key, bins) -> tube
+        self._step_tube: StepTube | None = None
+        self._per_step = config.follows_plan or config.fit_share is not None
+        if config.follows_plan:  # every bin's boxes of the horizon steps, (n_bins, N_p, 4)
+            bins = config.bound.bins(config.friction_bands)
+            self._bin_edges = (np.asarray(bins.edges), np.asarray(bins.friction_edges))
+            self._boxes = np.stack([config.bound.horizon(
+                config.statistic, config.weights.N_p, b, config.friction_bands)
+                for b in range(len(bins.w_bar))])
 
     def reset(self) -> None:
         """Forget the plan and the propagated nominal state."""
         super().reset()
         self._nominal_next = None
+        self._step_tube = None
 
     def tube_at(self, v_x: float) -> Tube:
         """The tube of the global box at `v_x` rounded to the speed grid (cached with the
@@ -123,14 +187,102 @@ class TubeMPC(CondensedMPC):
         return self.point_at(v_x).tube  # type: ignore[return-value]  # never None here
 
     def tube_for(self, obs: Observation) -> Tube:
-        """The tube the step at `obs` plans with (`point_for`)."""
-        return self.point_for(obs).tube  # type: ignore[return-value]  # never None here
+        """The tube the step at `obs` plans with (`point_for`; with `follow_plan` or
+        `fit_share`, the one of that step: its boxes' sets and the margins it applied)."""
+        point = self.point_for(obs)
+        tube: Tube = point.tube  # type: ignore[assignment]  # never None here
+        if not self._per_step:
+            return tube
+        st = self._step_tube
+        if st is None or st.obs is not obs:
+            st = self._fitted(obs, point)
+        if st.w_bar is not None:  # the sets of that bin sequence (cached: exact membership
+            key = (grid_key(obs.v_x, self.config.speed_grid), st.bins)  # caches facets)
+            cached = self._sets.get(key)
+            if cached is None:
+                cached = self._sets[key] = tube_of(tube.K, tube.A_K, st.w_bar,
+                                                   self.config.weights.N_c, CONSTRAINED_STATES)
+            tube = cached
+        return replace(tube, state_margin=st.state_margin, input_margin=st.input_margin,
+                       rate_margin=st.rate_margin, held_from=st.held_from)
+
+    def plan_boxes(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """`follow_plan`'s boxes (N_p, 4) and bins (N_p,): at horizon step i the bin of
+        utilisation max(|v_x r_i|, v_x^2 |rho_i|) / (mu g), r_0 measured, r_i from the
+        previous plan shifted to now (its last value held past its end; r_0 without a plan),
+        within the friction band of mu with `friction_bands`."""
+        N_p = self.config.weights.N_p
+        r = np.full(N_p, float(obs.x[3]))
+        if self._plan is not None:
+            ahead = self._plan.x_pred[self._plan_age + 2:, 3]  # r_1, r_2, ... of that plan
+            n = min(ahead.size, N_p - 1)
+            if n:
+                r[1:1 + n] = ahead[:n]
+                r[1 + n:] = ahead[n - 1]
+        mu, v = max(obs.mu, MU_FLOOR), obs.v_x
+        u = np.maximum(np.abs(v * r), v * v * np.abs(obs.rho)) / (mu * GRAVITY)
+        edges, f_edges = self._bin_edges
+        band = int(np.searchsorted(f_edges, mu, side="right"))
+        b = band * (edges.size + 1) + np.searchsorted(edges, u, side="right")
+        return self._boxes[b, np.arange(N_p)], b
+
+    def bounds(self, obs: Observation, point: SpeedPoint) -> QPBounds:
+        """`CondensedMPC.bounds`; with `follow_plan` or `fit_share` those of the step's own
+        tube (`_fitted`)."""
+        if not self._per_step:
+            return super().bounds(obs, point)
+        self._step_tube = self._fitted(obs, point)
+        return self._step_tube.bounds
+
+    def _fitted(self, obs: Observation, point: SpeedPoint) -> StepTube:
+        """The step's margins (of `plan_boxes` with `follow_plan`, else the point's tube),
+        cut to fit with `fit_share`, and the bounds they leave."""
+        c, tube = self.config, point.tube
+        w, bins = None, ()
+        if c.follows_plan:
+            w, b = self.plan_boxes(obs)
+            bins = tuple(b.tolist())
+            s_m, u_m, r_m = self._maps_at(grid_key(obs.v_x, c.speed_grid), tube).margins(w)
+        else:
+            s_m, u_m, r_m = tube.state_margin, tube.input_margin, tube.rate_margin  # type: ignore[union-attr]
+        corridor = c.constraints.corridor
+        yaw = c.constraints.yaw_rate_bound(c.bounded_mu(obs), obs.v_x)
+        u_max, du_max = self.params.delta_max, self.params.delta_rate_max * self.nominal.Ts
+        held: tuple[int, ...] = ()
+        if c.fit_share is not None:  # one cut of the four bounds [e_y, r, u, du] (N_p, 4)
+            N_p, N_c = s_m.shape[0], u_m.size
+            m = np.zeros((N_p, 4))  # inputs past N_c: zero margins, never cut
+            m[:, :2], m[:N_c, 2], m[:N_c, 3] = s_m, u_m, r_m
+            room = np.empty((N_p, 4))
+            room[:] = (corridor, yaw, u_max, du_max)
+            if c.fit_path_room:  # the room the path leaves: its steady yaw rate v_x |rho_i|
+                room[:, 1] = np.maximum(yaw - obs.v_x * np.abs(obs.rho), 0.0)
+            m, first = cut_to_fit(m, room, c.fit_share)
+            s_m, u_m, r_m = m[:, :2], m[:N_c, 2], m[:N_c, 3]
+            held = (int(first[0]), int(first[1]), min(int(first[2]), N_c),
+                    min(int(first[3]), N_c))
+        y_hi = np.maximum(np.array((corridor, yaw)) - s_m, 0.0)
+        floor = c.min_authority
+        u_t, du_t = u_max - u_m, du_max - r_m
+        floored = bool((u_t < floor * u_max).any() or (du_t < floor * du_max).any())
+        u_t, du_t = np.maximum(u_t, floor * u_max), np.maximum(du_t, floor * du_max)
+        return StepTube(obs, w, bins, s_m, u_m, r_m, held,
+                        QPBounds(-u_t, u_t, -y_hi, y_hi, du_t, floored))
+
+    def _maps_at(self, key: int, tube: Tube | None) -> TubeMaps:
+        maps = self._maps.get(key)
+        if maps is None:
+            assert tube is not None  # a tube controller's points all have one
+            maps = self._maps[key] = TubeMaps.of(tube.K, tube.A_K, self.config.weights.N_p,
+                                                  self.config.weights.N_c, CONSTRAINED_STATES)
+        return maps
 
     def point_for(self, obs: Observation) -> SpeedPoint:
-        """The speed point of `obs.v_x` and, with `operating_point`, of the bin of utilisation
+        """The speed point of `obs.v_x` and, with `operating_point` (not `follow_plan`, whose
+        boxes are per step: `plan_boxes`), of the bin of utilisation
         max(|v_x r|, v_x^2 max_j |rho_j|) / (mu g) (now and along the previewed path) and,
         with `friction_bands`, of mu."""
-        if not self.config.operating_point:
+        if not self.config.operating_point or self.config.follows_plan:
             return self.point_at(obs.v_x)
         mu = max(obs.mu, MU_FLOOR)
         demand = max(abs(obs.v_x * float(obs.x[3])),
@@ -145,8 +297,11 @@ class TubeMPC(CondensedMPC):
     def prepare(self, v_lo: float, v_hi: float) -> None:
         """`CondensedMPC.prepare`, and with `operating_point` the points of every bin."""
         super().prepare(v_lo, v_hi)
-        if self.config.operating_point:
-            grid = self.config.speed_grid
+        grid = self.config.speed_grid
+        if self.config.follows_plan:
+            for key in range(grid_key(v_lo, grid), grid_key(v_hi, grid) + 1):
+                self._maps_at(key, self._point(key).tube)
+        elif self.config.operating_point:
             n_bins = len(self.config.bound.bins(self.config.friction_bands).w_bar)
             for key in range(grid_key(v_lo, grid), grid_key(v_hi, grid) + 1):
                 for b in range(n_bins):
@@ -188,10 +343,26 @@ class TubeMPC(CondensedMPC):
         """The bounds tightened by `tube` (Pontryagin differences), `floored` if an input or
         increment bound hit the `min_authority` floor (then the robust argument does not hold
         at that step). An exhausted state corridor becomes the single point 0, which the
-        softened QP meets with slack. The plain computation; `bounds` is the cached one the
-        steps use."""
-        y_hi = np.maximum(self.nominal_bounds(obs).y_hi - tube.state_margin, 0.0)
-        u_t, du_t, floored = self._input_tightening(tube)
+        softened QP meets with slack. With `fit_share`, each bound's margins are first cut to
+        fit (the rule of `cut_to_fit`, written out here). The plain computation; `bounds` is
+        the cached one the steps use."""
+        nominal, c = self.nominal_bounds(obs), self.config
+        s_m, u_m, r_m = (tube.state_margin.copy(), tube.input_margin.copy(),
+                         tube.rate_margin.copy())
+        if c.fit_share is not None:
+            demand = obs.v_x * np.abs(obs.rho) if c.fit_path_room else 0.0
+            p = self.params
+            for m, room in ((s_m[:, 0], nominal.y_hi[:, 0]),
+                            (s_m[:, 1], np.maximum(nominal.y_hi[:, 1] - demand, 0.0)),
+                            (u_m, np.full(u_m.size, p.delta_max)),
+                            (r_m, np.full(r_m.size, p.delta_rate_max * self.nominal.Ts))):
+                for i in range(m.size):  # views: the cut is written into s_m, u_m, r_m
+                    if m[i] > c.fit_share * room[i]:
+                        m[i:] = m[i - 1] if i else 0.0
+                        break
+        y_hi = np.maximum(nominal.y_hi - s_m, 0.0)
+        u_t, du_t, floored = self._input_tightening(replace(tube, input_margin=u_m,
+                                                            rate_margin=r_m))
         return QPBounds(-u_t, u_t, -y_hi, y_hi, du_t, floored)
 
     def step(self, obs: Observation) -> Command:

@@ -117,10 +117,10 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     out = check_output_file(args.out, "--out")
     params = _plant_params(args.plant_param)  # validated: every pair is KEY=number
     overrides = {k: float(v) for k, _, v in (p.partition("=") for p in args.plant_param or ())}
-    car, ident = identify_car(args.plant, params, overrides, args.seed, out.name)
+    car, ident, choice = identify_car(args.plant, params, overrides, args.seed, out.name)
     figure = out.with_name(out.stem + "-fit.png")
     fig = identification_figure(ident)
-    text = fit_markdown(ident)
+    text = f"{fit_markdown(ident)}\nStructural choice (docs/method.md, rule): {choice.reason}"
     write_all_atomic({out: lambda tmp: Path(tmp).write_text(car_to_toml(car, text)),
                       figure: lambda tmp: fig.savefig(tmp, dpi=110, format="png")})
     print(text)
@@ -374,6 +374,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.grid is None or args.out is None:
         raise InvalidInputError("--grid and --out are required (or --report DIR)")
     cases = load_grid(args.grid, args.unbounded)
+    if args.vehicle is not None:  # every case predicts with this car (the grid's are replaced)
+        _car(args)
+        cases = [replace(c, vehicle=args.vehicle) for c in cases]
     out = check_output_dir(args.out)
     done = sweep(cases, out, backend=args.backend, workers=args.workers, address=args.address)
     rate = 60.0 * done.ran / done.seconds if done.ran else 0.0
@@ -533,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
                              help="BLAS/OpenMP/torch threads per process, workers included "
                                   f"(default: {DEFAULT_THREADS}; docs/benchmarks.md)")
     for command in (sim, bnd, col, trn, rep, swp):  # the car the controllers predict with
-        command.add_argument("--vehicle", default=None, metavar="FILE|table1",
+        command.add_argument("--vehicle", default=None, metavar="FILE",
                              help="calibration file from 'tubempc identify', or table1 (the "
                                   "paper's car) " + ("(default: the configuration's, auto)"
                                                      if command is rep else
@@ -547,6 +550,25 @@ def build_parser() -> argparse.ArgumentParser:
                                      if command is rep else f"(default: {DEFAULT_PLANT})"))
     _show_defaults(parser)
     return parser
+
+
+def cli_reference() -> str:
+    """docs/cli.md: every command's `--help`, generated from the parser (tests/experiments/
+    test_cli.py checks the file against it; regenerate with
+    `python -c "from tubempc.experiments.cli import cli_reference as r; print(r(), end='')"
+    > docs/cli.md`)."""
+    parser = build_parser()
+    commands = next(a for a in parser._actions  # noqa: SLF001 - argparse keeps them there
+                    if isinstance(a, argparse._SubParsersAction))  # noqa: SLF001
+    parts = ["# Command line reference", "",
+             "Generated from the parser (`tubempc.experiments.cli.cli_reference`); a test keeps "
+             "this file equal to it. Exit codes: 0 success, 2 bad input (one line on stderr "
+             "naming it), 1 any other failure.", ""]
+    for name, command in [("tubempc", parser), *commands.choices.items()]:
+        command.formatter_class = lambda prog: argparse.HelpFormatter(prog, width=100)
+        title = name if command is parser else f"tubempc {name}"
+        parts += [f"## `{title}`", "", "```", command.format_help().rstrip(), "```", ""]
+    return "\n".join(parts)
 
 
 def _show_defaults(parser: argparse.ArgumentParser) -> None:

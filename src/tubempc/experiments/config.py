@@ -18,6 +18,7 @@ from tubempc.control.tube import LQRWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import read_toml
+from tubempc.experiments.calibrate import AUTO, check_vehicle_spec
 from tubempc.experiments.friction import FrictionConfig
 from tubempc.experiments.severity import CURVE_CONDITIONS, CURVE_SEVERITIES
 from tubempc.learning.config import TrainingConfig
@@ -69,8 +70,10 @@ class ControllerConfig:
     # table and the severity curves, in results.json under scenarios.<id>.<name> and peers
     peers: tuple[str, ...] = PEERS
     # more controllers simulated beside the three (registered names or module:factory), in
-    # results.json under scenarios.<id>.<name>
-    extra: tuple[str, ...] = ()
+    # results.json under scenarios.<id>.<name>; by default the Tube-MPC of the paper's design
+    # (its tube uncut), beside `tube`'s default chosen by the rule of docs/method.md ("A tube
+    # that follows the plan and fits"), so that no reduction rests on the baseline's design
+    extra: tuple[str, ...] = ("tube+uncut",)
 
     def __post_init__(self) -> None:
         for name in ("peers", "extra"):
@@ -177,8 +180,13 @@ class ReproduceConfig:
     severity: SeverityConfig = field(default_factory=SeverityConfig)
     friction: FrictionConfig = field(default_factory=FrictionConfig)
     plant: str = DEFAULT_PLANT  # where data, W_phys and the closed loops run (`tubempc plants`)
+    # the car every controller predicts with (docs/method.md, "Calibration"): "auto" (table1
+    # on the built-in plant, else "calibrated"), "calibrated" (the calibration stage's),
+    # "table1", or a calibration file
+    vehicle: str = AUTO
 
     def __post_init__(self) -> None:
+        check_vehicle_spec(self.vehicle)
         require(isinstance(self.plant, str) and self.plant != "", "plant",
                 f"must be a plant name, got {self.plant!r}")
         if ":" not in self.plant:  # a module:factory is imported when it is used
@@ -221,12 +229,12 @@ def config_from_dict(doc: dict[str, Any], source: str = "config") -> ReproduceCo
     """Map a parsed TOML document onto `ReproduceConfig`; unknown keys are refused by name."""
     parts: dict[str, Any] = {}
     for key, value in doc.items():
-        if key in ("scenarios", "plant"):
+        if key in ("scenarios", "plant", "vehicle"):
             parts[key] = value
             continue
         if key not in _SECTIONS:
             raise InvalidInputError(f"{source}: unknown section or key {key!r}; known: "
-                                    f"{', '.join([*_SECTIONS, 'scenarios', 'plant'])}")
+                                    f"{', '.join([*_SECTIONS, 'scenarios', 'plant', 'vehicle'])}")
         cls = _SECTIONS[key]
         if not isinstance(value, dict):
             raise InvalidInputError(f"{source}: [{key}] must be a table")
@@ -278,7 +286,8 @@ def config_to_toml(config: ReproduceConfig) -> str:
     doc = config.as_dict()
     lines = ["# tubempc reproduce configuration (all keys; edit and pass with --config)",
              f"scenarios = {_toml_value(doc.pop('scenarios'))}",
-             f"plant = {_toml_value(doc.pop('plant'))}", ""]
+             f"plant = {_toml_value(doc.pop('plant'))}",
+             f"vehicle = {_toml_value(doc.pop('vehicle'))}", ""]
     for section, values in doc.items():
         lines.append(f"[{section}]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]

@@ -87,3 +87,44 @@ def tube_figure(result: SimResult, corridor: float, every_s: float = 1.0) -> Fig
     sc = result.scenario
     fig.suptitle(f"tube of {result.controller} on {sc.id}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu}")
     return fig
+
+
+TIGHTENED = (("corridor", "i", "corridor |e_y|"), ("yaw_rate", "i", "yaw-rate bound"),
+             ("steering", "j", "steering range"), ("rate", "j", "steering-rate limit"))
+
+
+def tightening_share(metrics: dict, bound: str, index: str) -> np.ndarray:
+    """The share of `bound` the tube took per horizon step, averaged over a run's steps, from
+    its metrics (`sim.metrics.applied_tightening`; empty for a run without them)."""
+    first = 1 if index == "i" else 0
+    values: list[float] = []
+    while f"tightening_{bound}_{index}{first + len(values)}_frac" in metrics:
+        values.append(metrics[f"tightening_{bound}_{index}{first + len(values)}_frac"])
+    return np.array(values, dtype=float)
+
+
+def tightening_share_figure(scenarios: dict[str, dict[str, dict]],
+                            controllers: Sequence[str] = ("tube", "tube-dnn")) -> Figure:
+    """The tube's share of each bound per horizon step (corridor and yaw rate at i = 1..N_p,
+    steering and its rate at j = 0..N_c-1), one line per controller and scenario, from the
+    metrics of `scenarios` (scenario -> controller -> metrics, as in results.json); a share
+    above 1 is an exhausted bound."""
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    ax = fig.subplots(2, 2)
+    styles = ("-", "--", ":", "-.")
+    for a, (bound, index, title) in zip(ax.flat, TIGHTENED, strict=True):
+        for n, (sid, by) in enumerate(scenarios.items()):
+            for m, c in enumerate(controllers):
+                share = tightening_share(by.get(c, {}), bound, index)
+                if share.size:
+                    first = 1 if index == "i" else 0
+                    a.plot(np.arange(first, first + share.size), share, f"C{n}",
+                           ls=styles[m % len(styles)], marker="o", ms=3, label=f"{c} {sid}")
+        a.axhline(1.0, color="k", lw=0.8)
+        a.set_xlabel(f"horizon step {index}")
+        a.set_ylabel("share of the bound [-]")
+        a.set_title(title, fontsize=10)
+        a.grid(True, alpha=0.3)
+    ax[0, 0].legend(fontsize=6, ncol=2)
+    fig.suptitle("the tube's share of each bound per horizon step (mean over the run's steps)")
+    return fig

@@ -6,9 +6,11 @@ from collections.abc import Sequence
 
 from matplotlib.figure import Figure
 
+from tubempc.experiments.calibrate import calibration_markdown
 from tubempc.experiments.config import ReproduceConfig
 from tubempc.experiments.friction import friction_markdown
-from tubempc.experiments.plots import tracking_figure
+from tubempc.experiments.plots import tightening_share, tracking_figure
+from tubempc.experiments.prediction import prediction_markdown
 from tubempc.sim.closed_loop import SimResult
 from tubempc.sim.scenarios import get_scenario
 
@@ -142,6 +144,8 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
              "The same pipeline on the other plants: `tubempc reproduce --plant NAME`; the "
              "committed runs are docs/reproduction/ (`two-track`) and "
              "docs/reproduction-commonroad-std/ (CommonRoad's single-track drift model).", ""]
+    if "calibration" in doc:
+        lines += [*calibration_markdown(doc["calibration"]).splitlines(), ""]
     peers = doc["peers"]["controllers"][len(CONTROLLERS):]
     for sid in doc["scenarios"]:
         lines += _scenario_table(sid, doc["scenarios"][sid], doc["paper"].get(sid, {}), peers)
@@ -153,16 +157,19 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
         lines.append(f"| `{sid}` | {reduction_text(red)} | "
                      + ("-" if paper is None else reduction_text(paper)) + " |")
     lines += ["", "`tube-dnn` above is the paper's Tube-DNN-MPC with one default beyond the "
-              "paper: its tube follows the operating point (W_err's box of the step's "
-              "utilisation bin), chosen on the tuning scenarios by a rule written before the "
-              "run (docs/method.md); `tube-dnn-paper` is the paper's, with the global box"
-              + _default_note(doc) + ".", ""]
+              "paper, as the Tube-MPC's: each bound's tightening is cut where the tube stops "
+              "fitting half the bound (`fit_share = 0.5`), chosen on a tuning grid by a rule "
+              "written before the run (docs/method.md); `tube-dnn-paper` is the paper's, "
+              "uncut" + _default_note(doc) + ".", ""]
     lines += _claims(doc)
     lines += _peers_markdown(doc)
+    if "prediction_error" in doc:
+        lines += prediction_markdown(doc["prediction_error"])
     lines += _severity_markdown(doc)
     lines += friction_markdown(doc)
     lines += _envelope_markdown(doc)
     lines += _evidence(doc)
+    lines += tube_markdown(doc)
     if "ablation" in doc:
         lines += ablation_markdown(doc)
     lines += ["## Run", "", "| stage | seconds |", "|---|---:|"]
@@ -291,6 +298,48 @@ def _evidence(doc: dict) -> list[str]:
                          f"| {m['yaw_rate_tightening_iN_frac']:.2f} "
                          f"| {m['steering_tightening_iN_frac']:.2f} "
                          f"| {m['rate_tightening_iN_frac']:.2f} |")
+    return lines + [""]
+
+
+TUBE_FIGURE = "tube-shares.png"  # `plots.tightening_share_figure` beside report.md
+TUBE_CONTROLLERS = ("tube", "tube-dnn")
+
+
+def tube_markdown(doc: dict) -> list[str]:
+    """Per tube controller and scenario: feasibility, containment at i = 1, at N_p and over
+    the horizon, floored and held steps, and the share of each bound the applied tube took at
+    i = 1 and N_p (mean over the steps; the figure has every step)."""
+    def cell(m: dict, key: str, fmt: str = ".2f") -> str:
+        v = m.get(key)
+        return "-" if v is None else (str(v) if isinstance(v, int) else format(v, fmt))
+
+    def ends(m: dict, bound: str, index: str) -> str:
+        share = tightening_share(m, bound, index)
+        if not share.size:
+            return "-"
+        first = share[min(1, share.size - 1)] if index == "j" else share[0]  # j = 1, i = 1
+        return f"{first:.2f} / {share[-1]:.2f}"
+
+    lines = ["## The tube per controller and scenario", "",
+             "Feasible: share of steps solved without slack; contained: the realised error "
+             "in the predicted X~_i at i = 1, at N_p and at every i; held: steps at which a "
+             "bound's tightening was held where the tube stopped fitting (docs/method.md, 'A "
+             "tube that follows the plan and fits'); shares of each bound at the first and "
+             f"last step, mean over the run (every step: `{TUBE_FIGURE}`).", "",
+             "| scenario | controller | feasible | contained i = 1 / N / all | floored | held "
+             "| corridor | yaw rate | steering | rate |", "|---|---|---:|---:|---:|---:|---:|"
+             "---:|---:|---:|"]
+    for sid, by in doc["scenarios"].items():
+        for c in TUBE_CONTROLLERS:
+            m = by.get(c)
+            if m is None:
+                continue
+            lines.append(f"| `{sid}` | {TITLES[c]} | {cell(m, 'feasibility_rate', '.3f')} | "
+                         f"{cell(m, 'tube_containment_i1')} / {cell(m, 'tube_containment_iN')}"
+                         f" / {cell(m, 'tube_containment')} | {cell(m, 'floored_steps')} | "
+                         f"{cell(m, 'tube_held_steps')} | {ends(m, 'corridor', 'i')} | "
+                         f"{ends(m, 'yaw_rate', 'i')} | {ends(m, 'steering', 'j')} | "
+                         f"{ends(m, 'rate', 'j')} |")
     return lines + [""]
 
 

@@ -9,10 +9,10 @@ them; an interrupted run leaves only complete artefacts and the next run resumes
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import resource
+import shutil
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -23,11 +23,21 @@ import pandas as pd
 from tubempc.control.bound import load_bound, save_bound
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import json_writer, remove_stale, write_all_atomic
+from tubempc.experiments.calibrate import (
+    CALIBRATION_FIGURE,
+    calibration_stage,
+    controller_options,
+    options_for,
+)
 from tubempc.experiments.config import ReproduceConfig, config_to_toml
 from tubempc.experiments.friction import friction_study, network_under_wrong_mu
+from tubempc.experiments.plots import tightening_share_figure
+from tubempc.experiments.prediction import FIGURE as PREDICTION_FIGURE
+from tubempc.experiments.prediction import prediction_doc, prediction_figure
 from tubempc.experiments.report import (
     CONTROLLERS,
     PAPER,
+    TUBE_FIGURE,
     figure_for,
     paper_condition,
     report_markdown,
@@ -42,8 +52,7 @@ from tubempc.experiments.stages import (
 )
 from tubempc.sim.closed_loop import SimResult, simulate
 from tubempc.sim.scenarios import get_scenario
-from tubempc.vehicle.nominal import NominalSettings
-from tubempc.vehicle.params import VehicleParams
+from tubempc.vehicle.calibration import Car
 
 log = logging.getLogger(__name__)
 
@@ -85,10 +94,9 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     )
     from tubempc.training.pipeline import train_model
 
-    nominal, params = NominalSettings(), VehicleParams()
     plant = PlantSpec(config.plant)
-    _check_extra_controllers((*config.controllers.peers, *config.controllers.extra),
-                             plant_record(plant)["name"])
+    peers_and_extra = (*config.controllers.peers, *config.controllers.extra)
+    _check_extra_controllers(peers_and_extra, plant_record(plant)["name"], None)  # before all
     stages = out / "stages"
     code = code_fingerprint()
     seconds: dict[str, float] = {}
@@ -104,30 +112,43 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         else:
             log.info("stage %s: done (%.1f s)", name, s)
 
+    log.info("stage 0/6: calibrate on %s (identify, choose the structure)", plant.name)
+    calibration, figure = calibration_stage(stages, plant.name, config.vehicle, code, force,
+                                            note)
+    if ablation and not calibration.car.is_table1:
+        raise InvalidInputError(f"--ablation: runs with the paper's car only (vehicle = "
+                                f"\"table1\"), not {calibration.car.label()}")
+    car = calibration.car
+    nominal, params = car.nominal(), car.params
+    car_key = (params.fingerprint(), nominal.preview_kinematics)  # joins every later key
+    if controller_options(car):  # ... and with the car they will predict with
+        _check_extra_controllers(peers_and_extra, plant_record(plant)["name"], car)
     log.info("stage 1/6: collect %d episodes on %s", data_cfg.episodes, plant.name)
     data_path, s, c = cached_stage(stages, "collect",
                                    stage_key("collect", data_cfg.episodes, data_cfg.seed,
-                                             plant.name, code), ".npz",
+                                             plant.name, code, *car_key), ".npz",
                              lambda tmp: save_dataset(collect_dataset(
                                  n_episodes=data_cfg.episodes, seed=data_cfg.seed,
-                                 workers=data_cfg.workers, progress=progress, plant=plant),
-                                 tmp), force)
+                                 workers=data_cfg.workers, nominal=nominal, params=params,
+                                 progress=progress, plant=plant), tmp), force)
     note("collect", s, c)
     log.info("stage 2/6: W_phys from %d episodes", data_cfg.w_phys_episodes)
     from tubempc.training.collect import Envelope, measure_w_phys
     w_phys_path, s, c = cached_stage(stages, "bound", stage_key("bound", data_cfg.w_phys_episodes,
-                                                     data_cfg.w_phys_seed, plant.name, code),
+                                                     data_cfg.w_phys_seed, plant.name, code,
+                                                     *car_key),
                                ".json",
                                lambda tmp: save_bound(measure_w_phys(
                                    Envelope(), data_cfg.w_phys_episodes, data_cfg.w_phys_seed,
-                                   data_cfg.workers, progress=progress, plant=plant), tmp),
+                                   data_cfg.workers, nominal=nominal, params=params,
+                                   progress=progress, plant=plant), tmp),
                                force)
     note("bound", s, c)
     dataset = load_dataset(data_path, nominal, params)
     log.info("stage 3/6: train (%d epochs)", config.train.epochs)
 
     train_key = stage_key("train", asdict(config.train), ctrl_cfg.alpha, ctrl_cfg.statistic,
-                          dataset.content_hash, code)
+                          dataset.content_hash, code, *car_key)
     # an interrupted training resumes from here (to the same model); removed once it is saved
     checkpoint = Checkpointing(stages / f"train-{train_key[:16]}.checkpoint")
 
@@ -145,14 +166,14 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     w_phys = load_bound(w_phys_path)
     upstream = {"std": (), "tube": (file_hash(w_phys_path),),
                 "tube-dnn": (file_hash(model_path),)}
-    options: dict[str, dict[str, object]] = {
-        "std": {},
+    own: dict[str, dict[str, object]] = {
         "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
                  "lqr": ctrl_cfg.lqr},
         "tube-dnn": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
                      "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha}}
-    # the peers and the extra ones with their own defaults
+    # the peers and the extra ones with their own defaults; every one predicts with the car
     controllers = (*CONTROLLERS, *ctrl_cfg.peers, *ctrl_cfg.extra)
+    options = {c: {**options_for(c, car), **own.get(c, {})} for c in controllers}
     results: dict[str, dict[str, SimResult]] = {}
     for n, (scenario, ctrl) in enumerate((s_, c_) for s_ in config.scenarios
                                          for c_ in controllers):
@@ -165,7 +186,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
 
         path, s, c = cached_stage(stages, f"simulate-{ctrl.replace(':', '.')}-{scenario}",
                             stage_key("simulate", ctrl, scenario, asdict(ctrl_cfg),
-                                 upstream.get(ctrl, ()), plant.name, code),
+                                 upstream.get(ctrl, ()), plant.name, code, *car_key),
                             ".npz", run, force)
         note("simulate", s, c)
         results.setdefault(scenario, {})[ctrl] = _load_result(path, ctrl, scenario)
@@ -181,7 +202,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
 
     curves_path, s, c = cached_stage(stages, "severity",
                                      stage_key("severity", asdict(config.severity),
-                                               asdict(ctrl_cfg), upstream, plant.name, code),
+                                               asdict(ctrl_cfg), upstream, plant.name, code,
+                                               *car_key),
                                      ".json", curves, force)
     note("severity", s, c)
     curve_doc = json.loads(curves_path.read_text())
@@ -199,7 +221,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
 
     friction_path, s, c = cached_stage(stages, "friction",
                                        stage_key("friction", asdict(config.friction),
-                                                 asdict(ctrl_cfg), upstream, plant.name, code),
+                                                 asdict(ctrl_cfg), upstream, plant.name, code,
+                                                 *car_key),
                                        ".json", friction, force)
     note("friction", s, c)
     log.info("report")
@@ -216,8 +239,10 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
         "statistic": ctrl_cfg.statistic,
         "plant": plant_record(plant),
+        "calibration": calibration.record,
         "severity_curves": curve_doc,
         "peers": peers_summary(results, curve_doc, ctrl_cfg.peers),
+        "prediction_error": prediction_doc(results),
         "friction": json.loads(friction_path.read_text()),
         "envelope": dataset.meta["envelope"],
         "envelope_exceedance": {sc: {c: envelope_exceedance(r.log, box) for c, r in by.items()}
@@ -235,10 +260,9 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         from tubempc.experiments.ablation import Inputs, run_ablation
 
         log.info("stage 7/7: ablation")
-        # ablation.py defines its artefacts, so its source joins the code in their keys, and
-        # so does the plant they all run on
-        ablation_code = stage_key(code, file_hash(Path(inspect.getfile(run_ablation))),
-                                  plant.name)
+        # ablation.py defines its artefacts, so its code joins theirs in their keys, and so
+        # does the plant they all run on
+        ablation_code = stage_key(code_fingerprint("tubempc.experiments.ablation"), plant.name)
         doc.update(run_ablation(Inputs(stages, ablation_code, config, data_path, model_path,
                                        w_phys_path, plant, force)))
         notes = doc["ablation_notes"]
@@ -256,6 +280,12 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         files[out / name] = lambda tmp, fig=fig: fig.savefig(tmp, dpi=120, format="png")
     fig4 = severity_figure(curve_doc)
     files[out / "fig4.png"] = lambda tmp: fig4.savefig(tmp, dpi=120, format="png")
+    fig_pred = prediction_figure(doc["prediction_error"])  # type: ignore[arg-type]
+    files[out / PREDICTION_FIGURE] = lambda tmp: fig_pred.savefig(tmp, dpi=120, format="png")
+    fig_tube = tightening_share_figure(doc["scenarios"])  # type: ignore[arg-type]
+    files[out / TUBE_FIGURE] = lambda tmp: fig_tube.savefig(tmp, dpi=120, format="png")
+    if figure is not None:
+        files[out / CALIBRATION_FIGURE] = lambda tmp: shutil.copyfile(figure, tmp)
     write_all_atomic(files)
     remove_stale(out, "fig*.png", files)  # an earlier configuration's figures
     return doc
@@ -280,16 +310,17 @@ def peers_summary(results: dict[str, dict[str, SimResult]], curves: dict[str, di
                                 if c in shown} for cond, by in curves.items()}}
 
 
-def _check_extra_controllers(extra: tuple[str, ...], plant: str) -> None:
-    """Build each peer and extra controller before any stage runs: they run with their own
-    defaults (for a tube controller the packaged W file or model), so one measured on another
-    plant, a bad name or a missing extra (CasADi for `nmpc`) fails now, not after the
-    training."""
+def _check_extra_controllers(extra: tuple[str, ...], plant: str,
+                             car: Car | None) -> None:
+    """Build each peer and extra controller before any stage runs (`car` None), and again with
+    the car once it is known: they run with their own defaults (for a tube controller the
+    packaged W file or model), so one measured on another plant or car, a bad name or a
+    missing extra (CasADi for `nmpc`) fails now, not after the training."""
     from tubempc.control import make_controller
     from tubempc.control.interface import MeasuredOn
 
     for name in extra:
-        ctrl = make_controller(name)
+        ctrl = make_controller(name, **({} if car is None else options_for(name, car)))
         if isinstance(ctrl, MeasuredOn):
             for source, measured in ctrl.measured_on().items():
                 if measured != plant:

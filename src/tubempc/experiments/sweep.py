@@ -41,12 +41,14 @@ from tqdm import tqdm
 from tubempc.control import ConstraintSet, LQRWeights, MPCWeights, make_controller
 from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import read_toml, write_all_atomic
+from tubempc.experiments.calibrate import controller_options as car_options
 from tubempc.experiments.stages import code_fingerprint
 from tubempc.processes import process_pool, stop_pool, thread_environment
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.friction import check_knowledge, parse_mu_profile
 from tubempc.sim.plants import make_plant
 from tubempc.sim.scenarios import SEVERITY_RANGE, get_scenario
+from tubempc.vehicle.calibration import TABLE1, resolve_car
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -58,10 +60,10 @@ FILE_OPTIONS = ("model_file", "w_phys_file")  # options naming a file: keyed by 
 # Options that are frozen dataclasses: a grid gives them as tables of their fields
 # (e.g. `lqr = {Q = [1, 1, 0.01, 0.01], R = 10}`), built when the case runs.
 STRUCTURED_OPTIONS = {"lqr": LQRWeights, "weights": MPCWeights, "nominal": NominalSettings,
-                      "constraints": ConstraintSet}
+                      "constraints": ConstraintSet, "params": VehicleParams}
 TIMING_KEYS = ("step_time_mean_ms", "step_time_p50_ms", "step_time_p99_ms")
 GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity", "seeds",
-             "duration_s", "case", "mu_profile", "mu_knowledge"}
+             "duration_s", "case", "mu_profile", "mu_knowledge", "vehicle"}
 CONTROLLER_CACHE = 16  # controllers kept per worker (their QPs and tubes are reused)
 MIN_DURATION = 1.0  # [s] shortest closed loop a case may ask for
 MAX_RANGE_POINTS = 10_000  # values a {start, stop, step} range may expand to
@@ -86,12 +88,15 @@ class Case:
     duration_s: float | None  # None: the scenario's
     mu_profile: str | None = None  # `--mu-profile` spec; None: the scenario's profile
     mu_knowledge: str = "oracle"  # what the controller is told of mu (`sim.friction`)
+    vehicle: str = TABLE1  # the car the controller predicts with: table1 or a calibration file
 
     def key(self, code: str) -> str:
         """case_id: SHA-256 of the fields, the content of the files its options name and of
         the packaged defaults (W_phys, model), and the code."""
         options = json.loads(self.controller_options)
         files = {k: _file_sha(options[k]) for k in FILE_OPTIONS if k in options}
+        if self.vehicle != TABLE1:
+            files["vehicle"] = _file_sha(self.vehicle)
         doc = json.dumps([asdict(self), files, _packaged_data(), code], sort_keys=True)
         return hashlib.sha256(doc.encode()).hexdigest()[:20]
 
@@ -164,15 +169,20 @@ def cases_from_grid(doc: Mapping[str, Any], source: str = "grid", unbounded: boo
 
 
 def _cases(doc: Mapping[str, Any], unbounded: bool) -> list[Case]:
-    controllers = {}
+    controllers, vehicles = {}, {}
+    default_vehicle = doc.get("vehicle", TABLE1)  # a controller entry's `vehicle` overrides it
     for e in _entries(doc.get("controllers"), "controllers"):
-        extra = sorted(set(e) - {"name", "label", "options"})
+        extra = sorted(set(e) - {"name", "label", "options", "vehicle"})
         require(not extra, "controllers", f"unknown key {extra[0]!r}" if extra else "")
         require(isinstance(e.get("options", {}), dict), "controllers", "options must be a table")
         label = str(e.get("label", e["name"]))
         require(label not in controllers, "controllers", f"{label!r} twice: give the entries "
                 "different labels")
         controllers[label] = (e["name"], e.get("options", {}))
+        vehicles[label] = e.get("vehicle", default_vehicle)
+        require(isinstance(vehicles[label], str), "vehicle",
+                f"must be table1 or a calibration file, got {vehicles[label]!r}")
+        resolve_car(vehicles[label])  # a bad file is refused now, by name
     plants = {}
     for e in _entries(doc.get("plants", ["two-track"]), "plants"):
         extra = sorted(set(e) - {"name", "label", "params"})
@@ -245,7 +255,7 @@ def _cases(doc: Mapping[str, Any], unbounded: bool) -> list[Case]:
                     plant_name, json.dumps(params, sort_keys=True), c["scenario"],
                     c["speed_kmh"], c["mu"], c["severity"], int(c["seed"]),
                     None if duration is None else float(duration), c["mu_profile"],
-                    check_knowledge(c["mu_knowledge"]))
+                    check_knowledge(c["mu_knowledge"]), vehicles[c["controller"]])
         task(case)  # the scenario overrides are valid
         out.append(case)
     require(len({asdict(c).__repr__() for c in out}) == len(out), "grid",
@@ -293,8 +303,9 @@ def encode_options(options: Mapping[str, object]) -> str:
 
 def controller_options(case: Case) -> dict[str, object]:
     """The factory options of a case, tables of `STRUCTURED_OPTIONS` built into their
-    dataclasses (a bad field is refused by name)."""
-    options = json.loads(case.controller_options)
+    dataclasses (a bad field is refused by name); the case's car first (its params and
+    nominal settings; the case's own options win)."""
+    options = {**car_options(resolve_car(case.vehicle)), **json.loads(case.controller_options)}
     for key, cls in STRUCTURED_OPTIONS.items():
         if isinstance(options.get(key), dict):
             try:
@@ -311,7 +322,8 @@ def _controller(case: Case, options: Mapping[str, object]):  # noqa: ANN202 - a 
     """A controller for the case, reused across a worker's cases with the same settings (its
     QPs, tubes and compiled kernels are built once; `simulate` resets its episode state)."""
     shas = tuple(_file_sha(str(options[k])) for k in FILE_OPTIONS if k in options)
-    key = (case.controller_name, case.controller_options, shas)  # a rewritten file: a new one
+    key = (case.controller_name, case.controller_options, case.vehicle,
+           shas)  # a rewritten file: a new one
     ctrl = _CONTROLLERS.pop(key, None)
     if ctrl is None:
         ctrl = make_controller(case.controller_name, **options)
@@ -342,7 +354,7 @@ def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
     return {"case_id": case_id, **metrics, "controller": case.controller,
             "plant": case.plant, "controller_name": case.controller_name,
             "controller_options": case.controller_options, "plant_name": case.plant_name,
-            "plant_params": case.plant_params, "seed": case.seed,
+            "plant_params": case.plant_params, "seed": case.seed, "vehicle": case.vehicle,
             "duration_s": case.duration_s}
 
 
@@ -456,7 +468,7 @@ def preflight(cases: Sequence[Case]) -> None:
 
     seen = set()
     for c in cases:
-        key = (c.controller_name, c.controller_options, c.plant_name, c.plant_params)
+        key = (c.controller_name, c.controller_options, c.plant_name, c.plant_params, c.vehicle)
         if key in seen:
             continue
         seen.add(key)

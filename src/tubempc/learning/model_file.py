@@ -38,6 +38,7 @@ from tubempc.learning.config import TrainingConfig, TrainingHistory
 from tubempc.learning.features import FEATURE_SETS, RESIDUAL_NAMES
 from tubempc.learning.inference import ModelInfo, ResidualModel
 from tubempc.learning.standardiser import Standardiser
+from tubempc.vehicle.calibration import car_label
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -162,8 +163,8 @@ def check_compatible(info: ModelInfo, settings: NominalSettings, params: Vehicle
                 f"model trained for {f.name}={trained!r}, expected {expected!r}")
     expected_hash = params.fingerprint()
     require(info.params_hash == expected_hash, "params_hash",
-            f"model trained for other vehicle parameters (hash {info.params_hash[:12]}..., "
-            f"expected {expected_hash[:12]}...)")
+            f"model trained for other vehicle parameters: {car_label(info.params_hash)}, "
+            f"the controller predicts with {car_label(expected_hash)} (train with --vehicle)")
 
 
 def _build(tensors: dict[str, np.ndarray], info: ModelInfo) -> ResidualModel:

@@ -304,6 +304,11 @@ class _CommonRoadPlant(ABC):
         """A model-specific reason the plant cannot go on ("" while it can)."""
         return ""
 
+    def cornering_stiffness(self) -> tuple[float, float]:
+        """(C_f, C_r) [N/rad] of this plant's axles at small slip and static loads
+        (`axle_cornering_stiffness`; the MB model's four wheels sum to the same values)."""
+        return axle_cornering_stiffness(self.cr_params)
+
 
 class CommonRoadSTPlant(_CommonRoadPlant):
     """CommonRoad's single-track drift model (`vehicle_dynamics_std`) behind our actuator.
@@ -328,10 +333,6 @@ class CommonRoadSTPlant(_CommonRoadPlant):
         """a_y = dv_y/dt + r v_x with v_y = v sin(beta): v' sin(beta) + v cos(beta)(beta' + r)."""
         v, r, beta = self._x[3], self._x[5], self._x[6]
         return f[3] * math.sin(beta) + v * math.cos(beta) * (f[6] + r)
-
-    def cornering_stiffness(self) -> tuple[float, float]:
-        """(C_f, C_r) [N/rad] of this plant's axles (`axle_cornering_stiffness`)."""
-        return axle_cornering_stiffness(self.cr_params)
 
 
 # MB states solved for at reset (sprung height, pitch, unsprung heights, wheel speeds) and

@@ -134,6 +134,7 @@ def tube_metrics(log: pd.DataFrame, plans: np.ndarray, tubes: Sequence[Tube], re
     m = reference.state_margin  # (N_p, 2): e_y and r at i = 1..N_p
     j1 = min(1, len(reference.input_margin) - 1)
     return {
+        **applied_tightening(log, tubes, constraints, delta_max, du_max),
         "tube_containment": share,
         "tube_containment_i1": float(per_step[0]),
         "tube_containment_iN": float(per_step[-1]),
@@ -177,3 +178,28 @@ def prediction_metrics(curve: np.ndarray) -> dict[str, float]:
         out[f"pred_rmse_{name}_i1_{unit}"] = float(curve[0, j])
         out[f"pred_rmse_{name}_iN_{unit}"] = float(curve[-1, j])
     return out
+
+
+def applied_tightening(log: pd.DataFrame, tubes: Sequence[Tube], constraints: ConstraintSet,
+                       delta_max: float, du_max: float) -> dict[str, object]:
+    """The share of each bound the tube of each step took, per horizon step and averaged over
+    the steps: `tightening_corridor_i{i}_frac` and `tightening_yaw_rate_i{i}_frac` (states,
+    i = 1..N_p; the yaw-rate bound at the step's known mu and speed),
+    `tightening_steering_j{j}_frac` and `tightening_rate_j{j}_frac` (inputs and increments,
+    j = 0..N_c-1; delta_max, du_max [rad] untightened), and `tube_held_steps`, the steps at
+    which a bound's tightening was held (`control.tube.cut_to_fit`)."""
+    yaw = (constraints.yaw_rate_factor * np.maximum(log["mu_known"].to_numpy(), 0.05)
+           * GRAVITY / log["v_x"].to_numpy())  # (T,) [rad/s] at mu as `MPCConfig.bounded_mu`
+    state = np.stack([t.state_margin for t in tubes])  # (T, N_p, 2): e_y, r
+    corridor = (state[:, :, 0] / constraints.corridor).mean(axis=0)
+    yaw_rate = (state[:, :, 1] / yaw[:, None]).mean(axis=0)
+    steering = np.stack([t.input_margin for t in tubes]).mean(axis=0) / delta_max
+    rate = np.stack([t.rate_margin for t in tubes]).mean(axis=0) / du_max
+    limits = (state.shape[1],) * 2 + (steering.size,) * 2  # "none held" of e_y, r, u, du
+    held = sum(any(h < n for h, n in zip(t.held_from, limits, strict=True))
+               for t in tubes if t.held_from)
+    return {"tube_held_steps": int(held),
+            **{f"tightening_corridor_i{i + 1}_frac": float(v) for i, v in enumerate(corridor)},
+            **{f"tightening_yaw_rate_i{i + 1}_frac": float(v) for i, v in enumerate(yaw_rate)},
+            **{f"tightening_steering_j{j}_frac": float(v) for j, v in enumerate(steering)},
+            **{f"tightening_rate_j{j}_frac": float(v) for j, v in enumerate(rate)}}

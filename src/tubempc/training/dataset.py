@@ -28,6 +28,7 @@ from tubempc.training.collect import (
     run_episodes,
     sample_episodes,
 )
+from tubempc.vehicle.calibration import car_label
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -222,7 +223,9 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
             raise InvalidInputError(f"{source}: collected for {key} = {meta['nominal'][key]!r}, "
                                     f"not {getattr(nominal, key)!r}")
     if meta["params_fingerprint"] != params.fingerprint():
-        raise InvalidInputError(f"{source}: collected for other vehicle parameters")
+        raise InvalidInputError(f"{source}: collected for other vehicle parameters: "
+                                f"{car_label(meta['params_fingerprint'])}, not "
+                                f"{car_label(params.fingerprint())} (--vehicle)")
     meta.setdefault("plant", {"name": LEGACY_PLANT,  # files from before plants were named
                               "params_fingerprint": meta["params_fingerprint"]})
     meta.setdefault("rounds", [{"seed": meta["seed"], "episodes": meta["episodes"],  # 0.x files

@@ -19,7 +19,7 @@ from tubempc.errors import require
 from tubempc.vehicle.params import VehicleParams, check_positive
 
 PreviewKinematics = Literal["paper", "rigid-body"]
-PREVIEW_KINEMATICS = ("paper", "rigid-body")
+PREVIEW_KINEMATICS: tuple[PreviewKinematics, ...] = ("paper", "rigid-body")
 SPEED_KEY_DECIMALS = 6  # speeds equal to 1e-6 m/s share one cached model
 
 
