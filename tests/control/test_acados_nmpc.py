@@ -242,3 +242,21 @@ def test_the_package_imports_without_acados():
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=120, check=False)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_training_after_building_the_solver_does_not_crash(cache_dir):
+    """With acados' libraries loaded RTLD_GLOBAL, blasfeo's BLAS symbols replaced torch's and
+    `reproduce --quick` died in training (signal 11) once the peer had been built."""
+    import subprocess
+    import sys
+
+    code = ("from tubempc.control import make_controller; make_controller('acados-nmpc'); "
+            "import torch; net = torch.nn.Sequential(torch.nn.Linear(7, 64), torch.nn.ReLU(), "
+            "torch.nn.Linear(64, 4)); opt = torch.optim.Adam(net.parameters()); "
+            "x = torch.randn(256, 7)\n"
+            "for _ in range(3):\n"
+            "    loss = net(x).pow(2).mean(); opt.zero_grad(); loss.backward(); opt.step()\n"
+            "print('trained')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "trained", proc.stderr[-500:]

@@ -30,8 +30,9 @@ at once each get a whole build and one of them is kept. The solver is called thr
 on the generated library and acados' C interface directly, the argument tuples built once
 (some 50 calls, about 30 us of a step of about 330 us on the shared 2 cores; acados' Cython
 wrapper would need Cython and a longer build): the step, not the wrapper, is what is timed.
-acados' own libraries are loaded first with RTLD_GLOBAL, so the generated library finds
-them without LD_LIBRARY_PATH.
+acados' own libraries are loaded first (RTLD_LOCAL), so the generated library finds them by
+their names without LD_LIBRARY_PATH; loaded RTLD_GLOBAL, blasfeo's BLAS symbols took the place
+of torch's and a later training crashed (signal 11).
 """
 
 from __future__ import annotations
@@ -116,7 +117,7 @@ def _acados() -> Any:
                                 "'tubempc[acados]' (or leave 'acados-nmpc' out of "
                                 "[controllers] peers)") from None
     for lib in _ACADOS_LIBS:
-        ctypes.CDLL(os.path.join(acados.LIB_DIR, lib), mode=ctypes.RTLD_GLOBAL)
+        ctypes.CDLL(os.path.join(acados.LIB_DIR, lib), mode=ctypes.RTLD_LOCAL)
     return acados
 
 

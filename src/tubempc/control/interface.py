@@ -329,6 +329,13 @@ def call_factory(spec: str, what: str, members: tuple[str, ...], *args: object,
     return made
 
 
+def base_controller(name: str) -> str:
+    """The registered controller a preset fixes options of; `name` itself otherwise (also for
+    a name that is not registered)."""
+    entry = _REGISTRY.get(name)
+    return name if entry is None or entry.base is None else entry.base
+
+
 def controller_names() -> list[str]:
     """Names of the registered controllers and presets."""
     return sorted(_REGISTRY)

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from tubempc.control.bound import load_bound, save_bound
+from tubempc.control.interface import base_controller
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import json_writer, remove_stale, write_all_atomic
 from tubempc.experiments.calibrate import (
@@ -54,6 +55,7 @@ from tubempc.sim.closed_loop import SimResult, simulate
 from tubempc.sim.scenarios import get_scenario
 from tubempc.vehicle.calibration import Car
 
+FILE_CONTROLLERS = ("tube", "tube-dnn")  # plan with this run's W file / model (and presets)
 log = logging.getLogger(__name__)
 
 FIGURES = {"dlc-80-0.85": "fig2.png", "dlc-100-0.3": "fig3.png"}
@@ -166,6 +168,8 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     w_phys = load_bound(w_phys_path)
     upstream = {"std": (), "tube": (file_hash(w_phys_path),),
                 "tube-dnn": (file_hash(model_path),)}
+    # a preset of a tube controller (`extra`'s `tube+uncut`) plans with this run's W file or
+    # model, as its base does, not the packaged one
     own: dict[str, dict[str, object]] = {
         "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
                  "lqr": ctrl_cfg.lqr},
@@ -173,7 +177,10 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                      "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha}}
     # the peers and the extra ones with their own defaults; every one predicts with the car
     controllers = (*CONTROLLERS, *ctrl_cfg.peers, *ctrl_cfg.extra)
-    options = {c: {**options_for(c, car), **own.get(c, {})} for c in controllers}
+    options = {c: {**options_for(c, car), **own.get(base_controller(c), {})}
+               for c in controllers}
+    upstream.update({c: upstream[base_controller(c)] for c in controllers
+                     if base_controller(c) in upstream})
     results: dict[str, dict[str, SimResult]] = {}
     for n, (scenario, ctrl) in enumerate((s_, c_) for s_ in config.scenarios
                                          for c_ in controllers):
@@ -313,13 +320,16 @@ def peers_summary(results: dict[str, dict[str, SimResult]], curves: dict[str, di
 def _check_extra_controllers(extra: tuple[str, ...], plant: str,
                              car: Car | None) -> None:
     """Build each peer and extra controller before any stage runs (`car` None), and again with
-    the car once it is known: they run with their own defaults (for a tube controller the
-    packaged W file or model), so one measured on another plant or car, a bad name or a
-    missing extra (CasADi for `nmpc`) fails now, not after the training."""
+    the car once it is known: they run with their own defaults (a preset of a tube controller
+    with this run's W file or model, anything else with the packaged ones), so one measured on
+    another plant or car, a bad name or a missing extra (CasADi for `nmpc`) fails now, not
+    after the training."""
     from tubempc.control import make_controller
     from tubempc.control.interface import MeasuredOn
 
     for name in extra:
+        if base_controller(name) in FILE_CONTROLLERS:  # built on this run's files, later
+            continue
         ctrl = make_controller(name, **({} if car is None else options_for(name, car)))
         if isinstance(ctrl, MeasuredOn):
             for source, measured in ctrl.measured_on().items():
