@@ -17,7 +17,10 @@ from tubempc.vehicle import NominalSettings, VehicleParams
 @pytest.fixture(autouse=True, scope="session")
 def private_cache(tmp_path_factory):
     """Generated solvers (acados-nmpc) go to a folder of the session, never ~/.cache."""
-    patch = pytest.MonkeyPatch()
+    import matplotlib
+
+    patch = pytest.MonkeyPatch()  # matplotlib keeps its font cache where it was (else every
+    patch.setenv("MPLCONFIGDIR", matplotlib.get_cachedir())  # subprocess rebuilds it, aloud)
     patch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
     yield
     patch.undo()

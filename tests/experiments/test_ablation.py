@@ -26,7 +26,8 @@ from tubempc.experiments.config import AblationConfig, config_from_dict
 PAPER = Variant("tube-dnn")
 GAIN = {"iterations": 0.4, "linearise": 2.0, "dagger": -1.0, "rigid-body": 3.0,
         "feedforward": 2.5, "alpha": 0.2, "operating-point": -0.5,
-        "operating-point-friction": -0.2, "propagated": 0.3}  # synthetic RMSE reductions [cm]
+        "operating-point-friction": -0.2, "propagated": 0.3,
+        "fit": -0.1}  # synthetic RMSE reductions [cm]
 
 
 def _on(v: Variant) -> set[str]:
@@ -38,7 +39,8 @@ def _has(v: Variant, ingredient: str) -> bool:
             "rigid-body": v.rigid_body, "feedforward": v.feedforward,
             "alpha": v.alpha is not None,
             "operating-point": v.operating_point and not v.friction_bands,
-            "operating-point-friction": v.friction_bands, "propagated": v.propagated}[ingredient]
+            "operating-point-friction": v.friction_bands, "propagated": v.propagated,
+            "fit": v.fit}[ingredient]
 
 
 def _score(v: Variant) -> Score:
@@ -73,8 +75,8 @@ def test_greedy_takes_the_best_admissible_ingredient_until_none_helps():
         return _score(variant(s)).rmse_e_y_m
 
     # Greedy: rigid-body (3.0) first, then feedforward (0.5 net), iterations (0.4, before the
-    # propagated state's 0.3, which it then excludes), alpha; dagger and the operating point
-    # hurt and linearise is too slow, so they stay out; here greedy finds the optimum.
+    # propagated state's 0.3, which it then excludes), alpha; dagger, the operating point and
+    # the fit hurt and linearise is too slow, so they stay out; here greedy finds the optimum.
     assert _on(best) == {"rigid-body", "feedforward", "iterations", "alpha"}
     assert _score(best).rmse_e_y_m == pytest.approx(min(rmse(s) for s in subsets))
     assert [p["variant"] for p in path] == ["tube-dnn-paper", "tube-dnn+rigid-body",
@@ -144,15 +146,15 @@ def test_quick_ablation_end_to_end(quick_reproduction_copy, capsys):
     for row in ("tube-dnn-paper", "tube-dnn+iterations", "tube-dnn+linearise",
                 "tube-dnn+dagger", "tube-dnn+rigid-body", "tube-dnn+feedforward",
                 "tube-dnn+alpha=0.5", "std+rigid-body", "tube+rigid-body", "std+feedforward",
-                "tube+feedforward", notes["best"]):
+                "tube+feedforward", "tube-dnn+fit", "tube+fit", notes["best"]):
         assert set(table[row]) == set(TABLE_SCENARIOS[:2])  # the quick run's table_scenarios
         for sid, m in table[row].items():
             assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
-    # The main run's Tube-DNN-MPC is the paper's plus its one default beyond the paper, the
-    # operating-point tube: same model, same options, same metrics as that row.
+    # The main run's Tube-DNN-MPC and Tube-MPC are the paper's plus their one default beyond
+    # the paper, the tube cut to fit: same files, same options, same metrics as those rows.
     for sid in table["tube-dnn-paper"]:
-        assert table["tube-dnn+operating-point"][sid]["rmse_e_y_m"] == \
-            doc["scenarios"][sid]["tube-dnn"]["rmse_e_y_m"]
+        for row, main_name in (("tube-dnn+fit", "tube-dnn"), ("tube+fit", "tube")):
+            assert table[row][sid]["rmse_e_y_m"] == doc["scenarios"][sid][main_name]["rmse_e_y_m"]
     assert notes["greedy_path"][0]["variant"] == "tube-dnn-paper"
     de = notes["dagger_errors"]
     assert de["rows"]["round1"] > 0 and len(de["dagger_model_on_its_own_states"]) == 4

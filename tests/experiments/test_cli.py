@@ -163,9 +163,9 @@ def test_help_gives_the_defaults(command, shown, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
     assert exc.value.code == 0
-    out = capsys.readouterr().out
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps at the terminal's width
     for text in shown:
-        assert text in out, (text, out)
+        assert " ".join(text.split()) in out, (text, out)
 
 
 def test_docs_cli_md_is_the_parsers_help():

@@ -12,10 +12,12 @@ import pytest
 from tubempc.control import make_controller
 from tubempc.control.bound import default_w_phys_path, load_bound
 from tubempc.errors import InvalidInputError
+from tubempc.experiments.calibrate import controller_options
 from tubempc.experiments.cli import main
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.plants import make_plant
 from tubempc.sim.scenarios import get_scenario
+from tubempc.vehicle.calibration import load_car
 
 STUB = "tests.sim.stub_plant:make_linear_plant"
 OWN = "examples.own_controller:make_preview_lqr"
@@ -27,9 +29,10 @@ def _quick_config(tmp_path, plant: str, extra: list[str]) -> str:
     from tubempc.experiments.config import config_to_toml, quick_config
 
     text = config_to_toml(quick_config()).replace('plant = "two-track"', f'plant = "{plant}"')
-    text = "\n".join("peers = []" if line.startswith("peers = ") else line
+    extra_line = "extra = [" + ", ".join(f'"{e}"' for e in extra) + "]"
+    text = "\n".join("peers = []" if line.startswith("peers = ") else
+                      extra_line if line.startswith("extra = ") else line
                       for line in text.splitlines())
-    text = text.replace("extra = []", "extra = [" + ", ".join(f'"{e}"' for e in extra) + "]")
     path = tmp_path / "quick.toml"
     path.write_text(text)
     return str(path)
@@ -83,13 +86,17 @@ def test_commonroad_plants_train_and_run_the_tube_dnn(tmp_path, plant):
     assert doc["plant"]["name"] == plant
     model = next((out / "stages").glob("train-*.safetensors"))
     metrics = tmp_path / "m.json"
+    car = out / "car.toml"  # the calibrated car the run's model was trained for
     assert main(["simulate", "--plant", plant, "--controller", "tube-dnn", "--scenario",
-                 "dlc-100-0.3", "--model", str(model), "--json", str(metrics)]) == 0
+                 "dlc-100-0.3", "--model", str(model), "--vehicle", str(car),
+                 "--json", str(metrics)]) == 0
     m = json.loads(metrics.read_text())
     assert m["plant"] == plant and m["steps"] > 100
     with pytest.raises(InvalidInputError, match=f"measured on plant '{plant}', not on "
                                                 "'two-track'"):
-        simulate(make_controller("tube-dnn", model_file=model), get_scenario("dlc-100-0.3"),
+        simulate(make_controller("tube-dnn", model_file=model,
+                                 **controller_options(load_car(car))),
+                 get_scenario("dlc-100-0.3"),
                  plant=make_plant("two-track"))
 
 

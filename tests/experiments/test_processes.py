@@ -60,8 +60,8 @@ def _worker_threads() -> list[int]:
 
 def test_threads_one_per_process_in_the_cli_and_its_pool_workers():
     """Every process started a BLAS/OpenMP thread per core, pool workers included."""
-    set_threads(2)
-    assert {i["num_threads"] for i in threadpool_info()} == {2}
+    set_threads(2)  # at most 2 (a library built for one thread stays at 1)
+    assert max(i["num_threads"] for i in threadpool_info()) == 2
     set_threads(1)  # what `tubempc` does by default before any command runs
     assert {i["num_threads"] for i in threadpool_info()} == {1}
     assert os.environ["OMP_NUM_THREADS"] == "1"

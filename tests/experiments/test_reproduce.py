@@ -8,6 +8,7 @@ from tubempc.control import PEERS
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.cli import main
 from tubempc.experiments.config import (
+    ControllerConfig,
     ReproduceConfig,
     config_from_dict,
     config_to_toml,
@@ -50,7 +51,7 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
     curve_keys = {"severity", "rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m",
                   "rmse_e_phi_rad", "violation_steps", "diverged"}
     assert set(doc["severity_curves"]) == {"dlc-80-0.85", "dlc-100-0.3"}
-    everyone = {"std", "tube", "tube-dnn", *PEERS}
+    everyone = {"std", "tube", "tube-dnn", *PEERS, *ControllerConfig().extra}
     for by in doc["severity_curves"].values():
         assert set(by) == everyone
         for points in by.values():
@@ -75,7 +76,7 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
             assert METRIC_KEYS <= set(by[name])
             assert peers["scenarios"][sid][name]["rmse_e_y_m"] == by[name]["rmse_e_y_m"]
     for cond, by in peers["fails_at"].items():
-        assert set(by) == everyone
+        assert set(by) == {"std", "tube", "tube-dnn", *PEERS}  # the peers' table: not extra
         for name, sev in by.items():
             assert sev == first_failure(doc["severity_curves"][cond][name])
     table3 = report.split("## Table III: ")[1].split("\n## ")[0]

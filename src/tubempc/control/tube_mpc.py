@@ -72,6 +72,8 @@ DEFAULT_STATISTIC = "q90"  # chosen on the tuning scenarios (docs/method.md)
 NOMINAL_STATES = ("measured", "propagated")
 
 
+FIT_SHARE = 0.5  # [-] the default `fit_share`: half of each bound for the tube, half for the plan
+
 @dataclass(frozen=True, kw_only=True)
 class TubeMPCConfig(MPCConfig):
     """`MPCConfig` plus the tube: the disturbance bound, its statistic, the LQR weights and
@@ -92,7 +94,7 @@ class TubeMPCConfig(MPCConfig):
     # this share of the bound's room (`cut_to_fit`); None: an exhausted state bound becomes 0
     # and an input bound is held at `min_authority`. 0.5 with the whole bound as the room:
     # chosen by the rule of docs/method.md ("A tube that follows the plan and fits", round 2)
-    fit_share: float | None = 0.5
+    fit_share: float | None = FIT_SHARE
     fit_path_room: bool = False  # with fit_share: the yaw-rate room is the bound less the
     # path's steady yaw rate v_x |rho_i| (True) or the whole bound (False)
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from tubempc.control.bound import save_bound
 from tubempc.control.interface import Controller
+from tubempc.control.tube_mpc import FIT_SHARE
 from tubempc.experiments.config import ReproduceConfig
 from tubempc.experiments.stages import cached_stage, file_hash, stage_key
 from tubempc.learning.config import TrainingConfig
@@ -47,7 +48,7 @@ log = logging.getLogger(__name__)
 
 TABLE_SCENARIOS = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS)
 INGREDIENTS = ("iterations", "linearise", "dagger", "rigid-body", "feedforward", "alpha",
-               "operating-point", "operating-point-friction", "propagated")
+               "operating-point", "operating-point-friction", "propagated", "fit")
 STEP_P99_LIMIT_MS = 2.0  # the issue's real-time bar
 BASELINES = ("std", "tube")
 
@@ -66,6 +67,8 @@ class Variant:
     operating_point: bool = False
     friction_bands: bool = False  # with operating_point: the boxes by utilisation and friction
     propagated: bool = False
+    fit: bool = False  # the tube cut to fit half of each whole bound (both tube controllers'
+    # default, `control.tube_mpc.FIT_SHARE`); without it the tube is uncut (the paper's)
 
     @property
     def compatible(self) -> bool:
@@ -83,7 +86,7 @@ class Variant:
                                  ("operating-point", self.operating_point
                                   and not self.friction_bands),
                                  ("operating-point-friction", self.friction_bands),
-                                 ("propagated", self.propagated)) if on]
+                                 ("propagated", self.propagated), ("fit", self.fit)) if on]
         if self.alpha is not None:
             parts.append(f"alpha={self.alpha:g}")
         if not parts:
@@ -102,7 +105,8 @@ class Variant:
                                                    friction_bands=False),
                 "operating-point-friction": lambda: replace(self, operating_point=True,
                                                             friction_bands=True),
-                "propagated": lambda: replace(self, propagated=True)}[ingredient]()
+                "propagated": lambda: replace(self, propagated=True),
+                "fit": lambda: replace(self, fit=True)}[ingredient]()
 
 
 @dataclass(frozen=True)
@@ -348,7 +352,8 @@ def controller_for(inputs: Inputs, v: Variant) -> Controller:
         return make_controller("std", nominal=nominal, feedforward=v.feedforward)
     options = {**_tube_options(inputs), "nominal": nominal, "feedforward": v.feedforward,
                "operating_point": v.operating_point, "friction_bands": v.friction_bands,
-               "nominal_state": "propagated" if v.propagated else "measured"}
+               "nominal_state": "propagated" if v.propagated else "measured",
+               "fit_share": FIT_SHARE if v.fit else None, "fit_path_room": False}
     if v.controller == "tube":
         return make_controller("tube", w_phys_file=w_phys_file(inputs, v.rigid_body), **options)
     alpha = inputs.config.controllers.alpha if v.alpha is None else v.alpha
@@ -475,7 +480,7 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         rows.append(best)
     rows += [Variant(c, **kw) for kw in ({}, {"rigid_body": True}, {"feedforward": True})
              for c in BASELINES]
-    rows += [Variant("tube", operating_point=True),
+    rows += [Variant("tube", fit=True), Variant("tube", operating_point=True),
              Variant("tube", operating_point=True, friction_bands=True),
              Variant("tube", propagated=True)]
     table = {}

@@ -53,7 +53,7 @@ from tubempc.experiments.stages import (
 )
 from tubempc.sim.closed_loop import SimResult, simulate
 from tubempc.sim.scenarios import get_scenario
-from tubempc.vehicle.calibration import Car
+from tubempc.vehicle.calibration import Car, car_to_toml
 
 FILE_CONTROLLERS = ("tube", "tube-dnn")  # plan with this run's W file / model (and presets)
 log = logging.getLogger(__name__)
@@ -281,6 +281,9 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         out / "report.md": _text_writer(report_markdown(doc, config)),
         out / "config.toml": _text_writer(config_to_toml(config)),
     }
+    if not car.is_table1:  # the car every stage used: `simulate --vehicle OUT/car.toml ...`
+        files[out / "car.toml"] = _text_writer(car_to_toml(
+            car, f"calibrated by tubempc reproduce on {plant.name}"))
     for sc, by in results.items():
         fig = figure_for([by[c] for c in CONTROLLERS], sc)
         name = FIGURES.get(sc, f"fig-{sc}.png")

@@ -92,7 +92,7 @@ class Car:
 
     @property
     def is_table1(self) -> bool:
-        """Whether this is the paper's car with the paper's kinematics (today's default)."""
+        """Whether this is the paper's car with the paper's kinematics (the default)."""
         return self.params == VehicleParams() and self.choices == StructuralChoices()
 
     def nominal(self, base: NominalSettings = NominalSettings()) -> NominalSettings:
