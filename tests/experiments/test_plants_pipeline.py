@@ -74,14 +74,13 @@ def _small_config(tmp_path, plant: str) -> str:
 @pytest.mark.slow
 @pytest.mark.parametrize("plant", ["commonroad-std", "commonroad-mb"])
 def test_commonroad_plants_train_and_run_the_tube_dnn(tmp_path, plant):
-    """`reproduce --plant` trains a model on the CommonRoad plant (`--quick` as documented on
-    the single-track model; the multi-body one, 4x slower to simulate, on `_small_config`);
-    `simulate` runs the Tube-DNN-MPC with it there and refuses it on the two-track plant,
-    naming the file."""
+    """`reproduce --plant` calibrates on the CommonRoad plant and trains a model there (on
+    `_small_config`: the quick run's stages, a fifth of its closed loops); `simulate` runs the
+    Tube-DNN-MPC with it and the run's car there and refuses it on the two-track plant, naming
+    the file."""
     out = tmp_path / plant
-    args = (["--quick", "--plant", plant] if plant == "commonroad-std"
-            else ["--config", _small_config(tmp_path, plant)])
-    assert main(["reproduce", *args, "--out", str(out)]) == 0
+    assert main(["reproduce", "--config", _small_config(tmp_path, plant), "--out",
+                 str(out)]) == 0
     doc = json.loads((out / "results.json").read_text())
     assert doc["plant"]["name"] == plant
     model = next((out / "stages").glob("train-*.safetensors"))
