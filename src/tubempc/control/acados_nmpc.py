@@ -108,7 +108,7 @@ class AcadosNMPCConfig(FromOptions):
 
 
 def _acados() -> Any:
-    """The `acados` package (its libraries loaded globally) or the one-line error."""
+    """The `acados` package (its libraries loaded, RTLD_LOCAL) or the one-line error."""
     try:
         import acados  # type: ignore[import-untyped]  # no type information shipped
         import acados.acados_template  # type: ignore[import-untyped]  # noqa: F401 - needs CasADi
