@@ -24,7 +24,6 @@ from tubempc.control.qp import QPResult, QPStatus, solve_qp
 from tubempc.control.std_mpc import StdMPC, make_std_mpc
 from tubempc.control.tube import LQRWeights, Tube, build_tube
 from tubempc.control.tube_dnn import (
-    LinearisedTubeDNNMPC,
     TubeDNNConfig,
     TubeDNNMPC,
     make_tube_dnn,
@@ -50,8 +49,13 @@ register_preset("tube-dnn+feedforward", "tube-dnn", "Tube-DNN-MPC with steady-st
                 "feedforward", feedforward=True)
 register_preset("tube-dnn+iterations", "tube-dnn", "Tube-DNN-MPC re-evaluating the network "
                 "along the new plan (consistent residual)", iterations=3)
-register_controller("tube-dnn-ltv", make_tube_dnn_ltv, "Tube-DNN-MPC planning with the "
-                    "network's Jacobian, an LTV prediction (beyond the paper)")
+register_controller("tube-dnn-ltv", make_tube_dnn_ltv, "Tube-DNN-MPC planning with its "
+                    "learned model: rolled out, linearised, one LTV QP (beyond the paper)")
+register_preset("tube-dnn-ltv+feedforward", "tube-dnn-ltv", "learned plan with steady-state "
+                "feedforward", feedforward=True)
+register_preset("tube-dnn-ltv+feedforward+cg", "tube-dnn-ltv", "learned plan with steady-state "
+                "feedforward, the CG's lateral error weighed too", feedforward=True,
+                cg_weight=50.0)
 # Peers: the controllers a user would pick instead (docs/method.md, "Peers").
 register_controller("pure-pursuit", make_pure_pursuit, "peer: pure pursuit, look-ahead "
                     "scheduled on speed, understeer compensation (Coulter 1992)")
@@ -66,7 +70,6 @@ register_controller("acados-nmpc", make_acados_nmpc, "peer: the nmpc problem by 
 
 __all__ = [
     "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback",
-    "LinearisedTubeDNNMPC",
     "LQRWeights", "Lifted", "MPCConfig", "MPCSolution", "MPCWeights", "Observation", "QPBounds",
     "QPResult", "QPStatus", "StdMPC", "Tube", "TubeDNNConfig", "TubeDNNMPC", "TubeMPC",
     "TubeMPCConfig", "build_condensed_qp", "build_tube", "controller_names", "lifted_matrices",

@@ -205,8 +205,9 @@ class DisturbanceBound:
 def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
                        params: VehicleParams, provenance: dict[str, object],
                        plant: str = LEGACY_PLANT, utilisation: np.ndarray | None = None,
-                       mu: np.ndarray | None = None) -> DisturbanceBound:
-    """Every statistic of |w|, w (n, 4) (one row) or (n, n_rows, 4), measured on `plant`;
+                       mu: np.ndarray | None = None, joint: bool = False) -> DisturbanceBound:
+    """Every statistic of |w|, w (n, 4) (one row) or (n, n_rows, 4), measured on `plant`, per
+    component or with `joint` at its level jointly over the four (`joint_statistic`);
     with the samples' `utilisation` (n,), also the jointly calibrated boxes per bin of
     `UTILISATION_EDGES`, and with their `mu` (n,) those per bin and `FRICTION_EDGES` band (a
     bin of fewer than MIN_BIN_SAMPLES samples takes the boxes of all samples)."""
@@ -215,7 +216,7 @@ def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
         a = a[:, None, :]
     require(a.ndim == 3 and a.shape[2] == N_X, "w", f"must be (n, 4) or (n, rows, 4), "
             f"got {np.shape(w)}")
-    stats = {s: bound_statistic(a, s) for s in STATISTICS}
+    stats = {s: (joint_statistic(a, s) if joint else bound_statistic(a, s)) for s in STATISTICS}
     bins = by_friction = None
     if utilisation is not None:
         u = _per_sample(utilisation, "utilisation", a.shape[0])
@@ -333,6 +334,9 @@ def default_w_phys_path() -> Path:
 
 
 W_ERR_KEY = "w_err_bound"  # provenance key of a model file holding every W_err statistic
+# ... and the W_err of the learned plan: the increments of the rolled-out model's error
+# (`training.w_err.rollout_errors`), every statistic jointly over the components
+W_ERR_ROLLOUT_KEY = "w_err_rollout_bound"
 
 
 def w_err_of(model: ResidualModel, source: str) -> DisturbanceBound:
@@ -350,3 +354,13 @@ def w_err_of(model: ResidualModel, source: str) -> DisturbanceBound:
                                 f"rows) is not the W_err of its provenance at the statistic "
                                 f"{statistic!r}: the file was altered; train it again")
     return bound
+
+
+def w_err_rollout_of(model: ResidualModel, source: str) -> DisturbanceBound:
+    """The W_err of the learned plan stored in a model file's provenance
+    (`W_ERR_ROLLOUT_KEY`); a file without one is refused, naming it."""
+    doc = model.info.provenance.get(W_ERR_ROLLOUT_KEY)
+    if doc is None:
+        raise InvalidInputError(f"{source}: has no W_err of the learned plan (label it with "
+                                "'tubempc train --relabel')")
+    return bound_from_doc(doc, f"{source} (W_err of the learned plan)")

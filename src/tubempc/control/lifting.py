@@ -101,29 +101,6 @@ def lifted_matrices(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray, N_p: int,
     return _stacked(N_p, N_c, Acal, Bcal, Bw, Ecal)
 
 
-def lifted_ltv(A_seq: np.ndarray, B_seq: np.ndarray, N_p: int, N_c: int) -> Lifted:
-    """Lift the time-varying x_{i+1} = A_i x_i + B_i u_i + c_i, i = 0..N_p-1, with A_seq
-    (N_p, 4, 4) and B_seq (N_p, 4): `Bw` is the response to c = [c_0..c_{N_p-1}] (the affine
-    part, curvature included), so `Ecal` is zero."""
-    _check_horizons(N_p, N_c)
-    for name, value, shape in (("A_seq", A_seq, (N_p, N_X, N_X)), ("B_seq", B_seq, (N_p, N_X))):
-        require(np.shape(value) == shape, name, f"must have shape {shape}, got {np.shape(value)}")
-        require(bool(np.isfinite(value).all()), name, "must be finite (no NaN or inf)")
-    # Rows of x_1..x_{N_p} as maps of [x0, c_0..c_{N_p-1}]: row_i = A_i row_{i-1} + [.., I].
-    rows = np.zeros((N_p * N_X, N_X * (N_p + 1)))
-    prev = np.hstack((np.eye(N_X), np.zeros((N_X, N_X * N_p))))
-    for i in range(N_p):
-        cur = A_seq[i] @ prev
-        cur[:, N_X * (i + 1):N_X * (i + 2)] += np.eye(N_X)
-        rows[N_X * i:N_X * (i + 1)] = prev = cur
-    Bw = rows[:, N_X:]
-    hold = np.minimum(np.arange(N_p), N_c - 1)  # u_i = U[min(i, N_c - 1)]
-    Bcal = np.zeros((N_p * N_X, N_c))
-    for j in range(N_p):
-        Bcal[:, hold[j]] += Bw[:, N_X * j:N_X * (j + 1)] @ B_seq[j]
-    return _stacked(N_p, N_c, rows[:, :N_X], Bcal, Bw, np.zeros((N_p * N_X, N_p)))
-
-
 def _stacked(N_p: int, N_c: int, Acal: np.ndarray, Bcal: np.ndarray, Bw: np.ndarray,
              Ecal: np.ndarray) -> Lifted:
     """The `Lifted` of the state maps, with Gamma and the output maps of Eq. (17)."""

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tubempc.control.bound import w_err_of
+from tubempc.control.bound import w_err_of, w_err_rollout_of
 from tubempc.control.condensed import MPCSolution
 from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.interface import Command, Fallback, Observation, refuse_fixed
@@ -26,7 +26,6 @@ from tubempc.control.mpc import SpeedPoint, check_observation
 from tubempc.control.qp import QPStatus
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
 from tubempc.errors import InvalidInputError, check_path, require
-from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA, check_alpha
 from tubempc.learning.model_file import check_compatible, load_model
@@ -34,6 +33,7 @@ from tubempc.learning.residual import (
     ActuatorPreview,
     filter_horizon,
     horizon_features,
+    learned_rollout,
     residual_sequence_kernel,
 )
 from tubempc.vehicle.nominal import N_X, NominalSettings
@@ -42,7 +42,7 @@ from tubempc.vehicle.params import VehicleParams
 DEFAULT_MODEL = "residual_model.safetensors"  # in the package data
 _EMPTY_ROWS = np.zeros((0, 4))  # the kernel's "no plan" (with _NO_PLAN_U), "filter at rest"
 _NO_PLAN_U = np.zeros(0)
-_PLANNED_INPUTS = (*range(N_X), Feature.DELTA_F)  # the features the plan moves: x and u
+PLANS = ("offset", "learned")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -60,9 +60,33 @@ class TubeDNNConfig(TubeMPCConfig):
     # than `tolerance` [rad]. (Planning with the network's Jacobian is `LinearisedTubeDNNMPC`.)
     iterations: int = 1
     tolerance: float = 1e-4
+    # Beyond the paper (docs/method.md, "The learned plan"): "offset", the paper's residual
+    # W_f along the shifted previous plan, fixed in the nominal QP; or "learned", the nominal
+    # model plus the network rolled out from the measurement under the shifted previous
+    # plan's inputs, linearised about that rollout (the network's exact Jacobian) and one
+    # condensed LTV QP on it (real-time iteration); `bound` is then the W_err of that rollout
+    plan: str = "offset"
+    cg_weight: float = 0.0  # [-] with the learned plan: weight on the CG's lateral error
+    # (e_y - L_pre e_phi - L_pre^2 rho / 2)^2 at x_1..x_{N_p}, L_pre = t_pre v_x (`solve_ltv`),
+    # beside the paper's cost
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        require(self.plan in PLANS, "plan", f"must be one of {', '.join(PLANS)}, got "
+                f"{self.plan!r}")
+        if self.plan == "learned":
+            require(self.solver == "daqp", "solver", "the learned plan (an LTV QP) is solved "
+                    "with daqp only")
+            require(self.model.info.config.features == "paper", "model_file",
+                    "the learned plan takes the paper's features only (with the actual angle "
+                    "as a feature, dw/du runs through the actuator, not modelled here)")
+            require(self.nominal_state == "measured", "nominal_state",
+                    "the learned plan plans from the measurement only")
+        require(isinstance(self.cg_weight, int | float) and not isinstance(self.cg_weight, bool)
+                and math.isfinite(self.cg_weight) and self.cg_weight >= 0.0, "cg_weight",
+                f"must be a finite non-negative number, got {self.cg_weight!r}")
+        require(self.cg_weight == 0.0 or self.plan == "learned", "cg_weight",
+                "weighs the CG in the learned plan's QP only (plan = 'learned')")
         require(isinstance(self.iterations, int) and not isinstance(self.iterations, bool)
                 and self.iterations >= 1, "iterations",
                 f"must be a positive integer, got {self.iterations!r}")
@@ -90,6 +114,10 @@ class TubeDNNMPC(TubeMPC):
         self._w_f: np.ndarray | None = None
         self._xi32 = np.empty((config.weights.N_p, config.model.n_features), dtype=np.float32)
         self._layers = config.model.kernel_layers
+        weights = self._layers[0]  # the learned plan's: W (out, in) and the activations
+        self._weights_out_in = tuple(np.ascontiguousarray(W.T) for W in weights)
+        self._hidden = np.empty((len(weights) - 1, config.weights.N_p,
+                                 max(W.shape[1] for W in weights)), dtype=np.float32)
         self._mismatch = config.model.info.config.features == "mismatch"
 
     def measured_on(self) -> dict[str, str]:
@@ -137,7 +165,10 @@ class TubeDNNMPC(TubeMPC):
     def step(self, obs: Observation) -> Command:
         """One Tube-DNN-MPC step: the paper's (the residual along the shifted plan, one solve),
         or with `iterations` > 1 the consistent residual. A non-finite network output poses
-        no QP: the step falls back (`fall_back`, status FAILED)."""
+        no QP: the step falls back (`fall_back`, status FAILED). With `plan = "learned"`,
+        `plan_learned`."""
+        if self.config.plan == "learned":
+            return self.plan_learned(obs)
         if self.config.iterations == 1:  # the paper's step
             w_f = self.residual_sequence(obs)
             if w_f is None:
@@ -184,44 +215,69 @@ class TubeDNNMPC(TubeMPC):
         """The tightened QP with the residual sequence w_f fixed (the affine term of Eq. 15)."""
         return point.qp.solve(obs.x, obs.u_prev, w_f, obs.rho, bounds, self.config.solver)
 
-
-class LinearisedTubeDNNMPC(TubeDNNMPC):
-    """Beyond the paper: the Tube-DNN-MPC planning with the network's Jacobian, an LTV
-    prediction re-linearised along the plan at every iteration (docs/method.md)."""
-
-    name = "tube-dnn-ltv"
-
-    def __init__(self, config: TubeDNNConfig) -> None:
-        require(config.solver == "daqp", "solver", "the linearised (LTV) QP is solved with "
-                "daqp only")
-        require(config.model.info.config.features == "paper", "model_file",
-                "the linearised (LTV) QP takes the paper's features only (with the actual "
-                "angle as a feature, dw/du runs through the actuator, not modelled here)")
-        require(config.nominal_state == "measured", "nominal_state",
-                "the linearised (LTV) QP plans from the measurement only")
-        super().__init__(config)
-
-    def step(self, obs: Observation) -> Command:
-        """Every step iterates (one linearised solve per iteration)."""
-        return self.iterate(obs)
-
-    def solve_with(self, point: SpeedPoint, obs: Observation, xi: np.ndarray,
-                   w_f: np.ndarray, bounds: QPBounds) -> MPCSolution:
-        """The QP with w_f,i(x, u) ~ w_f,i + (1 - alpha) J_i [x - x_bar_i; u - u_bar_i] along the
-        features xi (only the new prediction's share (1 - alpha) of Eq. 9 depends on the plan):
-        A_i = A_d + (1 - alpha) dw/dx, B_i = B_d + (1 - alpha) dw/du."""
-        gain = 1.0 - self.config.alpha
-        J = self.config.model.jacobian(xi, _PLANNED_INPUTS, float32=True)  # (N_p, 4, 5)
-        if not np.isfinite(J).all():  # an overflowing network: no QP to pose
-            return MPCSolution.unsolved(point.qp.layout)
-        J_x, J_u = gain * J[:, :, :N_X], gain * J[:, :, N_X]
+    def plan_learned(self, obs: Observation) -> Command:
+        """The learned plan: up to `iterations` times, the model (nominal plus network, the
+        Eq. 9 filter if alpha > 0) rolled out from x_k under the inputs (the shifted previous
+        plan, its last input held, or u_prev held without one; then each new plan's),
+        linearised about that rollout, x_{i+1} ~ A_i x_i + B_i u_i + c_i with
+        A_i = A_d + dw/dx, B_i = B_d + dw/du and c_i making the rollout exact, and the
+        tightened LTV QP solved on it, until the planned inputs move less than `tolerance`.
+        A non-finite rollout or a failed solve ends the iterations; without a solved one the
+        step falls back."""
+        check_observation(obs, self.horizon)
+        cfg = self.config
+        N_p = cfg.weights.N_p
+        point = self.point_for(obs)
+        bounds = self.bounds(obs, point)
         Lf = point.qp.lifted
-        A_seq = Lf.Acal[:N_X] + J_x  # Acal's first block is A_d
-        B_seq = Lf.Bcal[:N_X, 0] + J_u
-        c_seq = (w_f + obs.rho[:, None] * Lf.Ecal[:N_X, 0]
-                 - np.einsum("ijk,ik->ij", J_x, xi[:, :N_X]) - J_u * xi[:, Feature.DELTA_F, None])
-        return solve_ltv(point.qp, A_seq, B_seq, c_seq, np.asarray(obs.x, dtype=np.float64),
-                         float(obs.u_prev), bounds, obs.rho)
+        A_d, B_d, E_d = Lf.Acal[:N_X], Lf.Bcal[:N_X, :1], Lf.Ecal[:N_X, :1]
+        x = np.asarray(obs.x, dtype=np.float64)
+        rho = np.asarray(obs.rho, dtype=np.float64)
+        u = self._shifted_inputs(float(obs.u_prev))
+        previous = _EMPTY_ROWS if self._w_f is None else self._w_f
+        sol, new = None, MPCSolution.unsolved(point.qp.layout)
+        for _ in range(cfg.iterations):
+            X, w, J = learned_rollout(x, u, rho, A_d, B_d, E_d, float(obs.v_x), float(obs.mu),
+                                      previous, cfg.alpha, *self._layers,
+                                      self._weights_out_in, self._hidden)
+            if not (np.isfinite(X).all() and np.isfinite(J).all()):  # an overflowing network
+                new = MPCSolution.unsolved(point.qp.layout)
+                break
+            A_seq = A_d + J[:, :, :N_X]
+            B_seq = B_d[:, 0] + J[:, :, N_X]
+            c_seq = X[1:] - np.einsum("ijk,ik->ij", A_seq, X[:-1]) - B_seq * u[:, None]
+            new = solve_ltv(point.qp, A_seq, B_seq, c_seq, x, float(obs.u_prev), bounds, rho,
+                            cfg.cg_weight, self.nominal.t_pre * float(obs.v_x))
+            if new.status != QPStatus.SOLVED:
+                break
+            moved = math.inf if sol is None else float(np.abs(new.u - sol.u).max())
+            sol, self._w_f = new, w
+            if moved < cfg.tolerance:
+                break
+            u = _held(new.u, N_p)
+        if sol is None:
+            self._w_f = None
+            return self.fall_back(obs, point, new)
+        return self.solve_or_fall_back(sol, obs, math.nan, Fallback.FEEDBACK, None,
+                                       bounds.floored)
+
+    def _shifted_inputs(self, u_prev: float) -> np.ndarray:
+        """u_0..u_{N_p-1} [rad] of the previous plan shifted to now (its last input held), or
+        u_prev held without one."""
+        N_p, plan = self.config.weights.N_p, self._plan
+        if plan is None:
+            return np.full(N_p, u_prev)
+        return _held(plan.u[self._plan_age + 1:], N_p, plan.u[-1])
+
+
+def _held(u: np.ndarray, n: int, last: float | None = None) -> np.ndarray:
+    """u (k,) extended (or cut) to n entries by holding its last one (or `last` if u is
+    empty)."""
+    out = np.empty(n)
+    k = min(u.size, n)
+    out[:k] = u[:k]
+    out[k:] = u[k - 1] if k else last
+    return out
 
 
 def default_model_path() -> Path:
@@ -238,9 +294,11 @@ def make_tube_dnn(model_file: str | Path | None = None, alpha: float | None = No
 
 
 def make_tube_dnn_ltv(model_file: str | Path | None = None, alpha: float | None = None,
-                      **options: object) -> LinearisedTubeDNNMPC:
-    """Factory for the registry: `make_tube_dnn`'s options, planning with the Jacobian."""
-    return LinearisedTubeDNNMPC(_config(model_file, alpha, options))
+                      **options: object) -> TubeDNNMPC:
+    """Factory for the registry: `make_tube_dnn` with the learned plan (`plan = "learned"`)
+    and its W_err."""
+    refuse_fixed(options, "plan")
+    return TubeDNNMPC(_config(model_file, alpha, {**options, "plan": "learned"}))
 
 
 def _config(model_file: str | Path | None, alpha: float | None,
@@ -256,7 +314,9 @@ def _config(model_file: str | Path | None, alpha: float | None,
     require(isinstance(params, VehicleParams), "params",
             f"must be a VehicleParams, got {type(params).__name__}")
     model = load_model(path, nominal, params)
-    bound = w_err_of(model, f"model file {str(path)!r}")
+    source = f"model file {str(path)!r}"
+    bound = (w_err_rollout_of(model, source) if options.get("plan") == "learned"
+             else w_err_of(model, source))
     if alpha is None:
         alpha = float(bound.provenance.get("alpha", DEFAULT_ALPHA))  # type: ignore[arg-type]
     return TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha, **options)
@@ -264,7 +324,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
 
 BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward", "nominal_state",
                     "mu_margin_sigmas", "operating_point", "friction_bands", "follow_plan",
-                    "fit_share")
+                    "fit_share", "plan", "cg_weight")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):

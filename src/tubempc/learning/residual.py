@@ -155,3 +155,95 @@ def residual_sequence_kernel(x: np.ndarray, plan_x: np.ndarray, plan_u: np.ndarr
             if previous.shape[0] > 0:
                 w_f[i, j] += alpha * previous[min(i + 1, N_p - 1), j]
     return w_f
+
+
+@njit(cache=True)
+def learned_rollout(x: np.ndarray, u: np.ndarray, rho: np.ndarray, A_d: np.ndarray,
+                    B_d: np.ndarray, E_d: np.ndarray, v_x: float, mu: float,
+                    previous: np.ndarray, alpha: float, weights: tuple[np.ndarray, ...],
+                    biases: tuple[np.ndarray, ...], weights_out_in: tuple[np.ndarray, ...],
+                    hidden: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The learned model rolled out and linearised along the horizon (`paper` features):
+    x_{i+1} = A_d x_i + B_d u_i + E_d rho_i + w_i, w_i = alpha W_f(k-1)[i+1] + (1 - alpha)
+    w_hat(x_i, u_i, v_x, mu) (Eq. 9; previous (0, 4): the filter at rest), from x (4,) with
+    the inputs u (N_p,) [rad] and curvature rho (N_p,) [1/m]. Returns the states X
+    (N_p+1, 4), the residuals w (N_p, 4) and J (N_p, 4, 5) = (1 - alpha) d w_hat / d[x, u] at
+    each (x_i, u_i): the exact ReLU Jacobian (slope 0 at a zero pre-activation), reverse mode
+    over the active units only. `weights`/`biases` are `kernel_layers` (W^T (in, out)
+    float32), `weights_out_in` the same W (out, in) C-contiguous; `hidden` a float32 buffer
+    (L-1, N_p, max width) for the hidden activations. Equals `ResidualModel.predict32` and
+    `jacobian` (tested)."""
+    N_p = u.shape[0]
+    last = len(weights) - 1
+    X = np.empty((N_p + 1, N_X))
+    X[0] = x
+    w = np.empty((N_p, N_X))
+    xi = np.empty(N_FEATURES, dtype=np.float32)
+    for i in range(N_p):  # forward, one state after the other
+        for j in range(N_X):
+            xi[j] = X[i, j]
+        xi[Feature.DELTA_F] = u[i]
+        xi[Feature.V_X] = v_x
+        xi[Feature.MU] = mu
+        h_in = xi
+        for layer in range(last):
+            Wt, b = weights[layer], biases[layer]
+            n = Wt.shape[1]
+            h = hidden[layer, i, :n]
+            for c in range(n):
+                h[c] = b[c]
+            for r in range(h_in.shape[0]):
+                a = h_in[r]
+                if a != 0.0:
+                    for c in range(n):
+                        h[c] += a * Wt[r, c]
+            for c in range(n):
+                if h[c] < 0.0:
+                    h[c] = 0.0
+            h_in = h
+        Wt = weights[last]
+        for j in range(N_X):
+            acc = np.float32(biases[last][j])
+            for r in range(h_in.shape[0]):
+                acc += h_in[r] * Wt[r, j]
+            w[i, j] = (1.0 - alpha) * np.float64(acc)
+            if previous.shape[0] > 0:
+                w[i, j] += alpha * previous[min(i + 1, N_p - 1), j]
+        for j in range(N_X):
+            acc64 = B_d[j, 0] * u[i] + E_d[j, 0] * rho[i] + w[i, j]
+            for k in range(N_X):
+                acc64 += A_d[j, k] * X[i, k]
+            X[i + 1, j] = acc64
+    J = np.empty((N_p, N_X, N_X + 1))
+    first = weights_out_in[0]  # (width, n_features): the columns of x and u are 0..4
+    width = hidden.shape[2]
+    G = np.empty((N_X, width), dtype=np.float32)
+    G_next = np.empty((N_X, width), dtype=np.float32)
+    for i in range(N_p):  # reverse mode: G (4, width) = d w_hat / d h, output layer down
+        W_last = weights_out_in[last]
+        n = W_last.shape[1]
+        for j in range(N_X):
+            for c in range(n):
+                G[j, c] = W_last[j, c] if hidden[last - 1, i, c] > 0.0 else 0.0
+        for layer in range(last - 1, 0, -1):
+            W = weights_out_in[layer]  # (out, in): h_layer+1 = relu(W h_layer + b)
+            n_in = W.shape[1]
+            for j in range(N_X):
+                for c in range(n_in):
+                    G_next[j, c] = 0.0
+            for r in range(W.shape[0]):
+                if hidden[layer, i, r] > 0.0:
+                    for j in range(N_X):
+                        g = G[j, r]
+                        for c in range(n_in):
+                            G_next[j, c] += g * W[r, c]
+            for j in range(N_X):
+                for c in range(n_in):
+                    G[j, c] = G_next[j, c] if hidden[layer - 1, i, c] > 0.0 else 0.0
+        for j in range(N_X):
+            for k in range(N_X + 1):
+                acc = np.float32(0.0)
+                for c in range(first.shape[0]):
+                    acc += G[j, c] * first[c, k]
+                J[i, j, k] = (1.0 - alpha) * np.float64(acc)
+    return X, w, J

@@ -8,7 +8,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tubempc.control.bound import W_ERR_KEY, DisturbanceBound, bound_to_doc
+from tubempc.control.bound import (
+    W_ERR_KEY,
+    W_ERR_ROLLOUT_KEY,
+    DisturbanceBound,
+    bound_from_samples,
+    bound_to_doc,
+)
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.learning.config import TrainingConfig
@@ -23,6 +29,7 @@ from tubempc.training.w_err import (
     open_loop_error,
     residual_error_operating_point,
     residual_errors,
+    rollout_errors,
 )
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -84,6 +91,16 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
         "alpha": alpha, "data_hash": ds.content_hash}, model.info.plant,
         residual_error_operating_point(ds, rows["val"], N_p))
     errors_test = residual_errors(model, ds, rows["test"], alpha, N_p, params)
+    w_err_rollout = None
+    if model.info.config.features == "paper":  # the learned plan takes the paper's features
+        _, increments = rollout_errors(model, ds, rows["val"], nominal, params, N_p)
+        w_err_rollout = bound_from_samples(
+            "W_err", increments, nominal, params,
+            {"what": "statistics, jointly over the components, of the increments "
+                     "e_{i+1} - A_d e_i of the error of the nominal model plus the network "
+                     "rolled out under the applied inputs (the learned plan's model), per "
+                     "horizon step i, on validation episodes", "alpha": 0.0,
+             "data_hash": ds.content_hash}, model.info.plant, joint=True)
     xi = ds.features(model.info.config.features)
     beta = least_squares_fit(xi[rows["train"]], ds.w[rows["train"]])
     rmse = {split: {"zero": _rmse(ds.w[m]),
@@ -100,6 +117,8 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
                   "statistic": statistic, "alpha": alpha, "rmse": rmse,
                   "open_loop_rmse": open_loop, "coverage_test": cov,
                   "samples": report.samples, W_ERR_KEY: bound_to_doc(w_err)}
+    if w_err_rollout is not None:
+        provenance[W_ERR_ROLLOUT_KEY] = bound_to_doc(w_err_rollout)
     info = model.info
     labelled = ResidualModel(model.layers, model.xi_scaler, model.w_scaler,
                              replace(info, w_err=w_err.w_bar[statistic].copy(),

@@ -11,7 +11,12 @@ from tubempc.control.bound import DisturbanceBound, bound_from_samples, utilisat
 from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import check_alpha
-from tubempc.learning.residual import ActuatorPreview, filter_horizon, horizon_features
+from tubempc.learning.residual import (
+    ActuatorPreview,
+    filter_horizon,
+    horizon_features,
+    learned_rollout,
+)
 from tubempc.training.dataset import Dataset
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams
@@ -114,6 +119,38 @@ def open_loop_error(model: ResidualModel | None, ds: Dataset, rows: np.ndarray,
                 x = x_next
             out.append(xi[k + N_p, :N_X] - x)
     return np.array(out).reshape(-1, N_X)
+
+
+def rollout_errors(model: ResidualModel, ds: Dataset, rows: np.ndarray,
+                   nominal: NominalSettings, params: VehicleParams, N_p: int,
+                   speed_grid: float = SPEED_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """The error of the learned plan's model on the episodes of the `rows` mask: from each
+    step k whose horizon lies inside its episode, the nominal model plus the network
+    (`learned_rollout`, no filter, the speed point and mu of step k as in the controller)
+    rolled out under the applied inputs and the recorded curvature. Returns the errors
+    e_i = x_{k+i} - x_hat_{k+i}, i = 1..N_p, and their increments d_i = e_{i+1} - A_d e_i,
+    i = 0..N_p-1 (e_0 = 0): what horizon step i adds to the error, the disturbance of the
+    tube (`tube_of`); both (m, N_p, 4). `paper` features only."""
+    Wt, b = model.kernel_layers
+    weights_out_in = tuple(np.ascontiguousarray(W.T) for W in Wt)
+    hidden = np.empty((len(Wt) - 1, N_p, max(W.shape[1] for W in Wt)), dtype=np.float32)
+    no_filter = np.zeros((0, N_X))
+    errors, increments = [], []
+    for ep in np.unique(ds.episode[rows]):
+        idx = np.flatnonzero(ds.episode == ep)
+        xi, rho = ds.xi[idx], ds.rho[idx]
+        for k in range(len(idx) - N_p):
+            v_x = float(xi[k, Feature.V_X])
+            m = nominal.model(grid_speed(v_x, speed_grid), params)
+            X, _, _ = learned_rollout(xi[k, :N_X].copy(), xi[k:k + N_p, Feature.DELTA_F].copy(),
+                                      rho[k:k + N_p].copy(), m.A_d, m.B_d, m.E_d, v_x,
+                                      float(xi[k, Feature.MU]), no_filter, 0.0, Wt, b,
+                                      weights_out_in, hidden)
+            e = np.zeros((N_p + 1, N_X))
+            e[1:] = xi[k + 1:k + N_p + 1, :N_X] - X[1:]
+            errors.append(e[1:])
+            increments.append(e[1:] - e[:-1] @ m.A_d.T)
+    return (np.array(errors).reshape(-1, N_p, N_X), np.array(increments).reshape(-1, N_p, N_X))
 
 
 def least_squares_fit(xi: np.ndarray, w: np.ndarray) -> np.ndarray:
