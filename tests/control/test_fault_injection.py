@@ -171,8 +171,11 @@ def test_network_nan_or_inf_falls_back_counted_and_the_filter_restarts(name, val
     assert ctrl.step(_obs(n)).diagnostics.status == QPStatus.SOLVED
     real_kernel, real_predict = (tube_dnn_module.residual_sequence_kernel,
                                  ResidualModel.predict32)
+    real_rollout = tube_dnn_module.learned_rollout
     monkeypatch.setattr(tube_dnn_module, "residual_sequence_kernel",
                         lambda *a: _nan_at(real_kernel(*a), value))
+    monkeypatch.setattr(tube_dnn_module, "learned_rollout",  # the learned plan's states
+                        lambda *a: (_nan_at(real_rollout(*a)[0], value), *real_rollout(*a)[1:]))
     monkeypatch.setattr(ResidualModel, "predict32",
                         lambda self, xi: _nan_at(real_predict(self, xi), value))
     cmds = [ctrl.step(_obs(n)) for _ in range(N_c)]
@@ -190,9 +193,9 @@ def test_a_non_finite_jacobian_falls_back_counted(monkeypatch):
     ctrl = make_controller("tube-dnn-ltv")
     n = ctrl.horizon
     assert ctrl.step(_obs(n)).diagnostics.status == QPStatus.SOLVED
-    real = ResidualModel.jacobian
-    monkeypatch.setattr(ResidualModel, "jacobian",
-                        lambda self, *a, **k: real(self, *a, **k) * np.inf)
+    real = tube_dnn_module.learned_rollout
+    monkeypatch.setattr(tube_dnn_module, "learned_rollout",
+                        lambda *a: (*real(*a)[:2], real(*a)[2] * np.inf))
     cmd = ctrl.step(_obs(n))
     assert _finite_and_within_limits(cmd.steering)
     assert cmd.diagnostics.status == QPStatus.FAILED

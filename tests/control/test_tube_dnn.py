@@ -7,7 +7,7 @@ from tubempc.control import Fallback, Observation, make_controller
 from tubempc.control.bound import w_err_of
 from tubempc.errors import InvalidInputError
 from tubempc.learning.residual import filter_horizon, horizon_features
-from tubempc.vehicle import NominalSettings
+from tubempc.vehicle import NominalSettings, VehicleParams
 from tubempc.vehicle.speed_grid import grid_speed
 
 V = 90 / 3.6
@@ -121,13 +121,12 @@ def _constant_network(model):
     return dataclasses.replace(model, layers=tuple(layers))
 
 
-def _controller(model, linearise=False, **options):
-    from tubempc.control.tube_dnn import LinearisedTubeDNNMPC, TubeDNNConfig, TubeDNNMPC
+def _controller(model, bound=None, **options):
+    from tubempc.control.tube_dnn import TubeDNNConfig, TubeDNNMPC
 
-    bound = w_err_of(model, "test")
-    cls = LinearisedTubeDNNMPC if linearise else TubeDNNMPC
-    return cls(TubeDNNConfig(model=model, bound=bound,
-                             alpha=float(bound.provenance.get("alpha", 0.9)), **options))
+    bound = w_err_of(model, "test") if bound is None else bound
+    return TubeDNNMPC(TubeDNNConfig(model=model, bound=bound,
+                                    alpha=float(bound.provenance.get("alpha", 0.9)), **options))
 
 
 def _episode(ctrl, n=6):
@@ -139,13 +138,18 @@ def _episode(ctrl, n=6):
     return out
 
 
-@pytest.mark.parametrize("options", [{"iterations": 3}, {"linearise": True},
-                                     {"iterations": 3, "linearise": True}])
+@pytest.mark.parametrize("options", [{"iterations": 3}, {"plan": "learned"},
+                                     {"iterations": 3, "plan": "learned"}])
 def test_options_reduce_to_the_paper_step_for_a_constant_residual(small_model_file, options):
     """With w_hat constant (J = 0, features irrelevant) re-evaluation cannot move the plan and
-    the LTV prediction is the LTI one: the same commands and plans as the paper's step."""
+    the learned plan's LTV prediction is the LTI one with that residual: the same commands
+    and plans as the offset step (both without the filter, alpha 0, and the same tube)."""
+    from tubempc.control.bound import w_err_rollout_of
+
     model = _constant_network(small_model_file[1])
-    plain, other = _episode(_controller(model)), _episode(_controller(model, **options))
+    bound = w_err_rollout_of(model, "test")  # alpha 0
+    plain, other = (_episode(_controller(model, bound)),
+                    _episode(_controller(model, bound, **options)))
     for a, b in zip(plain, other, strict=True):
         assert b.steering == pytest.approx(a.steering, abs=1e-10)
         np.testing.assert_allclose(b.diagnostics.x_pred, a.diagnostics.x_pred, atol=1e-10)
@@ -179,30 +183,66 @@ def test_invalid_options_are_refused(small_model_file):
             make_controller("tube-dnn", model_file=small_model_file[0], **options)
 
 
-def test_linearised_plan_follows_the_network_linearised_by_finite_differences(small_model_file):
-    """With a non-constant network: the linearised step's prediction equals stepping
-    x_{i+1} = A_d x_i + B_d u_i + E_d rho_i + w_f,i + (1 - alpha) dw_i, where dw_i is the
-    network's change from the features xi_i to [x_i, u_i, v_x, mu] by central differences of
-    `predict` (not the Jacobian code), to first order (the plan moves a little from xi)."""
+def test_learned_plan_follows_the_rollout_linearised_by_finite_differences(small_model_file):
+    """The learned plan's prediction equals stepping x_{i+1} = A_d x_i + B_d u_i + E_d rho_i +
+    w_hat(z_i) + dw_i, where z_i are the states and inputs of the model rolled out (here, by
+    `predict` in a loop) from x_k under the shifted previous plan, and dw_i the network's
+    change from z_i to [x_i, u_i] by central differences of `predict` (not the Jacobian code):
+    to first order, since the plan moves a little from the rollout."""
     model = small_model_file[1]
-    ctrl = _controller(model, linearise=True)
+    ctrl = make_controller("tube-dnn-ltv", model_file=small_model_file[0])
     first = _obs([0.1, 0.01, 0.0, 0.0])
     ctrl.step(first)
-    prev_plan, previous = ctrl._plan, ctrl._w_f.copy()
+    prev_plan = ctrl._plan
     second = _obs([0.11, 0.009, 0.02, 0.005], prev_plan.u[0])
     ctrl.step(second)
-    plan, alpha = ctrl._plan, ctrl.config.alpha
-    xi = horizon_features(second.x, prev_plan.x_pred, prev_plan.u, 1, second.u_prev, V, 0.6, 10)
-    w_f = filter_horizon(previous, model.predict32(xi), alpha)
+    plan = ctrl._plan
     m = ctrl.nominal.model(grid_speed(V, ctrl.config.speed_grid), ctrl.params)
+    u_roll = np.append(prev_plan.u[1:], prev_plan.u[-1])
+    x_roll = [second.x.copy()]
+    for i in range(10):
+        z = np.concatenate((x_roll[i], [u_roll[i], V, 0.6]))
+        x_roll.append(m.A_d @ x_roll[i] + m.B_d[:, 0] * u_roll[i] + m.E_d[:, 0] * second.rho[i]
+                      + model.predict(z))
     x = second.x.copy()
     for i in range(10):
-        d = np.concatenate((x - xi[i, :4], [plan.u[i] - xi[i, 4]], [0.0, 0.0]))
+        z = np.concatenate((x_roll[i], [u_roll[i], V, 0.6]))
+        d = np.concatenate((x - x_roll[i], [plan.u[i] - u_roll[i]], [0.0, 0.0]))
         h = 1e-6
-        dw = (model.predict(xi[i] + h * d) - model.predict(xi[i] - h * d)) / (2 * h)
-        x = (m.A_d @ x + m.B_d[:, 0] * plan.u[i] + m.E_d[:, 0] * second.rho[i] + w_f[i]
-             + (1 - alpha) * dw)
+        dw = (model.predict(z + h * d) - model.predict(z - h * d)) / (2 * h)
+        x = (m.A_d @ x + m.B_d[:, 0] * plan.u[i] + m.E_d[:, 0] * second.rho[i]
+             + model.predict(z) + dw)
         np.testing.assert_allclose(plan.x_pred[i + 1], x, atol=1e-6)
+
+
+def test_learned_rollout_kernel_equals_predict_and_the_jacobian(small_model_file):
+    """`learned_rollout` (compiled, float32, reverse mode over the active units) against the
+    float64 `predict` stepped in a loop and `ResidualModel.jacobian`, with and without the
+    filter."""
+    from tubempc.learning.residual import learned_rollout
+
+    model = small_model_file[1]
+    m = NominalSettings().model(V, VehicleParams())
+    Wt, b = model.kernel_layers
+    out_in = tuple(np.ascontiguousarray(W.T) for W in Wt)
+    hidden = np.empty((len(Wt) - 1, 10, max(W.shape[1] for W in Wt)), dtype=np.float32)
+    rng = np.random.default_rng(3)
+    for alpha, previous in ((0.0, np.zeros((0, 4))), (0.7, 0.01 * rng.normal(size=(10, 4)))):
+        x0 = np.array([0.1, 0.01, 0.05, 0.02])
+        u, rho = 0.02 * rng.normal(size=10), 0.004 * rng.normal(size=10)
+        X, w, J = learned_rollout(x0, u, rho, m.A_d, m.B_d, m.E_d, V, 0.6, previous, alpha,
+                                  Wt, b, out_in, hidden)
+        x = x0
+        for i in range(10):
+            z = np.concatenate((x, [u[i], V, 0.6]))
+            w_i = (1 - alpha) * model.predict(z)
+            if previous.size:
+                w_i += alpha * previous[min(i + 1, 9)]
+            np.testing.assert_allclose(w[i], w_i, rtol=1e-4, atol=1e-6)
+            x = m.A_d @ x + m.B_d[:, 0] * u[i] + m.E_d[:, 0] * rho[i] + w[i]
+            np.testing.assert_allclose(X[i + 1], x, atol=1e-12)
+            np.testing.assert_allclose(J[i], (1 - alpha) * model.jacobian(z, range(5)),
+                                       rtol=1e-4, atol=1e-6)
 
 
 def test_non_finite_observation_is_refused_before_the_filter_moves(small_model_file):
@@ -226,7 +266,8 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
         small_model_file):
     path, _, _ = small_model_file
     paper = make_controller("tube-dnn-paper", model_file=path)
-    dnn = make_controller("tube-dnn", model_file=path, operating_point=False)
+    dnn = make_controller("tube-dnn", model_file=path, operating_point=False,
+                          feedforward=False)
     assert paper.name == "tube-dnn-paper"
     obs = Observation(np.array([0.1, 0.01, 0.05, 0.02]), 22.0, 0.85, np.full(10, 0.002), 0.0, 0.0)
     for _ in range(3):  # the same commands and plans, step after step

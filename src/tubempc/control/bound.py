@@ -361,6 +361,6 @@ def w_err_rollout_of(model: ResidualModel, source: str) -> DisturbanceBound:
     (`W_ERR_ROLLOUT_KEY`); a file without one is refused, naming it."""
     doc = model.info.provenance.get(W_ERR_ROLLOUT_KEY)
     if doc is None:
-        raise InvalidInputError(f"{source}: has no W_err of the learned plan (label it with "
-                                "'tubempc train --relabel')")
+        raise InvalidInputError(f"{source}: has no W_err of the learned plan (train it with "
+                                "this version's 'tubempc train')")
     return bound_from_doc(doc, f"{source} (W_err of the learned plan)")

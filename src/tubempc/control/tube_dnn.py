@@ -51,6 +51,9 @@ class TubeDNNConfig(TubeMPCConfig):
 
     model: ResidualModel
     alpha: float  # [-] Eq. (9); must be the one W_err was estimated with
+    # Beyond the paper: the steady-state references of the cost (`MPCConfig.feedforward`), the
+    # default since round 3 of the design rule (docs/method.md, "The learned plan") chose it
+    feedforward: bool = True
     # The global box of W_err cut to fit (`fit_share`, as the Tube-MPC's): the default since
     # the rule of docs/method.md ("A tube that follows the plan and fits", round 2) chose it
     # over the boxes by utilisation (`operating_point = True`, the default before).
@@ -315,8 +318,11 @@ def _config(model_file: str | Path | None, alpha: float | None,
             f"must be a VehicleParams, got {type(params).__name__}")
     model = load_model(path, nominal, params)
     source = f"model file {str(path)!r}"
-    bound = (w_err_rollout_of(model, source) if options.get("plan") == "learned"
-             else w_err_of(model, source))
+    learned = options.get("plan") == "learned"
+    require(not learned or model.info.config.features == "paper", "model_file",
+            "the learned plan takes the paper's features only (with the actual angle as a "
+            "feature, dw/du runs through the actuator, not modelled here)")
+    bound = w_err_rollout_of(model, source) if learned else w_err_of(model, source)
     if alpha is None:
         alpha = float(bound.provenance.get("alpha", DEFAULT_ALPHA))  # type: ignore[arg-type]
     return TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha, **options)

@@ -72,8 +72,9 @@ class ControllerConfig:
     # more controllers simulated beside the three (registered names or module:factory), in
     # results.json under scenarios.<id>.<name>; by default the Tube-MPC of the paper's design
     # (its tube uncut), beside `tube`'s default chosen by the rule of docs/method.md ("A tube
-    # that follows the plan and fits"), so that no reduction rests on the baseline's design
-    extra: tuple[str, ...] = ("tube+uncut",)
+    # that follows the plan and fits"), so that no reduction rests on the baseline's design,
+    # and the learned plan (docs/method.md, "The learned plan"), not the default of tube-dnn
+    extra: tuple[str, ...] = ("tube+uncut", "tube-dnn-ltv")
 
     def __post_init__(self) -> None:
         for name in ("peers", "extra"):

@@ -167,14 +167,16 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     box = feature_box(dataset)
     w_phys = load_bound(w_phys_path)
     upstream = {"std": (), "tube": (file_hash(w_phys_path),),
-                "tube-dnn": (file_hash(model_path),)}
+                "tube-dnn": (file_hash(model_path),), "tube-dnn-ltv": (file_hash(model_path),)}
     # a preset of a tube controller (`extra`'s `tube+uncut`) plans with this run's W file or
     # model, as its base does, not the packaged one
     own: dict[str, dict[str, object]] = {
         "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
                  "lqr": ctrl_cfg.lqr},
         "tube-dnn": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
-                     "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha}}
+                     "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha},
+        "tube-dnn-ltv": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
+                         "lqr": ctrl_cfg.lqr}}  # alpha: its W_err's (no filter)
     # the peers and the extra ones with their own defaults; every one predicts with the car
     controllers = (*CONTROLLERS, *ctrl_cfg.peers, *ctrl_cfg.extra)
     options = {c: {**options_for(c, car), **own.get(base_controller(c), {})}

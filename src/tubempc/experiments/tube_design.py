@@ -127,8 +127,10 @@ def markdown(ranked: Sequence[Ranked], chosen: Ranked) -> list[str]:
 
 def main(argv: Sequence[str]) -> int:
     """Print the rule's tables and choices for the sweep folder argv[0] (round argv[1])."""
-    if len(argv) not in (1, 2) or (len(argv) == 2 and argv[1] not in ("1", "2")):
-        sys.stderr.write("usage: python -m tubempc.experiments.tube_design SWEEP_DIR [1|2]\n")
+    rounds = "|".join(str(r) for r in ROUNDS)
+    if len(argv) not in (1, 2) or (len(argv) == 2 and argv[1] not in rounds.split("|")):
+        sys.stderr.write(f"usage: python -m tubempc.experiments.tube_design SWEEP_DIR "
+                         f"[{rounds}]\n")
         return 2
     table = load_store(argv[0])
     for controller, candidates in ROUNDS[int(argv[1]) if len(argv) == 2 else 1].items():
