@@ -155,3 +155,75 @@ def test_network_beats_zero_predictor_on_held_out_steps(small_model_file):
     for split in ("val", "test"):
         net, zero = report.rmse[split]["network"], report.rmse[split]["zero"]
         assert net[0] < 0.5 * zero[0]  # e_y residual: the L_pre r term is learnable
+
+
+def test_a_dataset_whose_controller_fell_back_loads_and_an_inf_plan_is_refused(small_dataset,
+                                                                                tmp_path):
+    """A step that fell back to the shifted plan records NaN where the plan ran out (the
+    collection on 30-120 km/h met one): such a file loads; an inf in a plan is refused."""
+    import json
+
+    from tubempc.training.dataset import ARRAYS, _hash_arrays
+
+    for value, ok in ((np.nan, True), (np.inf, False)):
+        arrays = {k: np.array(getattr(small_dataset, k)) for k in ARRAYS}
+        arrays["plan_x"][5, -1] = value
+        arrays["plan_u"][5, -1] = value
+        meta = dict(small_dataset.meta, content_hash=_hash_arrays(arrays))
+        path = tmp_path / f"fell-back-{ok}.npz"
+        np.savez_compressed(path, **arrays, meta=np.array(json.dumps(meta)))
+        if ok:
+            assert np.isnan(load_dataset(path, NOMINAL, PARAMS).plan_x[5, -1]).all()
+        else:
+            with pytest.raises(InvalidInputError, match="plan_x"):
+                load_dataset(path, NOMINAL, PARAMS)
+
+
+def test_rollout_errors_start_at_the_networks_one_step_error(small_model_file, small_dataset):
+    """The learned plan's error e_1 from each step is the recorded one-step mismatch less the
+    network's prediction there (the dataset's w, not the rollout code), e_i grows by the
+    increments d_i = e_{i+1} - A_d e_i, and the learned plan's W_err in the model file is
+    their q90 jointly over the components on the validation episodes."""
+    from tubempc.control.bound import joint_statistic, w_err_rollout_of
+    from tubempc.training.w_err import rollout_errors
+    from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
+
+    _, model, _ = small_model_file
+    ds, val = small_dataset, small_dataset.rows("val")
+    e, d, steps = rollout_errors(model, ds, val, NOMINAL, PARAMS, 10)
+    rows = [k for ep in np.unique(ds.episode[val])
+            for k in np.flatnonzero(ds.episode == ep)[:-10]]
+    assert e.shape == d.shape == (len(rows), 10, 4)
+    np.testing.assert_array_equal(steps, rows)
+    np.testing.assert_allclose(e[:, 0], ds.w[rows] - model.predict(ds.xi[rows]), atol=1e-6)
+    np.testing.assert_allclose(d[:, 0], e[:, 0])
+    A = NOMINAL.model(grid_speed(float(ds.xi[rows[3], Feature.V_X]), SPEED_GRID), PARAMS).A_d
+    np.testing.assert_allclose(d[3, 1:], e[3, 1:] - e[3, :-1] @ A.T, atol=1e-12)
+    bound = w_err_rollout_of(model, "m")
+    np.testing.assert_allclose(bound.w_bar["q90"], joint_statistic(np.abs(d), "q90"))
+    assert bound.provenance["alpha"] == 0.0
+
+
+def test_a_dagger_round_relabels_the_learned_plans_bound_only(small_model_file, tmp_path):
+    """`dagger_learned_plan`: episodes with the learned plan in the loop, its W_err measured on
+    them; the weights and the offset's W_err are the file's."""
+    from tubempc.control import make_controller
+    from tubempc.control.bound import w_err_rollout_of
+    from tubempc.learning.model_file import save_model
+    from tubempc.training.pipeline import dagger_learned_plan
+
+    path, model, _ = small_model_file
+    labelled = dagger_learned_plan(path, 2, 5, progress=False)
+    assert "DAgger" in w_err_rollout_of(labelled, "m").provenance["what"]
+    assert not np.array_equal(w_err_rollout_of(labelled, "m").w_bar["q90"],
+                              w_err_rollout_of(model, "m").w_bar["q90"])
+    for k, v in w_err_of(model, "m").w_bar.items():
+        np.testing.assert_array_equal(w_err_of(labelled, "m").w_bar[k], v)
+    for (W, b), (W2, b2) in zip(labelled.layers, model.layers, strict=True):
+        np.testing.assert_array_equal(W, W2)
+        np.testing.assert_array_equal(b, b2)
+    out = tmp_path / "labelled.safetensors"
+    save_model(out, labelled)
+    ctrl = make_controller("tube-dnn-ltv", model_file=out)
+    np.testing.assert_array_equal(ctrl.config.bound.w_bar["q90"],
+                                  w_err_rollout_of(labelled, "m").w_bar["q90"])

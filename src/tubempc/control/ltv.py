@@ -17,7 +17,7 @@ from tubempc.control.condensed import CondensedQP, MPCSolution
 from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.lifting import OUTPUT_STATES
 from tubempc.control.qp import DAQP_INF, solve_qp_stacked
-from tubempc.errors import InvalidInputError, require
+from tubempc.errors import InvalidInputError
 from tubempc.vehicle.nominal import N_X
 
 _OUTPUTS = np.array(OUTPUT_STATES, dtype=np.intp)  # y = C_d x: [e_y, e_phi, v_y]
@@ -46,7 +46,8 @@ def solve_ltv(qp: CondensedQP, A_seq: np.ndarray, B_seq: np.ndarray, c_seq: np.n
     x0 = _checked(x0, "x0", (N_X,))
     rho = np.zeros(N_p) if rho is None else _checked(rho, "rho", (N_p,))
     du = np.broadcast_to(np.asarray(bounds.du_max, dtype=np.float64), (N_c,))
-    require(bool((du > 0).all()), "du_max", f"must be positive (inf allowed), got {du!r}")
+    if not (du > 0).all():  # not `require`: its message would be formatted on every call
+        raise InvalidInputError(f"du_max: must be positive (inf allowed), got {du!r}")
     w = qp.weights
     H, f, A_z, upper, lower, response = _ltv_problem(
         A_seq, B_seq, c_seq, x0, float(u_prev), rho, np.asarray(w.Q0, dtype=np.float64),
@@ -69,6 +70,28 @@ def _checked(a: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
     if not np.isfinite(out).all():
         raise InvalidInputError(f"{name}: must be finite (no NaN or inf)")
     return out
+
+
+@njit(cache=True)
+def linearisation(A_d: np.ndarray, B_d: np.ndarray, X: np.ndarray, u: np.ndarray,
+                  J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A_i = A_d + J_i[:, :4], B_i = B_d + J_i[:, 4] and c_i = X_{i+1} - A_i X_i - B_i u_i:
+    the prediction linearised about the states X (N_p+1, 4) and inputs u (N_p,) of a
+    rollout whose model has the Jacobian J (N_p, 4, 5) w.r.t. [x, u] beside A_d, B_d (4, 1),
+    exact at the rollout."""
+    N_p = u.shape[0]
+    A = np.empty((N_p, N_X, N_X))
+    B = np.empty((N_p, N_X))
+    c = np.empty((N_p, N_X))
+    for i in range(N_p):
+        for j in range(N_X):
+            B[i, j] = B_d[j, 0] + J[i, j, N_X]
+            acc = X[i + 1, j] - B[i, j] * u[i]
+            for k in range(N_X):
+                A[i, j, k] = A_d[j, k] + J[i, j, k]
+                acc -= A[i, j, k] * X[i, k]
+            c[i, j] = acc
+    return A, B, c
 
 
 @njit(cache=True)

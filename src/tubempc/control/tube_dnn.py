@@ -21,7 +21,7 @@ from tubempc.control.bound import w_err_of, w_err_rollout_of
 from tubempc.control.condensed import MPCSolution
 from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.interface import Command, Fallback, Observation, refuse_fixed
-from tubempc.control.ltv import solve_ltv
+from tubempc.control.ltv import linearisation, solve_ltv
 from tubempc.control.mpc import SpeedPoint, check_observation
 from tubempc.control.qp import QPStatus
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
@@ -246,9 +246,7 @@ class TubeDNNMPC(TubeMPC):
             if not (np.isfinite(X).all() and np.isfinite(J).all()):  # an overflowing network
                 new = MPCSolution.unsolved(point.qp.layout)
                 break
-            A_seq = A_d + J[:, :, :N_X]
-            B_seq = B_d[:, 0] + J[:, :, N_X]
-            c_seq = X[1:] - np.einsum("ijk,ik->ij", A_seq, X[:-1]) - B_seq * u[:, None]
+            A_seq, B_seq, c_seq = linearisation(A_d, B_d, X, u, J)
             new = solve_ltv(point.qp, A_seq, B_seq, c_seq, x, float(obs.u_prev), bounds, rho,
                             cfg.cg_weight, self.nominal.t_pre * float(obs.v_x))
             if new.status != QPStatus.SOLVED:

@@ -275,7 +275,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.sim.plants import make_plant
     from tubempc.training.checkpoint import Checkpointing
     from tubempc.training.dataset import load_dataset
-    from tubempc.training.pipeline import train_model
+    from tubempc.training.pipeline import dagger_learned_plan, train_model
 
     out = check_output_file(args.out, "--out", (args.data,), force=args.force)
     car = _car(args)
@@ -292,6 +292,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     model, report = train_model(ds, config, nominal, params, checkpoint=checkpoint)
     write_all_atomic({out: lambda tmp: save_model(tmp, model)})
     checkpoint.remove()
+    if args.learned_plan_episodes and config.features == "paper":
+        seed = int(ds.meta["seed"]) + 1  # type: ignore[call-overload]
+        labelled = dagger_learned_plan(out, args.learned_plan_episodes, seed,
+                                       nominal=nominal, params=params,
+                                       plant=_plant_spec(args.plant))
+        write_all_atomic({out: lambda tmp: save_model(tmp, labelled)})
     print(training_report_table(report))
     log.info("wrote %s", out)
     return 0
@@ -492,6 +498,11 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--checkpoint-seconds", type=_int_arg("--checkpoint-seconds", 1),
                      default=int(EVERY_SECONDS), metavar="S",
                      help="... and at least every S seconds (default: %(default)s)")
+    trn.add_argument("--learned-plan-episodes", type=_int_arg("--learned-plan-episodes", 0),
+                     default=200, metavar="N",
+                     help="episodes with the learned plan (tube-dnn-ltv) in the loop, from "
+                          "the data's seed + 1, that its W_err is measured on (a DAgger "
+                          "round; 0: the validation episodes alone) (default: %(default)s)")
     trn.set_defaults(func=_cmd_train)
     idf = sub.add_parser("identify", help="identify the plant's single-track car and write "
                          "a calibration file (car.toml)")

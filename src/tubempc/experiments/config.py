@@ -44,15 +44,21 @@ class DataConfig:
     seed: int = 0
     w_phys_episodes: int = 256
     w_phys_seed: int = 0
+    # the learned plan's W_err: one DAgger round of episodes with it in the loop
+    # (`training.pipeline.dagger_learned_plan`), drawn from another seed than the data's
+    learned_plan_episodes: int = 200
+    learned_plan_seed: int = 1
     workers: int = 2  # processes (the data do not depend on it)
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "w_phys_episodes", "workers"):
+        for name in ("episodes", "w_phys_episodes", "learned_plan_episodes", "workers"):
             value = getattr(self, name)
             require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
                     name, f"must be a positive integer, got {value!r}")
         require(self.episodes >= 3, "episodes", "needs >= 3 (train, validation, test)")
-        for name in ("seed", "w_phys_seed"):
+        require(self.learned_plan_seed != self.seed, "learned_plan_seed",
+                f"must differ from seed ({self.seed}): its episodes would be the training data's")
+        for name in ("seed", "w_phys_seed", "learned_plan_seed"):
             value = getattr(self, name)
             require(isinstance(value, int) and not isinstance(value, bool) and value >= 0,
                     name, f"must be a non-negative integer, got {value!r}")
@@ -212,7 +218,7 @@ class ReproduceConfig:
 
 def quick_config() -> ReproduceConfig:
     """The `--quick` run: small data and few epochs, same code path (< 60 s)."""
-    return ReproduceConfig(DataConfig(episodes=12, w_phys_episodes=6),
+    return ReproduceConfig(DataConfig(episodes=12, w_phys_episodes=6, learned_plan_episodes=3),
                            TrainingConfig(epochs=4),
                            severity=SeverityConfig(CURVE_CONDITIONS[:2], (0.8, 1.2)),
                            friction=FrictionConfig(DROP_SCENARIOS[:1],

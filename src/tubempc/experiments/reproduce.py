@@ -94,7 +94,7 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         load_dataset,
         save_dataset,
     )
-    from tubempc.training.pipeline import train_model
+    from tubempc.training.pipeline import dagger_learned_plan, train_model
 
     plant = PlantSpec(config.plant)
     peers_and_extra = (*config.controllers.peers, *config.controllers.extra)
@@ -160,9 +160,21 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
                                checkpoint=checkpoint)
         save_model(tmp, model)
 
-    model_path, s, c = cached_stage(stages, "train", train_key, ".safetensors", train, force)
+    trained_path, s, c = cached_stage(stages, "train", train_key, ".safetensors", train, force)
     checkpoint.remove()
     note("train", s, c)
+    log.info("stage 3/6: the learned plan's W_err (%d episodes with it in the loop)",
+             data_cfg.learned_plan_episodes)
+    model_path, s, c = cached_stage(
+        stages, "learned-plan", stage_key("learned-plan", file_hash(trained_path),
+                                          data_cfg.learned_plan_episodes,
+                                          data_cfg.learned_plan_seed, plant.name, code,
+                                          *car_key), ".safetensors",
+        lambda tmp: save_model(tmp, dagger_learned_plan(
+            trained_path, data_cfg.learned_plan_episodes, data_cfg.learned_plan_seed,
+            data_cfg.workers, nominal=nominal, params=params, progress=progress,
+            plant=plant)), force)
+    note("learned-plan", s, c)
     model = load_model(model_path, nominal, params)
     box = feature_box(dataset)
     w_phys = load_bound(w_phys_path)

@@ -189,10 +189,10 @@ def learned_rollout(x: np.ndarray, u: np.ndarray, rho: np.ndarray, A_d: np.ndarr
         for layer in range(last):
             Wt, b = weights[layer], biases[layer]
             n = Wt.shape[1]
-            h = hidden[layer, i, :n]
+            h = hidden[layer, i]  # C-contiguous (a slice would not be: no SIMD)
             for c in range(n):
                 h[c] = b[c]
-            for r in range(h_in.shape[0]):
+            for r in range(Wt.shape[0]):  # the input's width (the buffer may be wider)
                 a = h_in[r]
                 if a != 0.0:
                     for c in range(n):
@@ -204,7 +204,7 @@ def learned_rollout(x: np.ndarray, u: np.ndarray, rho: np.ndarray, A_d: np.ndarr
         Wt = weights[last]
         for j in range(N_X):
             acc = np.float32(biases[last][j])
-            for r in range(h_in.shape[0]):
+            for r in range(Wt.shape[0]):
                 acc += h_in[r] * Wt[r, j]
             w[i, j] = (1.0 - alpha) * np.float64(acc)
             if previous.shape[0] > 0:
@@ -232,11 +232,14 @@ def learned_rollout(x: np.ndarray, u: np.ndarray, rho: np.ndarray, A_d: np.ndarr
                 for c in range(n_in):
                     G_next[j, c] = 0.0
             for r in range(W.shape[0]):
-                if hidden[layer, i, r] > 0.0:
-                    for j in range(N_X):
-                        g = G[j, r]
-                        for c in range(n_in):
-                            G_next[j, c] += g * W[r, c]
+                if hidden[layer, i, r] > 0.0:  # one pass over the row for the four outputs
+                    g0, g1, g2, g3 = G[0, r], G[1, r], G[2, r], G[3, r]
+                    for c in range(n_in):
+                        v = W[r, c]
+                        G_next[0, c] += g0 * v
+                        G_next[1, c] += g1 * v
+                        G_next[2, c] += g2 * v
+                        G_next[3, c] += g3 * v
             for j in range(N_X):
                 for c in range(n_in):
                     G[j, c] = G_next[j, c] if hidden[layer - 1, i, c] > 0.0 else 0.0

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.optimize
 
 from tubempc.errors import InvalidInputError, require
 
@@ -398,7 +398,7 @@ def _lane_change_peak_curvature(L: float, offset: float) -> float:
         return dddS * (1.0 + (b * dS) ** 2) - 3.0 * b**2 * dS * ddS**2
 
     t_flat = (3.0 - math.sqrt(3.0)) / 6.0  # argmax |S''|; the slope factor moves it left
-    t_peak = scipy.optimize.brentq(dkappa, 0.0, t_flat, xtol=1e-15, rtol=4 * np.finfo(float).eps)
+    t_peak = _bisect(dkappa, 0.0, t_flat, 1e-15)
     _, dS, ddS = _smoothstep(t_peak)
     return float(a * ddS / (1.0 + (b * dS) ** 2) ** 1.5)
 
@@ -421,4 +421,21 @@ def lane_change_length_for(v_x: float, a_lat_peak: float, offset: float = 3.5) -
     lo = 0.5 * hi
     while excess(lo) < 0.0:
         lo *= 0.5
-    return float(scipy.optimize.brentq(excess, lo, hi, xtol=1e-13, rtol=4 * np.finfo(float).eps))
+    return _bisect(excess, lo, hi, 1e-13)
+
+
+def _bisect(f: Callable[[float], float], lo: float, hi: float, xtol: float) -> float:
+    """The root of `f` in [lo, hi] (where f changes sign) by bisection to within
+    `xtol` + 4 eps |x| (scipy.optimize is 0.3-0.7 s to import; a path needs a root or two)."""
+    f_lo = f(lo)
+    require(f_lo * f(hi) <= 0.0, "f", f"must change sign on [{lo}, {hi}]")
+    for _ in range(400):
+        mid = 0.5 * (lo + hi)
+        if hi - lo <= xtol + 4.0 * np.finfo(float).eps * abs(mid):
+            break
+        f_mid = f(mid)
+        if (f_mid < 0.0) == (f_lo < 0.0):
+            lo, f_lo = mid, f_mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)

@@ -1,7 +1,7 @@
 """What the shipped artefacts were built for, and the warning for a task outside it.
 
 The packaged W_phys and model were measured on the collection envelope (`training.collect.
-Envelope`: 60-120 km/h, mu 0.2-1.0; a test keeps the two equal), and the controllers were
+Envelope`: 30-120 km/h, mu 0.2-1.0; a test keeps the two equal), and the controllers were
 tuned inside it. A scenario outside still runs (degradation is worth measuring), but the user
 is told that its numbers are an extrapolation.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from tubempc.sim.scenarios import Scenario
 
-BUILT_FOR_SPEED_KMH = (60.0, 120.0)  # [km/h] reference speeds of the collection envelope
+BUILT_FOR_SPEED_KMH = (30.0, 120.0)  # [km/h] reference speeds of the collection envelope
 BUILT_FOR_MU = (0.2, 1.0)  # [-] road friction of the collection envelope
 
 

@@ -24,7 +24,6 @@ from typing import Literal
 
 import numpy as np
 
-from tubempc.control.nmpc import axle_lateral_force
 from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.params import GRAVITY, MU_MAX, VehicleParams, check_mu, check_positive
 
@@ -142,7 +141,10 @@ class MuEstimator:
 
     def __init__(self, params: VehicleParams, mu_start: float, Ts: float,
                  settings: EstimatorSettings = EstimatorSettings()) -> None:
+        from tubempc.control.nmpc import axle_lateral_force  # the controllers load with it
+
         check_mu(mu_start, "mu_start")
+        self._axle_force = axle_lateral_force
         self.params, self.Ts, self.settings = params, check_positive(Ts, "Ts"), settings
         s = settings
         self.grid = np.arange(s.mu_lo, s.mu_hi + 0.5 * s.mu_step, s.mu_step)
@@ -168,7 +170,7 @@ class MuEstimator:
         loglik = np.zeros_like(q)
         for F, a, K, Fz, scale in zip(measured, alpha, (-p.C_f, -p.C_r), self._Fz,
                                       (cos_d, 1.0), strict=True):
-            predicted = scale * axle_lateral_force(np, a, K, q * Fz, p.mf_C_y, p.mf_E_y)
+            predicted = scale * self._axle_force(np, a, K, q * Fz, p.mf_C_y, p.mf_E_y)
             loglik -= 0.5 * ((F - predicted) / (s.force_sigma * Fz)) ** 2
         if not np.isfinite(loglik).all():
             raise InvalidInputError(f"mu estimator: non-finite measurement (v_x={v_x!r}, "

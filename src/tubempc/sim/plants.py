@@ -23,7 +23,6 @@ from typing import Protocol
 
 import numpy as np
 
-from tubempc.control.interface import call_factory
 from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.params import VehicleParams, check_mu, check_positive
 from tubempc.vehicle.plant import (
@@ -179,6 +178,8 @@ def make_plant(name: str = DEFAULT_PLANT, params: VehicleParams | None = None,
                                 f"{type(params).__name__} (a mapping of overrides: "
                                 "VehicleParams().with_overrides(...))")
     if ":" in name:
+        from tubempc.control.interface import call_factory  # the controllers load with it
+
         return call_factory(name, "plant", PLANT_MEMBERS, params, **options)
     if name not in _REGISTRY:
         raise InvalidInputError(f"plant: unknown {name!r}; known: {', '.join(plant_names())}")

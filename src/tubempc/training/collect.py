@@ -64,7 +64,7 @@ def _check_range(value: tuple[float, float], name: str, lo: float, hi: float) ->
 class Envelope:
     """The operating envelope episodes are drawn from (uniformly in each range)."""
 
-    speed_kmh: tuple[float, float] = (60.0, 120.0)  # [km/h] reference speed
+    speed_kmh: tuple[float, float] = (30.0, 120.0)  # [km/h] reference speed (cars drive slowly too)
     mu: tuple[float, float] = (0.2, 1.0)  # [-] road friction
     # [-] peak v^2 kappa / measured steady limit: up to 1.4, beyond what the car can hold, so
     # that the data and W_phys reach the states the controllers visit at the limit

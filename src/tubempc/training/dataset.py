@@ -34,6 +34,7 @@ from tubempc.vehicle.params import VehicleParams
 
 FORMAT = "tubempc-dataset-2"  # 2: the actual steering angle and the next step's curvature
 ARRAYS = ("xi", "w", "rho", "episode", "plan_x", "plan_u", "delta", "rho_next")
+PLANS = ("plan_x", "plan_u")  # the controller's plans: NaN at a step that fell back
 SPLIT_SHARES = (0.8, 0.1, 0.1)  # train, validation, test (by episode)
 SPLITS = ("train", "val", "test")
 LEGACY_PLANT = "two-track"  # the plant of files that name none (the only one before names)
@@ -48,6 +49,7 @@ class Dataset:
     rho: np.ndarray  # (n,) [1/m] curvature at the preview point
     episode: np.ndarray  # (n,) int episode index; rows of an episode are consecutive in time
     plan_x: np.ndarray  # (n, N_p+1, 4) float32 nominal prediction of the controller at step k
+    # (NaN where it is not its own: a step that fell back to the shifted plan or the feedback)
     plan_u: np.ndarray  # (n, N_c) float32 [rad] its planned inputs
     delta: np.ndarray  # (n,) [rad] actual road-wheel angle at the step's start
     rho_next: np.ndarray  # (n,) [1/m] curvature at the next step's preview point
@@ -291,7 +293,11 @@ def _check_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
     require(np.issubdtype(arrays["episode"].dtype, np.integer), source,
             f"array 'episode' must be integers, got {arrays['episode'].dtype}")
     for key in ARRAYS:
-        if key != "episode":
+        if key in PLANS:  # NaN where the step solved no QP of its own (a fallback)
+            a = arrays[key]
+            require(np.issubdtype(a.dtype, np.floating) and not bool(np.isinf(a).any()),
+                    source, f"array {key!r} must be floating point numbers, NaN or finite")
+        elif key != "episode":
             a = arrays[key]
             require(np.issubdtype(a.dtype, np.floating) and bool(np.isfinite(a).all()), source,
                     f"array {key!r} must be finite floating point numbers")

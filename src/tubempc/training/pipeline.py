@@ -3,6 +3,8 @@ on test data, and label the model with what it was trained for."""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -14,13 +16,17 @@ from tubempc.control.bound import (
     DisturbanceBound,
     bound_from_samples,
     bound_to_doc,
+    utilisation,
 )
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.learning.config import TrainingConfig
+from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
 from tubempc.learning.lowpass import DEFAULT_ALPHA
-from tubempc.training.dataset import Dataset
+from tubempc.learning.model_file import load_model
+from tubempc.training.collect import Envelope, PlantSpec
+from tubempc.training.dataset import Dataset, collect_dataset
 from tubempc.training.w_err import (
     coverage,
     estimate_w_err,
@@ -33,6 +39,8 @@ from tubempc.training.w_err import (
 )
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
+
+LEARNED_PLAN = "tube-dnn-ltv"  # the controller of `dagger_learned_plan`'s episodes
 
 if TYPE_CHECKING:  # torch only when training
     from tubempc.training.checkpoint import Checkpointing
@@ -91,16 +99,9 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
         "alpha": alpha, "data_hash": ds.content_hash}, model.info.plant,
         residual_error_operating_point(ds, rows["val"], N_p))
     errors_test = residual_errors(model, ds, rows["test"], alpha, N_p, params)
-    w_err_rollout = None
-    if model.info.config.features == "paper":  # the learned plan takes the paper's features
-        _, increments = rollout_errors(model, ds, rows["val"], nominal, params, N_p)
-        w_err_rollout = bound_from_samples(
-            "W_err", increments, nominal, params,
-            {"what": "statistics, jointly over the components, of the increments "
-                     "e_{i+1} - A_d e_i of the error of the nominal model plus the network "
-                     "rolled out under the applied inputs (the learned plan's model), per "
-                     "horizon step i, on validation episodes", "alpha": 0.0,
-             "data_hash": ds.content_hash}, model.info.plant, joint=True)
+    w_err_rollout = (rollout_bound(model, ds, rows["val"], nominal, params, N_p,
+                                   "validation episodes")
+                     if model.info.config.features == "paper" else None)  # the learned plan's
     xi = ds.features(model.info.config.features)
     beta = least_squares_fit(xi[rows["train"]], ds.w[rows["train"]])
     rmse = {split: {"zero": _rmse(ds.w[m]),
@@ -117,10 +118,58 @@ def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = N
                   "statistic": statistic, "alpha": alpha, "rmse": rmse,
                   "open_loop_rmse": open_loop, "coverage_test": cov,
                   "samples": report.samples, W_ERR_KEY: bound_to_doc(w_err)}
-    if w_err_rollout is not None:
+    if w_err_rollout is not None:  # replaced by `dagger_learned_plan` when it runs
         provenance[W_ERR_ROLLOUT_KEY] = bound_to_doc(w_err_rollout)
     info = model.info
     labelled = ResidualModel(model.layers, model.xi_scaler, model.w_scaler,
                              replace(info, w_err=w_err.w_bar[statistic].copy(),
                                      provenance=provenance))
     return labelled, report
+
+
+def rollout_bound(model: ResidualModel, ds: Dataset, rows: np.ndarray,
+                  nominal: NominalSettings, params: VehicleParams, N_p: int,
+                  episodes: str) -> DisturbanceBound:
+    """The W_err of the learned plan: every statistic, jointly over the components, of the
+    increments of the rolled-out model's error (`rollout_errors`) on the `rows` of `ds`
+    (`episodes` says which, for the provenance), also by the operating point of the step
+    (utilisation |v_x r| / (mu g) and mu, as the offset's W_err: `operating_point`,
+    `follow_plan`)."""
+    _, increments, steps = rollout_errors(model, ds, rows, nominal, params, N_p)
+    xi = ds.xi[steps]
+    return bound_from_samples(
+        "W_err", increments, nominal, params,
+        {"what": "statistics, jointly over the components, of the increments e_{i+1} - A_d e_i "
+                 "of the error of the nominal model plus the network rolled out under the "
+                 f"applied inputs (the learned plan's model), per horizon step i, on {episodes}",
+         "alpha": 0.0, "data_hash": ds.content_hash}, model.info.plant,
+        utilisation(xi[:, Feature.V_X], xi[:, Feature.R], xi[:, Feature.MU]), xi[:, Feature.MU],
+        joint=True)
+
+
+def with_learned_plan_bound(model: ResidualModel, bound: DisturbanceBound) -> ResidualModel:
+    """`model` with `bound` as its learned plan's W_err (`W_ERR_ROLLOUT_KEY`)."""
+    provenance = {**model.info.provenance, W_ERR_ROLLOUT_KEY: bound_to_doc(bound)}
+    return ResidualModel(model.layers, model.xi_scaler, model.w_scaler,
+                         replace(model.info, provenance=provenance))
+
+
+def dagger_learned_plan(model_file: str | os.PathLike[str], n_episodes: int, seed: int,
+                        workers: int = 1, *, nominal: NominalSettings = NominalSettings(),
+                        params: VehicleParams = VehicleParams(),
+                        options: Mapping[str, object] | None = None, progress: bool = True,
+                        plant: PlantSpec = PlantSpec()) -> ResidualModel:
+    """One data-aggregation round for the learned plan's W_err: `n_episodes` episodes of the
+    collection envelope drawn from `seed` (another than the training data's), with the
+    learned plan of `model_file` (`tube-dnn-ltv`, its `options`) plus excitation in the loop;
+    the model relabelled with the rollout bound measured on all of them. What the tube then
+    bounds is the error of the model along the states its own plan visits."""
+    model = load_model(model_file, nominal, params)
+    ds = collect_dataset(Envelope(), n_episodes, seed, workers, nominal=nominal, params=params,
+                         controller=LEARNED_PLAN,
+                         options={**(options or {}), "model_file": str(model_file)},
+                         progress=progress, plant=plant)
+    bound = rollout_bound(model, ds, np.ones(len(ds.episode), dtype=bool), nominal, params,
+                          MPCWeights().N_p, f"{n_episodes} episodes (seed {seed}) with the "
+                          "learned plan in the loop (a DAgger round)")
+    return with_learned_plan_bound(model, bound)

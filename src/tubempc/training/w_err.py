@@ -123,19 +123,21 @@ def open_loop_error(model: ResidualModel | None, ds: Dataset, rows: np.ndarray,
 
 def rollout_errors(model: ResidualModel, ds: Dataset, rows: np.ndarray,
                    nominal: NominalSettings, params: VehicleParams, N_p: int,
-                   speed_grid: float = SPEED_GRID) -> tuple[np.ndarray, np.ndarray]:
+                   speed_grid: float = SPEED_GRID
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The error of the learned plan's model on the episodes of the `rows` mask: from each
     step k whose horizon lies inside its episode, the nominal model plus the network
     (`learned_rollout`, no filter, the speed point and mu of step k as in the controller)
     rolled out under the applied inputs and the recorded curvature. Returns the errors
     e_i = x_{k+i} - x_hat_{k+i}, i = 1..N_p, and their increments d_i = e_{i+1} - A_d e_i,
     i = 0..N_p-1 (e_0 = 0): what horizon step i adds to the error, the disturbance of the
-    tube (`tube_of`); both (m, N_p, 4). `paper` features only."""
+    tube (`tube_of`); both (m, N_p, 4); and the dataset rows of the steps k (m,).
+    `paper` features only."""
     Wt, b = model.kernel_layers
     weights_out_in = tuple(np.ascontiguousarray(W.T) for W in Wt)
     hidden = np.empty((len(Wt) - 1, N_p, max(W.shape[1] for W in Wt)), dtype=np.float32)
     no_filter = np.zeros((0, N_X))
-    errors, increments = [], []
+    errors, increments, steps = [], [], []
     for ep in np.unique(ds.episode[rows]):
         idx = np.flatnonzero(ds.episode == ep)
         xi, rho = ds.xi[idx], ds.rho[idx]
@@ -150,7 +152,9 @@ def rollout_errors(model: ResidualModel, ds: Dataset, rows: np.ndarray,
             e[1:] = xi[k + 1:k + N_p + 1, :N_X] - X[1:]
             errors.append(e[1:])
             increments.append(e[1:] - e[:-1] @ m.A_d.T)
-    return (np.array(errors).reshape(-1, N_p, N_X), np.array(increments).reshape(-1, N_p, N_X))
+            steps.append(idx[k])
+    return (np.array(errors).reshape(-1, N_p, N_X), np.array(increments).reshape(-1, N_p, N_X),
+            np.array(steps, dtype=np.intp))
 
 
 def least_squares_fit(xi: np.ndarray, w: np.ndarray) -> np.ndarray:
