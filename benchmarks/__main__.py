@@ -157,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("benchmarks: interrupted", file=sys.stderr)
         return 1
-    except Exception as exc:  # noqa: BLE001 - one line for the user, no traceback
+    except Exception as exc:  # one line for the user, no traceback
         print(f"benchmarks: failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     failed = [c["check"] for c in results["checks"] if not c["ok"]]

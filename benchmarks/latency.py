@@ -96,12 +96,12 @@ def _captured(calls: list[tuple]) -> Iterator[None]:
     (for the floor and the checks); restores both on exit."""
     real_solve, real_kernel = DAQPWorkspace.solve, tube_dnn.residual_sequence_kernel
 
-    def solve(ws: DAQPWorkspace, f: np.ndarray, upper: np.ndarray, lower: np.ndarray):  # noqa: ANN202
+    def solve(ws: DAQPWorkspace, f: np.ndarray, upper: np.ndarray, lower: np.ndarray):
         result = real_solve(ws, f, upper, lower)
         calls.append(("qp", ws, f.copy(), upper.copy(), lower.copy(), result.z.copy()))
         return result
 
-    def kernel(*args):  # noqa: ANN202 - the kernel's signature
+    def kernel(*args):  # the kernel's signature
         w_f = real_kernel(*args)
         copied = tuple(np.array(a) if isinstance(a, np.ndarray) else a for a in args)
         calls.append(("residual", copied, w_f.copy()))  # copied[_XI_ARG]: the features built

@@ -1,4 +1,4 @@
-"""The examples run, and the code base is ruff-clean."""
+"""The examples run, and the code base is ruff-clean and type-checks."""
 
 import pathlib
 import runpy
@@ -27,3 +27,11 @@ def test_example_grids_parse():
 
     for grid in sorted((ROOT / "examples" / "grids").glob("*.toml")):
         assert cases_from_grid(read_toml(grid, str(grid)), str(grid)), grid
+
+
+def test_mypy_is_clean_on_src(tmp_path):
+    """The type checker over src, with pyproject's settings (every function annotated, bodies
+    checked, no unused ignore)."""
+    proc = subprocess.run([sys.executable, "-m", "mypy", "--cache-dir", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -1,6 +1,7 @@
 """Typed exceptions shared by the package; the CLI maps `InvalidInputError` to exit code 2."""
 
 import os
+from typing import Any, cast, overload
 
 
 class InvalidInputError(ValueError):
@@ -17,6 +18,10 @@ def require(condition: bool, name: str, message: str) -> None:
         raise InvalidInputError(f"{name}: {message}")
 
 
+@overload
+def plain(value: float) -> float: ...
+@overload
+def plain(value: object) -> object: ...
 def plain(value: object) -> object:
     """`value` as a Python scalar when it is a NumPy scalar or 0-d array (np.int64(90) -> 90,
     np.float32(0.9) -> 0.9, np.bool_(True) -> True); anything else unchanged. Applied where the
@@ -25,9 +30,10 @@ def plain(value: object) -> object:
     binary expansion (0.8999999761581421)."""
     if type(value).__module__ != "numpy" or getattr(value, "ndim", None) != 0:
         return value
-    item = value.item()  # type: ignore[attr-defined]
-    if isinstance(item, float) and value.dtype.itemsize < 8:  # type: ignore[attr-defined]
-        return float(str(value[()]))  # type: ignore[index]
+    scalar: Any = value  # a NumPy scalar or 0-d array (NumPy is not imported here)
+    item = scalar.item()
+    if isinstance(item, float) and scalar.dtype.itemsize < 8:
+        return float(str(scalar[()]))
     return item
 
 
@@ -35,4 +41,4 @@ def check_path(value: object, name: str) -> str:
     """Validate a file name given to the Python API (a str or os.PathLike), as a str."""
     require(isinstance(value, str | os.PathLike), name,
             f"must be a file name (str or path), got {value!r}")
-    return os.fspath(value)  # type: ignore[arg-type]
+    return os.fspath(cast("str | os.PathLike[str]", value))  # its type checked just above

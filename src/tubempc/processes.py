@@ -72,7 +72,7 @@ def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
 def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
     """Cancel the queued tasks of `pool` and kill its workers at once (an interrupted run must
     not go on computing what nobody will read)."""
-    processes = list((pool._processes or {}).values())  # noqa: SLF001 - no public handle
+    processes = list((pool._processes or {}).values())  # no public handle
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         process.kill()

@@ -186,7 +186,7 @@ def test_network_nan_or_inf_falls_back_counted_and_the_filter_restarts(name, val
     monkeypatch.undo()
     recovered = ctrl.step(_obs(n))
     assert recovered.diagnostics.status == QPStatus.SOLVED  # no NaN left in the filter
-    assert np.isfinite(ctrl._w_f).all()  # noqa: SLF001
+    assert np.isfinite(ctrl._w_f).all()
 
 
 def test_a_non_finite_jacobian_falls_back_counted(monkeypatch):
@@ -286,12 +286,12 @@ def test_nmpc_solver_fault_falls_back_counted(fault):
     ctrl = make_controller("nmpc")
     n = ctrl.horizon
     assert ctrl.step(_obs(n)).diagnostics.status == QPStatus.SOLVED
-    real = ctrl._solver  # noqa: SLF001
-    ctrl._solver = _FaultyIpopt(real, fault)  # noqa: SLF001
+    real = ctrl._solver
+    ctrl._solver = _FaultyIpopt(real, fault)
     cmds = [ctrl.step(_obs(n)) for _ in range(n)]
     assert all(_finite_and_within_limits(c.steering) for c in cmds)
     assert all(c.diagnostics.status == QPStatus.FAILED for c in cmds)
     assert [c.diagnostics.fallback for c in cmds] == (
         [Fallback.SHIFTED_PLAN] * (n - 1) + [Fallback.HOLD])
-    ctrl._solver = real  # noqa: SLF001
+    ctrl._solver = real
     assert ctrl.step(_obs(n)).diagnostics.status == QPStatus.SOLVED

@@ -153,7 +153,7 @@ def test_nmpc_failure_is_counted_and_falls_back():
     obs = _obs([0.3, 0.05, 0.2, 0.1], 22.0, np.full(10, 5e-3), u_prev=0.01)
     first = good.step(obs)
     assert first.diagnostics.status == QPStatus.SOLVED
-    good._solver = _FailingIpopt()  # noqa: SLF001
+    good._solver = _FailingIpopt()
     shifted = good.step(obs)  # a failed solve with a plan left: its second input
     assert shifted.diagnostics.fallback == Fallback.SHIFTED_PLAN
     assert shifted.steering == pytest.approx(first.diagnostics.u_plan[1])

@@ -49,9 +49,16 @@ def test_collect_train_then_simulate_tube_dnn(tmp_path, capsys):
     assert main(["collect", "--out", str(data), "--episodes", "4", "--seed", "2",
                  "--workers", "2"]) == 0
     assert "train/val/test" in capsys.readouterr().out
-    assert main(["train", "--data", str(data), "--out", str(model), "--epochs", "2"]) == 0
+    assert main(["train", "--data", str(data), "--out", str(model), "--epochs", "2",
+                 "--learned-plan-episodes", "2"]) == 0
     out = capsys.readouterr().out
     assert "W_err (q90)" in out and "least_squares" in out
+    from tubempc.control.bound import w_err_rollout_of
+    from tubempc.learning.model_file import load_model
+    from tubempc.vehicle import NominalSettings, VehicleParams
+
+    learned = w_err_rollout_of(load_model(model, NominalSettings(), VehicleParams()), "m")
+    assert "2 episodes (seed 3) with the learned plan in the loop" in learned.provenance["what"]
     js = tmp_path / "m.json"
     assert main(["simulate", "--controller", "tube-dnn", "--scenario", "tune-dlc-60-0.5",
                  "--model", str(model), "--json", str(js)]) == 0

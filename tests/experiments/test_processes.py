@@ -136,7 +136,8 @@ def test_bound_out_into_the_package_is_refused(capsys):
 
 
 @pytest.mark.parametrize("argv", [["bound", "--episodes", "1"], ["collect", "--episodes", "3"],
-                                  ["train", "--data", "DATA", "--epochs", "1"]])
+                                  ["train", "--data", "DATA", "--epochs", "1",
+                                   "--learned-plan-episodes", "0"]])
 def test_an_existing_out_is_refused_without_force(tmp_path, capsys, argv):
     """collect, train and bound overwrote an existing --out without asking."""
     out = tmp_path / "existing"

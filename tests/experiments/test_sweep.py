@@ -214,19 +214,19 @@ class _FailingPlant:
 
     name = "failing"
 
-    def __init__(self, params=None):  # noqa: ANN001 - the factory signature
+    def __init__(self, params=None):  # the factory signature
         from tubempc.vehicle import VehicleParams
 
         self.params = VehicleParams() if params is None else params
 
-    def reset(self, X, Y, psi, v_x):  # noqa: ANN001, ANN201, N803
+    def reset(self, X, Y, psi, v_x):
         raise RuntimeError("no equilibrium")
 
-    def step(self, delta_cmd, dt, *, mu, v_target):  # noqa: ANN001, ANN201 - the protocol's
+    def step(self, delta_cmd, dt, *, mu, v_target):  # the protocol's
         raise AssertionError("never reached: reset raises")
 
 
-def make_failing_plant(params=None):  # noqa: ANN001, ANN201
+def make_failing_plant(params=None):
     return _FailingPlant(params)
 
 

@@ -39,7 +39,7 @@ def fuzz_settings(examples: int) -> settings:
                     database=None, suppress_health_check=list(HealthCheck))
 
 
-class WorkReached(BaseException):  # noqa: N818 - not an error: the input passed validation
+class WorkReached(BaseException):  # not an error: the input passed validation
     """Raised by the suite's stubs of the expensive work (collection, training, reproduce,
     sweeps): the command accepted its input. A BaseException, so `main` lets it through."""
 
@@ -90,9 +90,9 @@ def _candidates(argv: Sequence[str]) -> set[str]:
 def _flags(command: str) -> frozenset[str]:
     """The option strings of `command` (or of the top level), and their '_' forms."""
     parser = build_parser()
-    sub = next(a for a in parser._actions if a.dest == "command")  # noqa: SLF001
+    sub = next(a for a in parser._actions if a.dest == "command")
     names = set()
-    for action in sub.choices.get(command, parser)._actions:  # noqa: SLF001
+    for action in sub.choices.get(command, parser)._actions:
         for flag in action.option_strings:
             names.update({flag, flag.lstrip("-").replace("-", "_")})
     return frozenset(names)

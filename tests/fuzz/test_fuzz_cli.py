@@ -59,7 +59,7 @@ SPEC = {  # flag -> strategy of its value (None: a switch)
     "train": {"--data": IN_FILES, "--out": OUT_FILES, "--epochs": INTEGERS, "--seed": INTEGERS,
               "--patience": INTEGERS, "--features": st.sampled_from(["paper", "mismatch", "x"]),
               "--plant": PLANTS, "--checkpoint-every": INTEGERS,
-              "--checkpoint-seconds": INTEGERS},
+              "--checkpoint-seconds": INTEGERS, "--learned-plan-episodes": INTEGERS},
     "reproduce": {"--out": OUT_DIRS, "--quick": None, "--force": None, "--config": IN_FILES,
                   "--ablation": None, "--plant": PLANTS},
     "sweep": {"--grid": IN_FILES, "--out": OUT_DIRS,
@@ -114,7 +114,8 @@ VALID = {  # a command line of each sub-command that passes validation
                  "--json", "out/m.json"],
     "bound": ["bound", "--out", "out/w.json", "--episodes", "2"],
     "collect": ["collect", "--out", "out/d.npz", "--episodes", "3"],
-    "train": ["train", "--data", "in/data.npz", "--out", "out/m.safetensors", "--epochs", "1"],
+    "train": ["train", "--data", "in/data.npz", "--out", "out/m.safetensors", "--epochs", "1",
+              "--learned-plan-episodes", "0"],
     "reproduce": ["reproduce", "--out", "out/r", "--config", "in/config.toml"],
     "sweep": ["sweep", "--grid", "in/grid.toml", "--out", "out/s"],
 }

@@ -259,7 +259,8 @@ def data_files(draw, path) -> bytes:
 def test_data_files(sandbox, data):
     blob = data.draw(data_files(sandbox / "in" / "data.npz"))
     (sandbox / "in" / "fuzz.npz").write_bytes(blob)
-    run_cli(["train", "--data", "in/fuzz.npz", "--out", "out/m.safetensors", "--epochs", "1"],
+    run_cli(["train", "--data", "in/fuzz.npz", "--out", "out/m.safetensors", "--epochs", "1",
+             "--learned-plan-episodes", "0"],
             sandbox, ["out/m.safetensors"], must_name="in/fuzz.npz")
 
 

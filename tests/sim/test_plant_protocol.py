@@ -115,7 +115,7 @@ def test_leaving_the_task_stops_the_run() -> None:
         def reset(self) -> None:
             pass
 
-        def step(self, obs):  # noqa: ANN001, ANN202 - the protocol's signature
+        def step(self, obs):  # the protocol's signature
             return tubempc.control.Command(0.05)
 
     m = simulate(Left(), get_scenario("dlc-80-0.85")).metrics

@@ -206,7 +206,7 @@ def three_episodes(tmp_path_factory):
 
 def _cli_train(data: Path, out: Path, epochs: int) -> list[str]:
     return ["train", "--data", str(data), "--out", str(out), "--epochs", str(epochs),
-            "--checkpoint-every", "3"]
+            "--checkpoint-every", "3", "--learned-plan-episodes", "0"]
 
 
 @pytest.mark.slow

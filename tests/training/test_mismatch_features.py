@@ -113,7 +113,7 @@ def test_tube_dnn_runs_with_the_mismatch_model_on_both_paths(mismatch_model):
         obs = Observation(row[["e_y", "e_phi", "v_y", "r"]].to_numpy(float), row["v_x"], 0.85,
                           rho, row["delta_cmd"], row["delta"])
         xi = horizon_features(obs.x, None if plan is None else plan.x_pred,
-                              None if plan is None else plan.u, ctrl._plan_age + 1,  # noqa: SLF001
+                              None if plan is None else plan.u, ctrl._plan_age + 1,
                               obs.u_prev, obs.v_x, obs.mu, 10, ctrl.actuator_preview(obs))
         want = filter_horizon(previous, model.predict32(xi), ctrl.config.alpha)
         got = ctrl.residual_sequence(obs)
@@ -123,7 +123,7 @@ def test_tube_dnn_runs_with_the_mismatch_model_on_both_paths(mismatch_model):
         assert xi[1, Feature.DELTA_ACTUAL] == actuator_step(
             row["delta"], xi[0, Feature.DELTA_F], 0.05, PARAMS.steer_tau, PARAMS.delta_rate_max)
         ctrl.solve_tube(obs, got)
-        previous, plan = got, ctrl._plan  # noqa: SLF001
+        previous, plan = got, ctrl._plan
     with pytest.raises(InvalidInputError, match="paper's features only"):
         make_controller("tube-dnn-ltv", model_file=path)
     with pytest.raises(InvalidInputError, match="model_file.*paper's features"):

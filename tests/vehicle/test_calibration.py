@@ -110,4 +110,4 @@ def test_every_peer_predicts_with_the_car(name, tmp_path):
     ctrl = make_controller(name, **options)
     assert ctrl.params == STIFF and ctrl.nominal.preview_kinematics == "rigid-body"
     if name == "pure-pursuit":
-        assert math.isclose(ctrl._k_us, understeer_gradient(STIFF))  # noqa: SLF001
+        assert math.isclose(ctrl._k_us, understeer_gradient(STIFF))

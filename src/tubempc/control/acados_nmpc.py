@@ -110,8 +110,8 @@ class AcadosNMPCConfig(FromOptions):
 def _acados() -> Any:
     """The `acados` package (its libraries loaded, RTLD_LOCAL) or the one-line error."""
     try:
-        import acados  # type: ignore[import-untyped]  # no type information shipped
-        import acados.acados_template  # type: ignore[import-untyped]  # noqa: F401 - needs CasADi
+        import acados  # untyped: ignore_missing_imports in pyproject.toml
+        import acados.acados_template  # noqa: F401 - needs CasADi
     except ImportError:
         raise InvalidInputError("acados-nmpc: needs acados; install the extra: pip install "
                                 "'tubempc[acados]' (or leave 'acados-nmpc' out of "
@@ -221,7 +221,7 @@ def _ocp(template: Any, cfg: AcadosNMPCConfig, name: str) -> Any:
 
 def _generate_and_build(acados: Any, cfg: AcadosNMPCConfig, name: str, out: Path) -> None:
     """Code generation and compilation of the solver into the empty directory `out`."""
-    import acados.acados_template as template  # type: ignore[import-untyped]
+    import acados.acados_template as template
 
     talk = io.StringIO()
     env = {"ACADOS_SOURCE_DIR": acados.DIR, "ACADOS_PYTHON_INTERFACE_PATH": acados.TEMPLATE_DIR,
@@ -498,4 +498,4 @@ class AcadosNMPC:
 
 def make_acados_nmpc(**options: object) -> AcadosNMPC:
     """Factory for the registry: options are `AcadosNMPCConfig` fields."""
-    return AcadosNMPC(AcadosNMPCConfig.from_options(**options))  # type: ignore[arg-type]
+    return AcadosNMPC(AcadosNMPCConfig.from_options(**options))

@@ -28,6 +28,7 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -131,7 +132,7 @@ class DisturbanceBound:
     samples: int  # number of samples per row
     nominal: NominalSettings
     params_fingerprint: str
-    provenance: dict[str, object] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)  # free-form, JSON-serialisable
     source: str = "in-memory bound"  # where it was read from, for messages
     plant: str = LEGACY_PLANT  # the plant the samples came from (`sim.plants` registry name)
     operating_point: OperatingPointBins | None = None  # boxes by utilisation (module doc)
@@ -170,7 +171,8 @@ class DisturbanceBound:
                 f"{self.source} holds no boxes by operating point"
                 f"{' and friction' if by_friction else ''} (measured before they existed: "
                 "measure it again, tubempc bound / train)")
-        return bins  # type: ignore[return-value]
+        assert bins is not None  # required just above
+        return bins
 
     def horizon(self, statistic: str, N_p: int, op_bin: int | None = None,
                 by_friction: bool = False) -> np.ndarray:
@@ -277,15 +279,14 @@ def _bins_doc(bins: OperatingPointBins) -> dict[str, object]:
             "w_bar": [{k: v.tolist() for k, v in b.items()} for b in bins.w_bar]}
 
 
-def _bins_from_doc(op: dict[str, object] | None) -> OperatingPointBins | None:
+def _bins_from_doc(op: dict[str, Any] | None) -> OperatingPointBins | None:
     if op is None:
         return None
     return OperatingPointBins(
-        tuple(float(e) for e in op["edges"]),  # type: ignore[attr-defined]
-        tuple({k: np.asarray(v, dtype=np.float64) for k, v in b.items()}
-              for b in op["w_bar"]),  # type: ignore[attr-defined]
-        tuple(int(n) for n in op["samples"]),  # type: ignore[attr-defined]
-        tuple(float(e) for e in op.get("friction_edges", ())))  # type: ignore[attr-defined]
+        tuple(float(e) for e in op["edges"]),
+        tuple({k: np.asarray(v, dtype=np.float64) for k, v in b.items()} for b in op["w_bar"]),
+        tuple(int(n) for n in op["samples"]),
+        tuple(float(e) for e in op.get("friction_edges", ())))
 
 
 def bound_from_doc(doc: object, source: str) -> DisturbanceBound:

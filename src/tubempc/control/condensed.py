@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import scipy.linalg
@@ -94,7 +95,7 @@ class CondensedQP:
     feedforward: tuple[float, float, float] = NO_FEEDFORWARD  # (g_u, g_ephi, g_vy), 0: paper
 
     def solve(self, x0: np.ndarray, u_prev: float, w: np.ndarray | None, rho: np.ndarray,
-              bounds: QPBounds, solver: Solver = "daqp") -> MPCSolution:
+              bounds: QPBounds, solver: str = "daqp") -> MPCSolution:
         """Solve one step.
 
         x0 (4,) current nominal state, u_prev [rad] last applied input, w (N_p, 4) residual
@@ -110,7 +111,7 @@ class CondensedQP:
             res = self.workspace.solve(out[L.f_z], out[L.upper.rows], out[L.lower.rows])
         else:
             res = solve_qp_stacked(self.H_z, out[L.f_z], self.A_z, out[L.upper.rows],
-                                   out[L.lower.rows], solver)
+                                   out[L.lower.rows], cast(Solver, solver))  # in SOLVERS
         return MPCSolution.from_result(L, out[L.response] + self.forced @ res.z, res)
 
     def unconstrained_du(self, x0: np.ndarray, u_prev: float, w: np.ndarray | None,

@@ -164,10 +164,11 @@ class PurePursuit(_Geometric):
     """Pure pursuit with a speed-scheduled look-ahead and understeer compensation."""
 
     name = "pure-pursuit"
+    config: PurePursuitConfig  # (the factory passes one)
 
     def step(self, obs: Observation) -> Command:
         """Steer onto the circle through the rear axle and the look-ahead point."""
-        cfg: PurePursuitConfig = self.config  # type: ignore[assignment]
+        cfg = self.config
         pts = self._path(obs)
         v_x = float(obs.v_x)
         L_d = min(max(cfg.k_v * v_x, cfg.L_min), cfg.L_max)
@@ -193,10 +194,11 @@ class Stanley(_Geometric):
     """The Stanley front-axle law with yaw-rate damping and optional feedforward."""
 
     name = "stanley"
+    config: StanleyConfig  # (the factory passes one)
 
     def step(self, obs: Observation) -> Command:
         """Align with the path at the front axle and steer out its cross-track error."""
-        cfg: StanleyConfig = self.config  # type: ignore[assignment]
+        cfg = self.config
         pts = self._path(obs)
         v_x = float(obs.v_x)
         dx, dy = pts[:, 0] - self.params.l_f, pts[:, 1]  # from the front axle
@@ -213,9 +215,9 @@ class Stanley(_Geometric):
 
 def make_pure_pursuit(**options: object) -> PurePursuit:
     """Factory for the registry: options are `PurePursuitConfig` fields."""
-    return PurePursuit(PurePursuitConfig.from_options(**options))  # type: ignore[arg-type]
+    return PurePursuit(PurePursuitConfig.from_options(**options))
 
 
 def make_stanley(**options: object) -> Stanley:
     """Factory for the registry: options are `StanleyConfig` fields."""
-    return Stanley(StanleyConfig.from_options(**options))  # type: ignore[arg-type]
+    return Stanley(StanleyConfig.from_options(**options))

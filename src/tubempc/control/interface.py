@@ -21,8 +21,8 @@ import sys
 import types
 import typing
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from dataclasses import Field, dataclass, fields, replace
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -95,7 +95,10 @@ class Controller(Protocol):
 
     name: str
     nominal: NominalSettings
-    horizon: int
+
+    @property
+    def horizon(self) -> int:
+        """N_p: a plain attribute or a read-only property (`CondensedMPC.horizon`)."""
 
     def reset(self) -> None:
         """Forget everything from the previous episode."""
@@ -137,16 +140,20 @@ class FromOptions:
     """For a config dataclass: `from_options(**options)`, unknown names refused by name (the
     controllers' factories take their config's fields as options)."""
 
+    if TYPE_CHECKING:  # what the dataclass decorator of a subclass adds (`fields(cls)`)
+        __dataclass_fields__: ClassVar[dict[str, Field[Any]]]
+
     @classmethod
     def from_options(cls, **options: object) -> Any:
         """A config from keyword options; unknown names and values of another type than the
         field's annotation (a string for a float, None for a number) are refused by name."""
-        known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        known = {f.name for f in fields(cls)}
         unknown = sorted(set(options) - known)
         if unknown:
             raise InvalidInputError(f"{unknown[0]}: unknown option; known: "
                                     f"{', '.join(sorted(known))}")
-        hints = _field_hints(cls)
+        klass: type = cls  # (mypy: a class object is Hashable, the cache's key)
+        hints = _field_hints(klass)
         for name, value in options.items():
             if name in hints and not _matches(value, hints[name]):
                 raise InvalidInputError(f"{name}: must be {_describe(hints[name])}, got "
@@ -171,7 +178,7 @@ def _field_hints(cls: type) -> dict[str, object]:
         namespace = vars(sys.modules[klass.__module__])
         for name, annotation in vars(klass).get("__annotations__", {}).items():
             try:
-                hints[name] = (eval(annotation, namespace) if isinstance(annotation, str)  # noqa: S307
+                hints[name] = (eval(annotation, namespace) if isinstance(annotation, str)
                                else annotation)
             except NameError:
                 hints.pop(name, None)
@@ -208,8 +215,9 @@ def _matches(value: object, hint: object) -> bool:
 
 def _describe(hint: object) -> str:
     """An annotation in words for a message."""
-    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(
-        hint, f"of type {getattr(hint, '__name__', None) or hint}")  # type: ignore[call-overload]
+    words: dict[object, str] = {float: "a number", int: "an integer", bool: "true or false",
+                                str: "a string"}
+    return words.get(hint, f"of type {getattr(hint, '__name__', None) or hint}")
 
 
 ControllerFactory = Callable[..., Controller]

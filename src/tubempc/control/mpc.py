@@ -110,6 +110,9 @@ class CondensedMPC:
         """N_p: the curvature samples each observation carries."""
         return self.config.weights.N_p
 
+    if TYPE_CHECKING:  # each controller (a subclass) has its own
+        def step(self, obs: Observation) -> Command: ...
+
     def reset(self) -> None:
         """Forget the previous plan."""
         self._plan, self._plan_age = None, 0
@@ -122,7 +125,7 @@ class CondensedMPC:
         for key in range(grid_key(v_lo, grid), grid_key(v_hi, grid) + 1):
             self._point(key)
         self.step(Observation(np.zeros(4), 0.5 * (v_lo + v_hi), 1.0,
-                              np.zeros(self.horizon), 0.0, 0.0))  # type: ignore[attr-defined]
+                              np.zeros(self.horizon), 0.0, 0.0))
         self.reset()
 
     def point_at(self, v_x: float) -> SpeedPoint:

@@ -272,4 +272,4 @@ class NMPC:
 
 def make_nmpc(**options: object) -> NMPC:
     """Factory for the registry: options are `NMPCConfig` fields."""
-    return NMPC(NMPCConfig.from_options(**options))  # type: ignore[arg-type]
+    return NMPC(NMPCConfig.from_options(**options))

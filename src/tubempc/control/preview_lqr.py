@@ -137,4 +137,4 @@ class PreviewLQR:
 
 def make_preview_lqr(**options: object) -> PreviewLQR:
     """Factory for the registry: options are `PreviewLQRConfig` fields."""
-    return PreviewLQR(PreviewLQRConfig.from_options(**options))  # type: ignore[arg-type]
+    return PreviewLQR(PreviewLQRConfig.from_options(**options))

@@ -314,6 +314,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
             f"must be a NominalSettings, got {type(nominal).__name__}")
     require(isinstance(params, VehicleParams), "params",
             f"must be a VehicleParams, got {type(params).__name__}")
+    assert isinstance(nominal, NominalSettings) and isinstance(params, VehicleParams)
     model = load_model(path, nominal, params)
     source = f"model file {str(path)!r}"
     learned = options.get("plan") == "learned"
@@ -322,7 +323,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
             "feature, dw/du runs through the actuator, not modelled here)")
     bound = w_err_rollout_of(model, source) if learned else w_err_of(model, source)
     if alpha is None:
-        alpha = float(bound.provenance.get("alpha", DEFAULT_ALPHA))  # type: ignore[arg-type]
+        alpha = float(bound.provenance.get("alpha", DEFAULT_ALPHA))
     return TubeDNNConfig.from_options(model=model, bound=bound, alpha=alpha, **options)
 
 

@@ -186,13 +186,16 @@ class TubeMPC(CondensedMPC):
     def tube_at(self, v_x: float) -> Tube:
         """The tube of the global box at `v_x` rounded to the speed grid (cached with the
         QP)."""
-        return self.point_at(v_x).tube  # type: ignore[return-value]  # never None here
+        tube = self.point_at(v_x).tube
+        assert tube is not None  # a tube controller's points have one (`_point`)
+        return tube
 
     def tube_for(self, obs: Observation) -> Tube:
         """The tube the step at `obs` plans with (`point_for`; with `follow_plan` or
         `fit_share`, the one of that step: its boxes' sets and the margins it applied)."""
         point = self.point_for(obs)
-        tube: Tube = point.tube  # type: ignore[assignment]  # never None here
+        tube = point.tube
+        assert tube is not None  # a tube controller's points have one (`_point`)
         if not self._per_step:
             return tube
         st = self._step_tube
@@ -240,13 +243,14 @@ class TubeMPC(CondensedMPC):
         """The step's margins (of `plan_boxes` with `follow_plan`, else the point's tube),
         cut to fit with `fit_share`, and the bounds they leave."""
         c, tube = self.config, point.tube
+        assert tube is not None  # a tube controller's points have one (`_point`)
         w, bins = None, ()
         if c.follows_plan:
             w, b = self.plan_boxes(obs)
             bins = tuple(b.tolist())
             s_m, u_m, r_m = self._maps_at(grid_key(obs.v_x, c.speed_grid), tube).margins(w)
         else:
-            s_m, u_m, r_m = tube.state_margin, tube.input_margin, tube.rate_margin  # type: ignore[union-attr]
+            s_m, u_m, r_m = tube.state_margin, tube.input_margin, tube.rate_margin
         corridor = c.constraints.corridor
         yaw = c.constraints.yaw_rate_bound(c.bounded_mu(obs), obs.v_x)
         u_max, du_max = self.params.delta_max, self.params.delta_rate_max * self.nominal.Ts
@@ -388,7 +392,8 @@ class TubeMPC(CondensedMPC):
         self._nominal_next = (sol.x_pred[1], float(sol.u[0]))
         if error is None:
             return cmd
-        K, delta_max = point.tube.K, self.params.delta_max  # type: ignore[union-attr]
+        assert point.tube is not None  # a tube controller's points have one (`_point`)
+        K, delta_max = point.tube.K, self.params.delta_max
         steering = min(max(cmd.steering + float(K[0] @ error), -delta_max), delta_max)
         return Command(steering, replace(cmd.diagnostics, propagated=True))
 
@@ -399,7 +404,8 @@ class TubeMPC(CondensedMPC):
         if self._nominal_next is not None:
             x_bar, u_bar_prev = self._nominal_next
             error = np.asarray(obs.x, dtype=np.float64) - x_bar
-            if (np.abs(error) <= point.tube.half_width[1]).all():  # type: ignore[union-attr]
+            assert point.tube is not None  # a tube controller's points have one (`_point`)
+            if (np.abs(error) <= point.tube.half_width[1]).all():
                 return x_bar, u_bar_prev, error
         return obs.x, obs.u_prev, None
 
@@ -408,7 +414,8 @@ class TubeMPC(CondensedMPC):
         plan plus K (x_k - x_bar_{k|k-1}) while one lasts, then u = K x_k, clipped; a
         propagated nominal state re-initialises at the next solved step."""
         self._nominal_next = None
-        K = point.tube.K  # type: ignore[union-attr]
+        assert point.tube is not None  # a tube controller's points have one (`_point`)
+        K = point.tube.K
         feedback = float(np.clip(K[0] @ obs.x, -self.params.delta_max, self.params.delta_max))
         return self.solve_or_fall_back(sol, obs, feedback, Fallback.FEEDBACK, K, point.floored)
 

@@ -37,7 +37,8 @@ class Zonotope:
         """The axis-aligned box {|x - centre| <= half_widths} = <centre, diag(half_widths)>."""
         h = np.asarray(half_widths, dtype=np.float64)
         require(bool((h >= 0).all()), "half_widths", "must be non-negative")
-        return cls(np.zeros(h.size) if centre is None else centre, np.diag(h))
+        c = np.zeros(h.size) if centre is None else np.asarray(centre, dtype=np.float64)
+        return cls(c, np.diag(h))
 
     @property
     def dim(self) -> int:

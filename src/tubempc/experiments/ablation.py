@@ -23,6 +23,7 @@ import math
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
@@ -43,6 +44,10 @@ from tubempc.training.collect import PlantSpec
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 from tubempc.vehicle.speed_grid import SPEED_GRID, grid_speed
+
+if TYPE_CHECKING:
+    from tubempc.learning.inference import ResidualModel
+    from tubempc.training.dataset import Dataset
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +78,10 @@ class Variant:
     @property
     def compatible(self) -> bool:
         """Whether the controller takes these ingredients together (a propagated nominal
-        state plans one QP from x_bar: not the iterated or linearised variants)."""
-        return not (self.propagated and (self.iterations > 1 or self.linearise))
+        state plans one QP from x_bar: not the iterated or linearised variants; the learned
+        plan has no Eq. 9 filter, its W_err being the rollout's: no alpha)."""
+        return not ((self.propagated and (self.iterations > 1 or self.linearise))
+                    or (self.linearise and self.alpha not in (None, 0.0)))
 
     @property
     def name(self) -> str:
@@ -121,9 +128,9 @@ class Score:
     def of(metrics: Iterable[dict[str, object]]) -> Score:
         """The score of a variant's metrics on the tuning scenarios."""
         m = list(metrics)
-        return Score(float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[arg-type]
-                     float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[arg-type]
-                     float(np.median([r["step_time_p99_ms"] for r in m])))  # type: ignore[arg-type]
+        return Score(float(np.mean([r["rmse_e_y_m"] for r in m])),
+                     float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
+                     float(np.median([r["step_time_p99_ms"] for r in m])))
 
 
 def admissible(score: Score, tube_cg_m: float) -> bool:
@@ -159,6 +166,16 @@ def greedy_combination(start: Variant, ingredients: Iterable[str],
     return best, path
 
 
+class _RunCache(TypedDict, total=False):
+    """`Inputs.cache`: what one ablation run remembers."""
+
+    paths: dict[tuple[object, ...], Path]  # `_once`: a stage's artefact by its key
+    models: dict[tuple[bool, bool], tuple[Path, Path]]  # `model_and_data` by its arguments
+    rounds: dict[str, list[Path]]  # the DAgger rounds' collections per model tag
+    seconds: dict[str, float]  # time spent per kind of stage
+    cached: set[str]  # the stages reused from an earlier run
+
+
 @dataclass(frozen=True)
 class Inputs:
     """What the ablation starts from: the reproduction's artefacts and settings."""
@@ -171,7 +188,7 @@ class Inputs:
     w_phys_path: Path
     plant: PlantSpec = PlantSpec()  # the plant of every closed loop and collection
     force: bool = False  # redo every stage
-    cache: dict[str, object] = field(default_factory=dict, compare=False)  # memo of this run
+    cache: _RunCache = field(default_factory=_RunCache, compare=False)  # memo of this run
 
 
 def _nominal(rigid_body: bool) -> NominalSettings:
@@ -210,16 +227,16 @@ def _once(inputs: Inputs, key: tuple[object, ...], compute: Callable[[], Path]) 
     """`compute()` the first time `key` is asked for in this run (so `force` redoes a stage
     once, not at every use)."""
     memo = inputs.cache.setdefault("paths", {})
-    if key not in memo:  # type: ignore[operator]
-        memo[key] = compute()  # type: ignore[index]
-    return memo[key]  # type: ignore[index]
+    if key not in memo:
+        memo[key] = compute()
+    return memo[key]
 
 
 def _note(inputs: Inputs, stage: str, seconds: float, cached: bool) -> None:
     spent = inputs.cache.setdefault("seconds", {})
-    spent[stage] = spent.get(stage, 0.0) + seconds  # type: ignore[union-attr]
+    spent[stage] = spent.get(stage, 0.0) + seconds
     if cached:
-        inputs.cache.setdefault("cached", set()).add(f"ablation-{stage}")  # type: ignore[union-attr]
+        inputs.cache.setdefault("cached", set()).add(f"ablation-{stage}")
 
 
 def base_data(inputs: Inputs, rigid_body: bool) -> Path:
@@ -251,8 +268,8 @@ def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path
     from tubempc.training.dataset import aggregate, load_dataset, save_dataset
 
     memo = inputs.cache.setdefault("models", {})
-    if (rigid_body, dagger) in memo:  # type: ignore[operator]
-        return memo[(rigid_body, dagger)]  # type: ignore[index]
+    if (rigid_body, dagger) in memo:
+        return memo[(rigid_body, dagger)]
     alpha = inputs.config.controllers.alpha
     data = base_data(inputs, rigid_body)
     if not dagger:
@@ -279,8 +296,8 @@ def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path
             _note(inputs, "collect", seconds, cached)
             model = _train_stage(inputs, f"ablation-train-dagger-{tag}-{r}", data, rigid_body,
                                  alpha)
-            inputs.cache.setdefault("rounds", {}).setdefault(tag, []).append(data)  # type: ignore[union-attr]
-    memo[(rigid_body, dagger)] = (model, data)  # type: ignore[index]
+            inputs.cache.setdefault("rounds", {}).setdefault(tag, []).append(data)
+    memo[(rigid_body, dagger)] = (model, data)
     return model, data
 
 
@@ -361,8 +378,11 @@ def controller_for(inputs: Inputs, v: Variant) -> Controller:
     if v.name == "tube-dnn-paper":
         return make_controller("tube-dnn-paper", model_file=model, alpha=alpha,
                                **_tube_options(inputs))
-    return make_controller("tube-dnn-ltv" if v.linearise else "tube-dnn", model_file=model,
-                           alpha=alpha, iterations=v.iterations, **options)
+    if v.linearise:  # the learned plan: alpha 0, that of its W_err (the rollout's)
+        return make_controller("tube-dnn-ltv", model_file=model, alpha=0.0,
+                               iterations=v.iterations, **options)
+    return make_controller("tube-dnn", model_file=model, alpha=alpha, iterations=v.iterations,
+                           **options)
 
 
 def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]
@@ -413,7 +433,7 @@ def dagger_errors(inputs: Inputs) -> dict[str, object]:
             options={**_tube_options(inputs), "model_file": str(final)},
             progress=False, plant=inputs.plant), tmp), inputs.force)
     _note(inputs, "collect", seconds, cached)
-    first_round = inputs.cache["rounds"]["paper"][0]  # type: ignore[index]
+    first_round = inputs.cache["rounds"]["paper"][0]
     name = "ablation-dagger-errors"
     key = stage_key(name, file_hash(path), file_hash(final), file_hash(inputs.model_path),
                     file_hash(first_round), file_hash(inputs.dataset_path), inputs.code)
@@ -436,9 +456,11 @@ def _dagger_rmse(inputs: Inputs, fresh_path: Path, final: Path, first_round: Pat
     round1 = load_dataset(first_round, nominal, params)
     fresh = load_dataset(fresh_path, nominal, params)
     main = load_dataset(inputs.dataset_path, nominal, params)
-    round1_rows = round1.episode >= int(main.meta["episodes"])  # type: ignore[call-overload]
+    main_meta: dict[str, Any] = main.meta  # the data set's JSON metadata
+    round1_rows = round1.episode >= int(main_meta["episodes"])
 
-    def rmse(model, ds, rows=slice(None)) -> list[float]:  # noqa: ANN001
+    def rmse(model: ResidualModel, ds: Dataset, rows: slice | np.ndarray = slice(None)
+             ) -> list[float]:
         return np.sqrt(np.mean((ds.w[rows] - model.predict(ds.xi[rows])) ** 2, axis=0)).tolist()
 
     return {"paper_model_on_its_own_states": rmse(paper, round1, round1_rows),
@@ -469,9 +491,10 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
     ok_alphas = [v for v in alpha_rows if admissible(score(v), tube_cg(v))]
     chosen_alpha = (min(ok_alphas, key=lambda v: score(v).rmse_e_y_m).alpha if ok_alphas
                     else a.alphas[0])
+    assert chosen_alpha is not None  # the alpha rows set it
 
     def add(v: Variant, ingredient: str) -> Variant:
-        return v.with_ingredient(ingredient, a.iterations, chosen_alpha)  # type: ignore[arg-type]
+        return v.with_ingredient(ingredient, a.iterations, chosen_alpha)
 
     best, path = greedy_combination(paper, INGREDIENTS, add, score, tube_cg)
     alone = [add(paper, i) for i in INGREDIENTS if i != "alpha"]
@@ -487,7 +510,7 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
     for v in rows:
         log.info("ablation: table %s", v.name)
         table[v.name] = metrics_of(inputs, v, TABLE_SCENARIOS[:a.table_scenarios])
-    notes: dict[str, object] = {
+    notes: dict[str, Any] = {
         "tuning_scenarios": tuning,
         "tuning_scores": {k: asdict(s) for k, s in scores.items()},
         "chosen_alpha": chosen_alpha, "greedy_path": path, "best": best.name,
@@ -496,21 +519,21 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         "dagger_errors": dagger_errors(inputs),
         "jacobian_check": (plant_jacobian_check(inputs.model_path, inputs.dataset_path)
                            if inputs.plant == PlantSpec(DEFAULT_PLANT) else None),
-        "stage_seconds": dict(inputs.cache.get("seconds", {})),  # type: ignore[call-overload]
-        "cached_stages": sorted(inputs.cache.get("cached", set())),  # type: ignore[call-overload]
+        "stage_seconds": dict(inputs.cache.get("seconds", {})),
+        "cached_stages": sorted(inputs.cache.get("cached", set())),
     }
-    notes["verdict"] = verdict(table, best.name, notes["tube_reference"])  # type: ignore[arg-type]
+    notes["verdict"] = verdict(table, best.name, notes["tube_reference"])
     return {"ablation": table, "ablation_notes": notes}
 
 
-def reduction_pct(table: dict[str, dict[str, dict[str, object]]], row: str, tube: str,
+def reduction_pct(table: dict[str, dict[str, dict[str, Any]]], row: str, tube: str,
                   sid: str) -> float:
     """Lateral-RMSE reduction of `row` against the Tube-MPC row `tube` on `sid` [%]."""
-    return 100.0 * (1.0 - float(table[row][sid]["rmse_e_y_m"])  # type: ignore[arg-type]
-                    / float(table[tube][sid]["rmse_e_y_m"]))  # type: ignore[arg-type]
+    return 100.0 * (1.0 - float(table[row][sid]["rmse_e_y_m"])
+                    / float(table[tube][sid]["rmse_e_y_m"]))
 
 
-def verdict(table: dict[str, dict[str, dict[str, object]]], best: str,
+def verdict(table: dict[str, dict[str, dict[str, Any]]], best: str,
             tube_reference: dict[str, str]) -> dict[str, object]:
     """The issue's bar for the best variant, and whether it wins across the table against the
     paper's controller (lower RMSE e_y at the preview point and at the CG on every condition,
@@ -521,14 +544,14 @@ def verdict(table: dict[str, dict[str, dict[str, object]]], best: str,
     b, p, t = table[best], table["tube-dnn-paper"], table[tube]
     bar = {sid: {"reduction_pct": reduction_pct(table, best, tube, sid),
                  "paper_pct": PAPER_REDUCTION_PCT[sid],
-                 "cg_not_worse": b[sid]["rmse_e_y_cg_m"] <= t[sid]["rmse_e_y_cg_m"],  # type: ignore[operator]
+                 "cg_not_worse": b[sid]["rmse_e_y_cg_m"] <= t[sid]["rmse_e_y_cg_m"],
                  "step_p99_ms": b[sid]["step_time_p99_ms"]}
            for sid in EVALUATION_SCENARIOS}
-    bar_met = all(r["reduction_pct"] >= r["paper_pct"] and r["cg_not_worse"]  # type: ignore[operator]
-                  and r["step_p99_ms"] < STEP_P99_LIMIT_MS for r in bar.values())  # type: ignore[operator]
-    wins = {sid: bool(b[sid]["rmse_e_y_m"] < p[sid]["rmse_e_y_m"]  # type: ignore[operator]
-                      and b[sid]["rmse_e_y_cg_m"] < p[sid]["rmse_e_y_cg_m"]  # type: ignore[operator]
-                      and b[sid]["step_time_p99_ms"] < STEP_P99_LIMIT_MS)  # type: ignore[operator]
+    bar_met = all(r["reduction_pct"] >= r["paper_pct"] and r["cg_not_worse"]
+                  and r["step_p99_ms"] < STEP_P99_LIMIT_MS for r in bar.values())
+    wins = {sid: bool(b[sid]["rmse_e_y_m"] < p[sid]["rmse_e_y_m"]
+                      and b[sid]["rmse_e_y_cg_m"] < p[sid]["rmse_e_y_cg_m"]
+                      and b[sid]["step_time_p99_ms"] < STEP_P99_LIMIT_MS)
             for sid in b}
     return {"bar": bar, "bar_met": bar_met, "wins_vs_paper": wins,
             "becomes_default": best != "tube-dnn-paper" and all(wins.values())}

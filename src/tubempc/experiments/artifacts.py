@@ -7,11 +7,14 @@ import math
 import os
 import tempfile
 import tomllib
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tubempc.errors import InvalidInputError
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)  # read the process umask (there is no getter)
@@ -69,7 +72,7 @@ def read_toml(path: str | os.PathLike[str], source: str) -> dict[str, Any]:
         raise InvalidInputError(f"{source}: not valid TOML ({exc})") from None
 
 
-def write_all_atomic(files: dict[Path, Callable[[str], None]]) -> None:
+def write_all_atomic(files: Mapping[Path, Callable[[str], object]]) -> None:
     """Write every file to a temporary name first, then rename them all into place: a failure
     while writing touches no target (the renames themselves are not one transaction)."""
     tmps: dict[Path, str] = {}
@@ -118,5 +121,13 @@ def json_writer(obj: object) -> Callable[[str], None]:
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(json_safe(obj), fh, indent=2, sort_keys=False, allow_nan=False)
             fh.write("\n")
+    return _write
+
+
+def png_writer(fig: Figure, dpi: int) -> Callable[[str], None]:
+    """A writer for `write_all_atomic`: `fig` as a PNG at `dpi` (a typed stand-in for
+    `lambda tmp, fig=fig: fig.savefig(tmp, dpi=dpi, format="png")`)."""
+    def _write(tmp: str) -> None:
+        fig.savefig(tmp, dpi=dpi, format="png")
     return _write
 

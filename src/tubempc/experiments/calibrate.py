@@ -158,9 +158,9 @@ def choose_structure(car: Car, plant: str, plant_params: VehicleParams | None = 
         for sid in tuning:
             m = simulate(make_controller(JUDGE, **controller_options(trial, nominal)),
                          get_scenario(sid), plant=make_plant(plant, plant_params)).metrics
-            violations = int(m["violation_steps"])  # type: ignore[call-overload]
+            violations = int(m["violation_steps"])
             failed = bool(m["diverged"]) or violations > 0
-            rmse, rmse_cg = float(m["rmse_e_y_m"]), float(m["rmse_e_y_cg_m"])  # type: ignore[arg-type]
+            rmse, rmse_cg = float(m["rmse_e_y_m"]), float(m["rmse_e_y_cg_m"])
             failures += failed
             worst = max(worst, rmse, rmse_cg) if math.isfinite(rmse + rmse_cg) else math.inf
             rows[sid] = {"rmse_e_y_m": rmse, "rmse_e_y_cg_m": rmse_cg,
@@ -263,7 +263,8 @@ def car_for_reproduction(vehicle: str, plant: str, stage_doc: Mapping[str, objec
         vehicle = TABLE1 if plant == DEFAULT_PLANT else "calibrated"
     if vehicle == "calibrated":
         require(stage_doc is not None, "vehicle", "the calibration stage has not run")
-        text = str(stage_doc["car_toml"])  # type: ignore[index]
+        assert stage_doc is not None  # required just above
+        text = str(stage_doc["car_toml"])
         return car_from_dict(tomllib.loads(text), f"calibrated-{plant}"), "calibrated"
     return resolve_car(vehicle), vehicle
 
@@ -289,7 +290,7 @@ def calibration_markdown(doc: Mapping[str, object]) -> str:
         lines += [f"Structural choice: {choice['reason']}.", "",
                   "| candidate | scenario | RMSE e_y [cm] | RMSE e_y CG [cm] | violations | "
                   "diverged |", "|---|---|---:|---:|---:|---|"]
-        for kin, cand in choice["candidates"].items():  # type: ignore[union-attr]
+        for kin, cand in choice["candidates"].items():
             for sid, r in cand["scenarios"].items():
                 lines.append(f"| {kin} | {sid} | {100 * r['rmse_e_y_m']:.2f} | "
                              f"{100 * r['rmse_e_y_cg_m']:.2f} | {r['violation_steps']} | "

@@ -13,10 +13,10 @@ import signal
 import sys
 import threading
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from tubempc._version import __version__
 from tubempc.errors import InvalidInputError
@@ -50,7 +50,7 @@ log = logging.getLogger("tubempc")
 class _Parser(argparse.ArgumentParser):
     """argparse that reports usage errors as one line and exit code 2."""
 
-    def error(self, message: str) -> None:  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         raise InvalidInputError(message)
 
 
@@ -137,7 +137,7 @@ def _flag_named(exc: InvalidInputError, flags: dict[str, str]) -> InvalidInputEr
     return InvalidInputError(f"{flags[name]}: {rest}") if sep and name in flags else exc
 
 
-def _metrics_table(m: dict[str, object]) -> str:
+def _metrics_table(m: Mapping[str, Any]) -> str:
     road = (f"mu {m['mu']}" if m["mu_profile"] == "constant" else
             f"mu {m['mu']} then {m['mu_profile']}, path sized to mu {m['mu_design']}, "
             f"controller told {m['mu_knowledge']}")
@@ -156,6 +156,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         check_output_dir,
         check_output_file,
         json_writer,
+        png_writer,
         write_all_atomic,
     )
     from tubempc.experiments.plots import tracking_figure, tube_figure
@@ -202,20 +203,19 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     result = simulate(controller, task, plant=plant, mu_knowledge=args.mu_knowledge)
     metrics = dict(result.metrics, seed=args.seed)
     print(_metrics_table(metrics))
-    files: dict[Path, object] = {}
+    files: dict[Path, Callable[[str], object]] = {}
     if out is not None:
         stem = f"{args.controller}-{task.id}"
         fig = tracking_figure([result])
         files[out / f"{stem}-log.csv"] = lambda tmp: result.log.to_csv(tmp, index=False)
         files[out / f"{stem}-metrics.json"] = json_writer(metrics)
-        files[out / f"{stem}.png"] = lambda tmp: fig.savefig(tmp, dpi=110, format="png")
+        files[out / f"{stem}.png"] = png_writer(fig, dpi=110)
         if result.tube_half_width is not None:
-            tube_fig = tube_figure(result, float(metrics["corridor_m"]))  # type: ignore[arg-type]
-            files[out / f"{stem}-tube.png"] = lambda tmp: tube_fig.savefig(tmp, dpi=110,
-                                                                           format="png")
+            tube_fig = tube_figure(result, float(metrics["corridor_m"]))
+            files[out / f"{stem}-tube.png"] = png_writer(tube_fig, dpi=110)
     if json_path is not None:
         files[json_path] = json_writer(metrics)
-    write_all_atomic(files)  # type: ignore[arg-type]
+    write_all_atomic(files)
     if out is not None:
         log.info("wrote %d files in %s", len(files), out)
     return 0
@@ -262,7 +262,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     discard_journal(out.with_name(out.name + ".partial"))
     splits = ds.meta["splits"]
     print(f"{len(ds.xi)} steps from {args.episodes} episodes (seed {args.seed}); episodes "
-          f"train/val/test {'/'.join(str(len(v)) for v in splits.values())}; "  # type: ignore[attr-defined]
+          f"train/val/test {'/'.join(str(len(v)) for v in splits.values())}; "
           f"lost control {ds.meta['lost_control_episodes']}; hash {ds.content_hash[:12]}")
     log.info("wrote %s", out)
     return 0
@@ -277,11 +277,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from tubempc.training.dataset import load_dataset
     from tubempc.training.pipeline import dagger_learned_plan, train_model
 
+    if args.learned_plan_episodes > MAX_EPISODES:
+        raise InvalidInputError(f"--learned-plan-episodes: {args.learned_plan_episodes} "
+                                f"exceeds the bound of {MAX_EPISODES} episodes")
     out = check_output_file(args.out, "--out", (args.data,), force=args.force)
     car = _car(args)
     nominal, params = car.nominal(), car.params
     ds = load_dataset(args.data, nominal, params)
-    recorded = ds.meta["plant"]["name"]  # type: ignore[index]
+    recorded = ds.meta["plant"]["name"]
     if recorded != make_plant(args.plant).name:
         raise InvalidInputError(f"--data: {args.data!r} was collected on plant {recorded!r}, "
                                 f"not {args.plant!r} (--plant)")
@@ -293,7 +296,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     write_all_atomic({out: lambda tmp: save_model(tmp, model)})
     checkpoint.remove()
     if args.learned_plan_episodes and config.features == "paper":
-        seed = int(ds.meta["seed"]) + 1  # type: ignore[call-overload]
+        seed = int(ds.meta["seed"]) + 1
         labelled = dagger_learned_plan(out, args.learned_plan_episodes, seed,
                                        nominal=nominal, params=params,
                                        plant=_plant_spec(args.plant))
@@ -349,7 +352,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         config = replace(config, vehicle=args.vehicle)
     out = check_output_dir(args.out)
     doc = reproduce(out, config, force=args.force, ablation=args.ablation)
-    for sid, red in doc["reduction_vs_tube_pct"].items():  # type: ignore[attr-defined]
+    for sid, red in doc["reduction_vs_tube_pct"].items():
         print(f"{sid}: {HEADLINE}: {reduction_text(red)}")
     print(f"wrote {out / 'report.md'}, results.json, config.toml and the figures")
     return 0
@@ -392,7 +395,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _int_arg(name: str, minimum: int):  # noqa: ANN202 - argparse type converter
+def _int_arg(name: str, minimum: int) -> Callable[[str], int]:
     """An integer >= `minimum`; argparse names the argument in front of the message."""
     def convert(text: str) -> int:
         try:
@@ -405,7 +408,7 @@ def _int_arg(name: str, minimum: int):  # noqa: ANN202 - argparse type converter
     return convert
 
 
-def _workers_arg(name: str):  # noqa: ANN202 - argparse type converter
+def _workers_arg(name: str) -> Callable[[str], int]:
     """A worker count between 1 and this machine's CPUs (more only oversubscribes them)."""
     def convert(text: str) -> int:
         value = _int_arg(name, 1)(text)
@@ -417,7 +420,7 @@ def _workers_arg(name: str):  # noqa: ANN202 - argparse type converter
     return convert
 
 
-def _float_arg(name: str):  # noqa: ANN202 - argparse type converter
+def _float_arg(name: str) -> Callable[[str], float]:
     def convert(text: str) -> float:
         try:
             return float(text)
@@ -569,8 +572,8 @@ def cli_reference() -> str:
     `python -c "from tubempc.experiments.cli import cli_reference as r; print(r(), end='')"
     > docs/cli.md`)."""
     parser = build_parser()
-    commands = next(a for a in parser._actions  # noqa: SLF001 - argparse keeps them there
-                    if isinstance(a, argparse._SubParsersAction))  # noqa: SLF001
+    commands = next(a for a in parser._actions  # argparse keeps them there
+                    if isinstance(a, argparse._SubParsersAction))
     parts = ["# Command line reference", "",
              "Generated from the parser (`tubempc.experiments.cli.cli_reference`); a test keeps "
              "this file equal to it. Exit codes: 0 success, 2 bad input (one line on stderr "
@@ -585,8 +588,8 @@ def cli_reference() -> str:
 def _show_defaults(parser: argparse.ArgumentParser) -> None:
     """Every option of every sub-command says its default in --help (those whose help does not
     already), unless it has none (None, a flag's False)."""
-    for action in parser._actions:  # noqa: SLF001 - argparse keeps them there
-        if isinstance(action, argparse._SubParsersAction):  # noqa: SLF001
+    for action in parser._actions:  # argparse keeps them there
+        if isinstance(action, argparse._SubParsersAction):
             for command in action.choices.values():
                 _show_defaults(command)
         elif (action.option_strings and action.default is not None
@@ -616,7 +619,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("tubempc: interrupted", file=sys.stderr)
         return 1
-    except Exception as exc:  # noqa: BLE001 - one line for the user, no traceback
+    except Exception as exc:  # one line for the user, no traceback
         if _caused_by_interrupt(exc):  # e.g. numba's "CPUDispatcher(...) returned a result
             print("tubempc: interrupted", file=sys.stderr)  # with an exception set"
             return 1

@@ -41,7 +41,7 @@ class Match:
 def std_rmse(scenario: str, severity: float) -> float:
     """Preview-point RMSE e_y [m] of the default Std MPC on `scenario` at `severity`."""
     task = get_scenario(scenario).with_overrides(severity=severity)
-    return float(simulate(make_controller("std"), task).metrics["rmse_e_y_m"])  # type: ignore[arg-type]
+    return float(simulate(make_controller("std"), task).metrics["rmse_e_y_m"])
 
 
 def match_severity(scenario: str, target_m: float) -> Match:

@@ -12,13 +12,14 @@ import json
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
 from tubempc.errors import require
 from tubempc.learning.features import Feature
 from tubempc.learning.inference import ResidualModel
-from tubempc.sim.friction import MU_KNOWLEDGE
+from tubempc.sim.friction import MU_KNOWLEDGE, MuKnowledge
 from tubempc.sim.scenarios import DROP_SCENARIOS, get_scenario
 from tubempc.training.collect import PlantSpec
 from tubempc.training.dataset import Dataset
@@ -35,7 +36,7 @@ class FrictionConfig:
     controllers (empty: every controller of the reproduction)."""
 
     scenarios: tuple[str, ...] = DROP_SCENARIOS
-    knowledge: tuple[str, ...] = MU_KNOWLEDGE
+    knowledge: tuple[MuKnowledge, ...] = MU_KNOWLEDGE
     controllers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -106,10 +107,10 @@ def network_under_wrong_mu(model: ResidualModel, ds: Dataset) -> dict[str, objec
             "rmse_no_residual": rmse(w[changed])}
 
 
-def friction_markdown(doc: Mapping[str, object]) -> list[str]:
+def friction_markdown(doc: Mapping[str, Any]) -> list[str]:
     """The report's section: per drop scenario, every controller under each knowledge, the
     estimator's error and delay; then the network told a wrong mu."""
-    study = doc["friction"]["closed_loop"]  # type: ignore[index]
+    study = doc["friction"]["closed_loop"]
     lines = ["## Friction that changes under the car", "",
              "mu drops from 0.85 to 0.3 in the middle of the maneuver (the geometry is scaled to "
              "0.3, so the task stays drivable); each controller is told the true mu (oracle), "
@@ -117,7 +118,7 @@ def friction_markdown(doc: Mapping[str, object]) -> list[str]:
              "RMSE e_y at the preview point / at the CG in cm, then violation steps (counted at "
              "the true mu; d: the run diverged); for the estimate, its delay: the time from the "
              "drop until it is within 0.05 of 0.3 (never: it was not before the end).", ""]
-    for sid, by in study.items():  # type: ignore[union-attr]
+    for sid, by in study.items():
         knowledge = list(next(iter(by.values())))
         lines += [f"### {sid}", "",
                   "| controller | " + " | ".join(knowledge) + " |",
@@ -137,7 +138,7 @@ def friction_markdown(doc: Mapping[str, object]) -> list[str]:
                       + (f"; never found in {len(delays) - len(found)} runs"
                          if len(found) < len(delays) else "")]
         lines.append("")
-    wrong = doc["friction"].get("network")  # type: ignore[union-attr]
+    wrong = doc["friction"].get("network")
     if wrong and wrong.get("rows"):
         names = ("e_y", "e_phi", "v_y", "r")
         lines += ["### The network told the wrong mu", "",
@@ -153,15 +154,15 @@ def friction_markdown(doc: Mapping[str, object]) -> list[str]:
     return lines
 
 
-def _cell(point: Mapping[str, object], knowledge: str) -> str:
+def _cell(point: Mapping[str, Any], knowledge: str) -> str:
     if "error" in point:
         return "error"
-    text = (f"{100 * point['rmse_e_y_m']:.2f}/"  # type: ignore[operator]
-            f"{100 * point['rmse_e_y_cg_m']:.2f}, {point['violation_steps']}"  # type: ignore[operator]
+    text = (f"{100 * point['rmse_e_y_m']:.2f}/"
+            f"{100 * point['rmse_e_y_cg_m']:.2f}, {point['violation_steps']}"
             + (" d" if point["diverged"] else ""))
     if knowledge == "estimated":
         delay = point["mu_delay_s"]
-        found = delay is not None and math.isfinite(delay)  # type: ignore[arg-type]
+        found = delay is not None and math.isfinite(delay)
         text += f"; found in {delay:.2f} s" if found else "; never found"
     return text
 

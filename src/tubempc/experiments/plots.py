@@ -36,6 +36,7 @@ def tracking_figure(results: Sequence[SimResult], title: str = "") -> Figure:
               ("t [s]", "delta_f [deg]", "road-wheel steering angle"),
               ("t [s]", "r [rad/s]", "yaw rate"), ("t [s]", "a_y [m/s^2]", "lateral acceleration")]
     for res in tubes:  # the reachable sets X~_i over the horizon (median over the episode)
+        assert res.tube_half_width is not None  # `tubes` holds those with one
         i = np.arange(res.tube_half_width.shape[1])
         half = np.median(res.tube_half_width, axis=0)
         ax[3, 0].plot(i, 100 * half[:, 0], colour[id(res)], marker="o", label=res.controller)

@@ -7,6 +7,7 @@ model appear (the geometric peers and the preview LQR have no plan)."""
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -35,7 +36,7 @@ def prediction_doc(results: Mapping[str, Mapping[str, SimResult]]) -> dict[str, 
     return doc
 
 
-def prediction_markdown(doc: Mapping[str, Mapping[str, Mapping[str, object]]]) -> list[str]:
+def prediction_markdown(doc: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> list[str]:
     """The report's section: e_y's prediction RMSE at i = 1, N/2 and N per controller and
     scenario."""
     lines = ["## Prediction: what each plan expects against what the plant then did", "",
@@ -45,12 +46,12 @@ def prediction_markdown(doc: Mapping[str, Mapping[str, Mapping[str, object]]]) -
     for sid, by in doc.items():
         if not by:
             continue
-        n = len(next(iter(by.values()))["curve"]["e_y"])  # type: ignore[index]
+        n = len(next(iter(by.values()))["curve"]["e_y"])
         half = max(n // 2, 1)
         lines += [f"### `{sid}`", "", f"| controller | i = 1 | i = {half} | i = {n} |",
                   "|---|---:|---:|---:|"]
         for name, entry in by.items():
-            e_y = entry["curve"]["e_y"]  # type: ignore[index]
+            e_y = entry["curve"]["e_y"]
             cells = ["-" if e_y[i - 1] is None else f"{100 * e_y[i - 1]:.2f}"
                      for i in (1, half, n)]
             lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
@@ -58,7 +59,7 @@ def prediction_markdown(doc: Mapping[str, Mapping[str, Mapping[str, object]]]) -
     return lines
 
 
-def prediction_figure(doc: Mapping[str, Mapping[str, Mapping[str, object]]]) -> Figure:
+def prediction_figure(doc: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> Figure:
     """e_y's prediction RMSE against the horizon step, a line per controller, a panel per
     scenario."""
     sids = [sid for sid, by in doc.items() if by]
@@ -67,7 +68,7 @@ def prediction_figure(doc: Mapping[str, Mapping[str, Mapping[str, object]]]) -> 
     for ax, sid in zip(axes, sids, strict=False):
         for name, entry in doc[sid].items():
             e_y = np.array([np.nan if v is None else v
-                            for v in entry["curve"]["e_y"]])  # type: ignore[index]
+                            for v in entry["curve"]["e_y"]])
             ax.plot(np.arange(1, len(e_y) + 1), 100 * e_y, marker=".", label=name)
         ax.set(title=sid, xlabel="horizon step i", ylabel="RMSE e_y [cm]")
         ax.grid(alpha=0.3)

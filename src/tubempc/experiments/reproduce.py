@@ -16,6 +16,7 @@ import shutil
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -23,7 +24,7 @@ import pandas as pd
 from tubempc.control.bound import load_bound, save_bound
 from tubempc.control.interface import base_controller
 from tubempc.errors import InvalidInputError
-from tubempc.experiments.artifacts import json_writer, remove_stale, write_all_atomic
+from tubempc.experiments.artifacts import json_writer, png_writer, remove_stale, write_all_atomic
 from tubempc.experiments.calibrate import (
     CALIBRATION_FIGURE,
     calibration_stage,
@@ -66,7 +67,8 @@ def _save_result(result: SimResult, tmp: str) -> None:
     extra = {} if result.tube_half_width is None else {"tube_half_width": result.tube_half_width}
     with open(tmp, "wb") as fh:
         np.savez_compressed(fh, plans=result.plans, input_plans=result.input_plans,
-                            metrics=np.array(json.dumps(result.metrics)), **arrays, **extra)
+                            metrics=np.array(json.dumps(result.metrics)),
+                            **arrays, **extra)  # type: ignore[arg-type]  # stubs: allow_pickle
 
 
 def _load_result(path: Path, controller: str, scenario: str) -> SimResult:
@@ -78,7 +80,7 @@ def _load_result(path: Path, controller: str, scenario: str) -> SimResult:
 
 
 def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
-              progress: bool = True, ablation: bool = False) -> dict[str, object]:
+              progress: bool = True, ablation: bool = False) -> dict[str, Any]:
     """Run (or reuse) every stage and write report.md, fig2.png, fig3.png, results.json and
     config.toml into `out` (with `ablation`, the ablation study too); returns the results
     document."""
@@ -249,12 +251,12 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     log.info("report")
 
     w_err = w_err_of(model, str(model_path))
-    doc: dict[str, object] = {
+    doc: dict[str, Any] = {
         "scenarios": {sc: {c: r.metrics for c, r in by.items()} for sc, by in results.items()},
         "paper": {sc: PAPER[paper_condition(sc)] for sc in config.scenarios
                   if paper_condition(sc) in PAPER},
         "reduction_vs_tube_pct": {
-            sc: 100.0 * (1.0 - by["tube-dnn"].metrics["rmse_e_y_m"]  # type: ignore[operator]
+            sc: 100.0 * (1.0 - by["tube-dnn"].metrics["rmse_e_y_m"]
                          / by["tube"].metrics["rmse_e_y_m"]) for sc, by in results.items()},
         "w_phys": w_phys.w_bar[ctrl_cfg.statistic][0].tolist(),
         "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
@@ -287,10 +289,10 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         doc.update(run_ablation(Inputs(stages, ablation_code, config, data_path, model_path,
                                        w_phys_path, plant, force)))
         notes = doc["ablation_notes"]
-        for stage, s in notes["stage_seconds"].items():  # type: ignore[index]
+        for stage, s in notes["stage_seconds"].items():
             seconds[f"ablation-{stage}"] = s
-        doc["cached_stages"] = [*doc["cached_stages"], *notes["cached_stages"]]  # type: ignore[index]
-    files: dict[Path, Callable[[str], None]] = {
+        doc["cached_stages"] = [*doc["cached_stages"], *notes["cached_stages"]]
+    files: dict[Path, Callable[[str], object]] = {
         out / "results.json": json_writer({k: v for k, v in doc.items() if k != "training"}),
         out / "report.md": _text_writer(report_markdown(doc, config)),
         out / "config.toml": _text_writer(config_to_toml(config)),
@@ -301,13 +303,13 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     for sc, by in results.items():
         fig = figure_for([by[c] for c in CONTROLLERS], sc)
         name = FIGURES.get(sc, f"fig-{sc}.png")
-        files[out / name] = lambda tmp, fig=fig: fig.savefig(tmp, dpi=120, format="png")
+        files[out / name] = png_writer(fig, dpi=120)
     fig4 = severity_figure(curve_doc)
-    files[out / "fig4.png"] = lambda tmp: fig4.savefig(tmp, dpi=120, format="png")
-    fig_pred = prediction_figure(doc["prediction_error"])  # type: ignore[arg-type]
-    files[out / PREDICTION_FIGURE] = lambda tmp: fig_pred.savefig(tmp, dpi=120, format="png")
-    fig_tube = tightening_share_figure(doc["scenarios"])  # type: ignore[arg-type]
-    files[out / TUBE_FIGURE] = lambda tmp: fig_tube.savefig(tmp, dpi=120, format="png")
+    files[out / "fig4.png"] = png_writer(fig4, dpi=120)
+    fig_pred = prediction_figure(doc["prediction_error"])
+    files[out / PREDICTION_FIGURE] = png_writer(fig_pred, dpi=120)
+    fig_tube = tightening_share_figure(doc["scenarios"])
+    files[out / TUBE_FIGURE] = png_writer(fig_tube, dpi=120)
     if figure is not None:
         files[out / CALIBRATION_FIGURE] = lambda tmp: shutil.copyfile(figure, tmp)
     write_all_atomic(files)

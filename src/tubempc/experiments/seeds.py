@@ -13,6 +13,7 @@ import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,7 @@ def seed_spread(data: Path, w_phys: Path, seeds: Sequence[int]) -> list[dict[str
     return rows
 
 
-def spread_table(rows: list[dict[str, object]]) -> str:
+def spread_table(rows: list[dict[str, Any]]) -> str:
     """Markdown: per seed RMSE e_y / CG RMSE [cm] and the reduction against the Tube-MPC [%]."""
     tube = rows[0]["metrics"]
     head = "| seed | best epoch | " + " | ".join(
@@ -63,7 +64,7 @@ def spread_table(rows: list[dict[str, object]]) -> str:
     for row in rows[1:]:
         cells = []
         for sid in EVALUATION_SCENARIOS:
-            m, t = row["metrics"][sid], tube[sid]  # type: ignore[index]
+            m, t = row["metrics"][sid], tube[sid]
             red = 100 * (1 - m["rmse_e_y_m"] / t["rmse_e_y_m"])
             reductions[sid].append(red)
             rmse[sid].append(100 * m["rmse_e_y_m"])
@@ -75,7 +76,7 @@ def spread_table(rows: list[dict[str, object]]) -> str:
         f"{np.mean(reductions[s]):.1f} +- {np.std(reductions[s], ddof=1):.1f} %"
         for s in EVALUATION_SCENARIOS) + " |")
     lines.append("| Tube-MPC | | " + " | ".join(
-        f"{100 * tube[s]['rmse_e_y_m']:.2f} / {100 * tube[s]['rmse_e_y_cg_m']:.2f}"  # type: ignore[index]
+        f"{100 * tube[s]['rmse_e_y_m']:.2f} / {100 * tube[s]['rmse_e_y_cg_m']:.2f}"
         for s in EVALUATION_SCENARIOS) + " |")
     return "\n".join(lines)
 

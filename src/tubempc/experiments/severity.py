@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -51,16 +52,16 @@ def severity_curves(controllers: Mapping[str, Mapping[str, object]], plant: Plan
     return out
 
 
-def first_failure(points: Sequence[Mapping[str, object]]) -> float | None:
+def first_failure(points: Sequence[Mapping[str, Any]]) -> float | None:
     """The lowest severity at which a run violated a hard constraint or diverged (None: none
     did in the range)."""
     for p in points:
-        if p["diverged"] or int(p["violation_steps"]) > 0:  # type: ignore[call-overload]
-            return float(p["severity"])  # type: ignore[arg-type]
+        if p["diverged"] or int(p["violation_steps"]) > 0:
+            return float(p["severity"])
     return None
 
 
-def severity_figure(curves: Mapping[str, Mapping[str, Sequence[Mapping[str, object]]]]
+def severity_figure(curves: Mapping[str, Mapping[str, Sequence[Mapping[str, Any]]]]
                     ) -> Figure:
     """Fig. 4: RMSE e_y at the preview point (solid) and the CG (dotted) against severity, one
     panel per condition, a line per controller; a cross marks a diverged run."""
@@ -74,10 +75,10 @@ def severity_figure(curves: Mapping[str, Mapping[str, Sequence[Mapping[str, obje
         for k, (name, points) in enumerate(by.items()):
             s = np.array([p["severity"] for p in points], dtype=float)
             for key, ls in (("rmse_e_y_m", "-"), ("rmse_e_y_cg_m", ":")):
-                ax.plot(s, [100 * float(p[key]) for p in points], color=f"C{k}", ls=ls,  # type: ignore[arg-type]
+                ax.plot(s, [100 * float(p[key]) for p in points], color=f"C{k}", ls=ls,
                         label=f"{name} ({'preview' if ls == '-' else 'CG'})")
             div = [i for i, p in enumerate(points) if p["diverged"]]
-            ax.plot(s[div], [100 * float(points[i]["rmse_e_y_m"]) for i in div], "x",  # type: ignore[arg-type]
+            ax.plot(s[div], [100 * float(points[i]["rmse_e_y_m"]) for i in div], "x",
                     color=f"C{k}", ms=8)
         ax.set(title=f"{sc.speed_kmh:.0f} km/h, mu = {sc.mu}", xlabel="severity (peak v^2 "
                "kappa / steady limit)", ylabel="RMSE e_y [cm]", yscale="log")

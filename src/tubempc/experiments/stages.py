@@ -112,7 +112,7 @@ def file_hash(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def cached_stage(folder: Path, name: str, key: str, suffix: str, compute: Callable[[str], None],
+def cached_stage(folder: Path, name: str, key: str, suffix: str, compute: Callable[[str], object],
            force: bool) -> tuple[Path, float, bool]:
     """Run `compute(tmp_path)` unless folder/name-key.suffix exists; (path, seconds, cached).
     A reused artefact must still have the SHA-256 its record holds: a truncated or altered

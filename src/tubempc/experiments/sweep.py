@@ -31,7 +31,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, BinaryIO, cast
 
 import numpy as np
 import pandas as pd
@@ -40,17 +40,23 @@ from tqdm import tqdm
 
 from tubempc.control import ConstraintSet, LQRWeights, MPCWeights, make_controller
 from tubempc.errors import InvalidInputError, require
-from tubempc.experiments.artifacts import read_toml, write_all_atomic
+from tubempc.experiments.artifacts import png_writer, read_toml, write_all_atomic
 from tubempc.experiments.calibrate import controller_options as car_options
 from tubempc.experiments.stages import code_fingerprint
 from tubempc.processes import process_pool, stop_pool, thread_environment
 from tubempc.sim.closed_loop import simulate
-from tubempc.sim.friction import check_knowledge, parse_mu_profile
+from tubempc.sim.friction import MuKnowledge, check_knowledge, parse_mu_profile
 from tubempc.sim.plants import make_plant
 from tubempc.sim.scenarios import SEVERITY_RANGE, get_scenario
 from tubempc.vehicle.calibration import TABLE1, resolve_car
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+    from tubempc.control.interface import Controller
+    from tubempc.sim.scenarios import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -59,8 +65,9 @@ GRID_IDS = "grid.json"  # the case ids of the last grid run in a folder: what ou
 FILE_OPTIONS = ("model_file", "w_phys_file")  # options naming a file: keyed by its content
 # Options that are frozen dataclasses: a grid gives them as tables of their fields
 # (e.g. `lqr = {Q = [1, 1, 0.01, 0.01], R = 10}`), built when the case runs.
-STRUCTURED_OPTIONS = {"lqr": LQRWeights, "weights": MPCWeights, "nominal": NominalSettings,
-                      "constraints": ConstraintSet, "params": VehicleParams}
+STRUCTURED_OPTIONS: dict[str, type[DataclassInstance]] = {
+    "lqr": LQRWeights, "weights": MPCWeights, "nominal": NominalSettings,
+    "constraints": ConstraintSet, "params": VehicleParams}
 TIMING_KEYS = ("step_time_mean_ms", "step_time_p50_ms", "step_time_p99_ms")
 GRID_KEYS = {"controllers", "plants", "scenarios", "speed_kmh", "mu", "severity", "seeds",
              "duration_s", "case", "mu_profile", "mu_knowledge", "vehicle"}
@@ -87,7 +94,7 @@ class Case:
     seed: int
     duration_s: float | None  # None: the scenario's
     mu_profile: str | None = None  # `--mu-profile` spec; None: the scenario's profile
-    mu_knowledge: str = "oracle"  # what the controller is told of mu (`sim.friction`)
+    mu_knowledge: MuKnowledge = "oracle"  # what the controller is told of mu (`sim.friction`)
     vehicle: str = TABLE1  # the car the controller predicts with: table1 or a calibration file
 
     def key(self, code: str) -> str:
@@ -121,8 +128,9 @@ def _entries(value: object, name: str) -> list[dict[str, Any]]:
     """A list of strings or tables {name, label?, options?/params?} as tables."""
     require(isinstance(value, list) and len(value) > 0, name,
             f"must be a non-empty list, got {value!r}")
+    assert isinstance(value, list)  # required just above
     out = []
-    for v in value:  # type: ignore[union-attr]
+    for v in value:
         entry = {"name": v} if isinstance(v, str) else v
         require(isinstance(entry, dict) and isinstance(entry.get("name"), str), name,
                 f"entries must be names or tables with a 'name', got {v!r}")
@@ -146,11 +154,12 @@ def _numbers(value: object, name: str, integer: bool = False) -> list[Any]:
         value = [round(start + i * step, 10) for i in range(n)]
     require(isinstance(value, list) and len(value) > 0, name,
             f"must be a non-empty list or a range table, got {value!r}")
+    assert isinstance(value, list)  # required just above
     kind = int if integer else int | float
-    for v in value:  # type: ignore[union-attr]
+    for v in value:
         require(isinstance(v, kind) and not isinstance(v, bool), name,
                 f"must hold {'integers' if integer else 'numbers'}, got {v!r}")
-    return list(value)  # type: ignore[arg-type]
+    return list(value)
 
 
 def cases_from_grid(doc: Mapping[str, Any], source: str = "grid", unbounded: bool = False
@@ -198,6 +207,7 @@ def _cases(doc: Mapping[str, Any], unbounded: bool) -> list[Case]:
     require(isinstance(scenarios, list) and len(scenarios) > 0
             and all(isinstance(s, str) for s in scenarios), "scenarios",
             f"must be a non-empty list of scenario ids, got {scenarios!r}")
+    assert isinstance(scenarios, list)  # required just above
     for sid in scenarios:
         get_scenario(sid)
     axes = {k: _numbers(doc[k], k) if k in doc else [None]
@@ -268,7 +278,8 @@ def _strings(value: object, name: str) -> list[Any]:
     require(isinstance(value, list) and len(value) > 0
             and all(v is None or isinstance(v, str) for v in value), name,
             f"must be a non-empty list of strings, got {value!r}")
-    return list(value)  # type: ignore[arg-type]
+    assert isinstance(value, list)  # required just above
+    return list(value)
 
 
 def load_grid(path: str | os.PathLike[str], unbounded: bool = False) -> list[Case]:
@@ -277,7 +288,7 @@ def load_grid(path: str | os.PathLike[str], unbounded: bool = False) -> list[Cas
     return cases_from_grid(read_toml(path, source), source, unbounded)
 
 
-def task(case: Case):  # noqa: ANN201 - a Scenario
+def task(case: Case) -> Scenario:
     """The scenario of a case, with its overrides."""
     lo, hi = SEVERITY_RANGE
     require(case.severity is None or lo <= case.severity <= hi, "severity",
@@ -296,7 +307,7 @@ def encode_options(options: Mapping[str, object]) -> str:
     `STRUCTURED_OPTIONS` dataclasses as tables of their fields."""
     def plain(key: str, value: object) -> object:
         if key in STRUCTURED_OPTIONS and isinstance(value, STRUCTURED_OPTIONS[key]):
-            return asdict(value)  # type: ignore[call-overload]
+            return asdict(value)
         return str(value) if isinstance(value, os.PathLike) else value
     return json.dumps({k: plain(k, v) for k, v in options.items()}, sort_keys=True)
 
@@ -318,7 +329,7 @@ def controller_options(case: Case) -> dict[str, object]:
 _CONTROLLERS: OrderedDict[tuple[object, ...], Any] = OrderedDict()  # per worker process
 
 
-def _controller(case: Case, options: Mapping[str, object]):  # noqa: ANN202 - a Controller
+def _controller(case: Case, options: Mapping[str, object]) -> Controller:
     """A controller for the case, reused across a worker's cases with the same settings (its
     QPs, tubes and compiled kernels are built once; `simulate` resets its episode state)."""
     shas = tuple(_file_sha(str(options[k])) for k in FILE_OPTIONS if k in options)
@@ -341,14 +352,14 @@ def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
     options = controller_options(case)
     for k in FILE_OPTIONS:
         if k in options and files and options[k] in files:
-            options[k] = files[options[k]]
+            options[k] = files[cast(str, options[k])]  # a key of `files`
     params = json.loads(case.plant_params)
     plant = make_plant(case.plant_name, VehicleParams().with_overrides(params) if params
                        else None)
     try:
         metrics = simulate(_controller(case, options), task(case), plant=plant,
                            duration=case.duration_s, mu_knowledge=case.mu_knowledge).metrics
-    except Exception as exc:  # noqa: BLE001 - a case that fails is a row that says why
+    except Exception as exc:  # a case that fails is a row that says why
         metrics = {"error": f"{type(exc).__name__}: {exc}"}
     # the metrics' speed, mu and severity are the resolved ones; the labels name the rest
     return {"case_id": case_id, **metrics, "controller": case.controller,
@@ -384,7 +395,7 @@ def read_store(out: Path, repair: bool = False) -> list[dict[str, object]]:
     return rows
 
 
-def _append(fh, row: Mapping[str, object]) -> None:  # noqa: ANN001 - a binary file
+def _append(fh: BinaryIO, row: Mapping[str, object]) -> None:
     fh.write((json.dumps(row, allow_nan=True) + "\n").encode())
     fh.flush()
     os.fsync(fh.fileno())
@@ -546,15 +557,14 @@ def write_outputs(out: Path) -> None:
     df = table[table["error"].isna()]
     figs = {"severity.png": severity_figure(df), "heatmap_rmse.png": heatmap_figure(df),
             "failures.png": failures_figure(df)}
-    files: dict[Path, Callable[[str], None]] = {
+    files: dict[Path, Callable[[str], object]] = {
         out / "results.parquet": lambda tmp: table.to_parquet(tmp, index=False),
         out / "results.csv": lambda tmp: table.to_csv(tmp, index=False),
         out / "summary.md": lambda tmp: Path(tmp).write_text(summary_markdown(table)),
     }
     (out / "figures").mkdir(exist_ok=True)
     for name, fig in figs.items():
-        files[out / "figures" / name] = lambda tmp, fig=fig: fig.savefig(tmp, dpi=110,
-                                                                         format="png")
+        files[out / "figures" / name] = png_writer(fig, dpi=110)
     write_all_atomic(files)
 
 
@@ -573,7 +583,7 @@ def summary_markdown(table: pd.DataFrame) -> str:
              "mu error RMSE / delay [s] |",
              "|---|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for key, part in g:
-        c, plant, sid, v, mu, sev, profile, knows = key  # type: ignore[misc]
+        c, plant, sid, v, mu, sev, profile, knows = key
 
         def ms(col: str, part: pd.DataFrame = part) -> str:
             x = 100 * part[col].astype(float)

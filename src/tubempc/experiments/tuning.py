@@ -25,8 +25,9 @@ from __future__ import annotations
 import itertools
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -59,7 +60,7 @@ def preview_time_sweep(t_pres: Sequence[float] = PREVIEW_TIMES) -> list[dict[str
 def _tube_row(R: float, statistic: str) -> dict[str, float | str]:
     m = [simulate(make_controller("tube", lqr=LQRWeights(R=R), statistic=statistic), sc).metrics
          for sc in scenarios(tuning=True, friction=False)]
-    mean = {k: float(np.mean([r[k] for r in m]))  # type: ignore[misc]
+    mean = {k: float(np.mean([r[k] for r in m]))
             for k in ("rmse_e_y_m", "rmse_e_y_cg_m", "feasibility_rate", "tube_containment",
                       "corridor_tightening_iN_frac", "yaw_rate_tightening_iN_frac",
                       "steering_tightening_iN_frac", "rate_tightening_iN_frac",
@@ -126,31 +127,31 @@ PEER_GRIDS: dict[str, list[dict[str, object]]] = {
 }
 
 
-def _peer_row(peer: str, options: dict[str, object]) -> dict[str, object]:
+def _peer_row(peer: str, options: dict[str, object]) -> dict[str, Any]:
     m = [simulate(make_controller(peer, **options), sc).metrics
          for sc in scenarios(tuning=True, friction=False)]
-    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]  # type: ignore[arg-type]
+    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]
     return {"peer": peer, "options": options,
             "diverged": sum(bool(r["diverged"]) for r in m),
             "mean_worse_rmse_m": float(np.mean(worse)),
-            "rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[misc]
-            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[misc]
-            "violation_steps": int(sum(int(r["violation_steps"]) for r in m))}  # type: ignore[call-overload]
+            "rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),
+            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
+            "violation_steps": int(sum(int(r["violation_steps"]) for r in m))}
 
 
 def peer_sweep(peers: Sequence[str] = tuple(PEER_GRIDS), workers: int = 2
-               ) -> list[dict[str, object]]:
+               ) -> list[dict[str, Any]]:
     """Every peer's grid point over all tuning scenarios (means of the metrics)."""
     grid = [(peer, options) for peer in peers for options in PEER_GRIDS[peer]]
     with process_pool(workers) as pool:
         return list(pool.map(_peer_row, *zip(*grid, strict=True)))
 
 
-def choose_peer(rows: Sequence[dict[str, object]], peer: str) -> dict[str, object]:
+def choose_peer(rows: Sequence[dict[str, Any]], peer: str) -> dict[str, Any]:
     """The rule fixed before the sweep: fewest diverged tuning scenarios, then the lowest mean
     of max(RMSE e_y preview, RMSE e_y CG); ties to the earlier grid point (min is stable)."""
     return min((r for r in rows if r["peer"] == peer),
-               key=lambda r: (int(r["diverged"]), float(r["mean_worse_rmse_m"])))  # type: ignore[call-overload]
+               key=lambda r: (int(r["diverged"]), float(r["mean_worse_rmse_m"])))
 
 
 def _print_peers(peers: Sequence[str]) -> None:
@@ -160,9 +161,9 @@ def _print_peers(peers: Sequence[str]) -> None:
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['peer']} | {r['options']} | {r['diverged']} "
-              f"| {100 * float(r['mean_worse_rmse_m']):.2f} "  # type: ignore[arg-type]
-              f"| {100 * float(r['rmse_e_y_m']):.2f} "  # type: ignore[arg-type]
-              f"| {100 * float(r['rmse_e_y_cg_m']):.2f} | {r['violation_steps']} |")  # type: ignore[arg-type]
+              f"| {100 * float(r['mean_worse_rmse_m']):.2f} "
+              f"| {100 * float(r['rmse_e_y_m']):.2f} "
+              f"| {100 * float(r['rmse_e_y_cg_m']):.2f} | {r['violation_steps']} |")
     for peer in dict.fromkeys(str(r["peer"]) for r in rows):
         print(f"chosen for {peer}: {choose_peer(rows, peer)['options']}")
 
@@ -170,28 +171,28 @@ def _print_peers(peers: Sequence[str]) -> None:
 MU_MARGIN_SIGMAS = (0.0, 1.0, 2.0)  # candidate k of `mu_margin_sigmas`, in tie-break order
 
 
-def _margin_row(controller: str, k: float) -> dict[str, object]:
+def _margin_row(controller: str, k: float) -> dict[str, Any]:
     m = [simulate(make_controller(controller, mu_margin_sigmas=k), sc,
                   mu_knowledge="estimated").metrics
          for sc in scenarios(tuning=True, friction=True)]
-    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]  # type: ignore[arg-type]
+    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]
     return {"controller": controller, "k": k, "diverged": sum(bool(r["diverged"]) for r in m),
             "mean_worse_rmse_m": float(np.mean(worse)),
-            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),  # type: ignore[call-overload]
-            "mu_known_rmse": float(np.mean([r["mu_known_rmse"] for r in m]))}  # type: ignore[misc]
+            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),
+            "mu_known_rmse": float(np.mean([r["mu_known_rmse"] for r in m]))}
 
 
 def margin_sweep(controllers: Sequence[str] = ("tube", "tube-dnn"),
-                 ks: Sequence[float] = MU_MARGIN_SIGMAS) -> list[dict[str, object]]:
+                 ks: Sequence[float] = MU_MARGIN_SIGMAS) -> list[dict[str, Any]]:
     """Each tube controller with each k on the friction tuning twins, mu estimated."""
     return [_margin_row(c, k) for c in controllers for k in ks]
 
 
-def choose_margin(rows: Sequence[dict[str, object]], controller: str) -> dict[str, object]:
+def choose_margin(rows: Sequence[dict[str, Any]], controller: str) -> dict[str, Any]:
     """The rule fixed before the sweep: fewest diverged runs, then the lowest mean of
     max(RMSE e_y preview, RMSE e_y CG); ties to the smaller k (min is stable)."""
     return min((r for r in rows if r["controller"] == controller),
-               key=lambda r: (int(r["diverged"]), float(r["mean_worse_rmse_m"])))  # type: ignore[call-overload]
+               key=lambda r: (int(r["diverged"]), float(r["mean_worse_rmse_m"])))
 
 
 def _print_friction() -> None:
@@ -201,8 +202,8 @@ def _print_friction() -> None:
     print("|---|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['controller']} | {r['k']:g} | {r['diverged']} "
-              f"| {100 * float(r['mean_worse_rmse_m']):.2f} "  # type: ignore[arg-type]
-              f"| {r['violation_steps']} | {float(r['mu_known_rmse']):.3f} |")  # type: ignore[arg-type]
+              f"| {100 * float(r['mean_worse_rmse_m']):.2f} "
+              f"| {r['violation_steps']} | {float(r['mu_known_rmse']):.3f} |")
     for c in ("tube", "tube-dnn"):
         print(f"chosen for {c}: k = {choose_margin(rows, c)['k']:g}")
 
@@ -214,34 +215,34 @@ LOW_FRICTION = 0.5  # [-] the rule's low-friction tuning scenarios lie below thi
 TIE_M = 0.001  # [m] a score this close to a simpler candidate's goes to the simpler
 
 
-def _box_row(controller: str, box: str, files: dict[str, str]) -> dict[str, object]:
+def _box_row(controller: str, box: str, files: dict[str, str]) -> dict[str, Any]:
     rows = [(sc.mu, simulate(make_controller(controller, **BOXES[box], **files), sc).metrics)
             for sc in scenarios(tuning=True, friction=False)]
-    worse = [(mu, max(float(m["rmse_e_y_m"]), float(m["rmse_e_y_cg_m"]))) for mu, m in rows]  # type: ignore[arg-type]
+    worse = [(mu, max(float(m["rmse_e_y_m"]), float(m["rmse_e_y_cg_m"]))) for mu, m in rows]
     return {"controller": controller, "box": box,
             "score_m": float(np.mean([np.mean([w for mu, w in worse if mu < LOW_FRICTION]),
                                       np.mean([w for mu, w in worse if mu >= LOW_FRICTION])])),
             "mean_worse_m": float(np.mean([w for _, w in worse])),
             "diverged": sum(bool(m["diverged"]) for _, m in rows),
-            "violation_steps": int(sum(int(m["violation_steps"]) for _, m in rows)),  # type: ignore[call-overload]
-            "rmse_e_y_m": float(np.mean([m["rmse_e_y_m"] for _, m in rows])),  # type: ignore[misc]
-            "rmse_e_y_cg_m": float(np.mean([m["rmse_e_y_cg_m"] for _, m in rows])),  # type: ignore[misc]
-            "slack_share": float(np.mean([m["slack_steps"] / m["steps"] for _, m in rows])),  # type: ignore[operator]
-            "containment_i1": float(np.mean([m["tube_containment_i1"] for _, m in rows]))}  # type: ignore[misc]
+            "violation_steps": int(sum(int(m["violation_steps"]) for _, m in rows)),
+            "rmse_e_y_m": float(np.mean([m["rmse_e_y_m"] for _, m in rows])),
+            "rmse_e_y_cg_m": float(np.mean([m["rmse_e_y_cg_m"] for _, m in rows])),
+            "slack_share": float(np.mean([m["slack_steps"] / m["steps"] for _, m in rows])),
+            "containment_i1": float(np.mean([m["tube_containment_i1"] for _, m in rows]))}
 
 
-def choose_box(rows: Sequence[dict[str, object]]) -> str:
+def choose_box(rows: Sequence[dict[str, Any]]) -> str:
     """The rule of docs/method.md ("Boxes by utilisation and friction"), `rows` in the order
     of `BOXES` (global first): eligible if no divergence and no more violation steps than the
     global box; the lowest score, a score within TIE_M of a simpler candidate's to the
     simpler."""
-    ref = int(rows[0]["violation_steps"])  # type: ignore[call-overload]
-    eligible = [r for r in rows if int(r["diverged"]) == 0  # type: ignore[call-overload]
-                and int(r["violation_steps"]) <= ref]  # type: ignore[call-overload]
+    ref = int(rows[0]["violation_steps"])
+    eligible = [r for r in rows if int(r["diverged"]) == 0
+                and int(r["violation_steps"]) <= ref]
     if not eligible:
         return str(rows[0]["box"])
-    best = min(float(r["score_m"]) for r in eligible)  # type: ignore[arg-type]
-    return str(next(r["box"] for r in eligible if float(r["score_m"]) <= best + TIE_M))  # type: ignore[arg-type]
+    best = min(float(r["score_m"]) for r in eligible)
+    return str(next(r["box"] for r in eligible if float(r["score_m"]) <= best + TIE_M))
 
 
 def _print_operating_point(argv: Sequence[str]) -> None:
@@ -254,9 +255,9 @@ def _print_operating_point(argv: Sequence[str]) -> None:
           "| score [cm] | diverged | violation steps | slack steps | containment at i = 1 |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['controller']} | {r['box']} | {100 * r['rmse_e_y_m']:.2f} "  # type: ignore[operator]
-              f"| {100 * r['rmse_e_y_cg_m']:.2f} | {100 * r['mean_worse_m']:.2f} "  # type: ignore[operator]
-              f"| {100 * r['score_m']:.2f} | {r['diverged']} | {r['violation_steps']} "  # type: ignore[operator]
+        print(f"| {r['controller']} | {r['box']} | {100 * r['rmse_e_y_m']:.2f} "
+              f"| {100 * r['rmse_e_y_cg_m']:.2f} | {100 * r['mean_worse_m']:.2f} "
+              f"| {100 * r['score_m']:.2f} | {r['diverged']} | {r['violation_steps']} "
               f"| {r['slack_share']:.0%} | {r['containment_i1']:.2f} |")
     print(f"rule for tube-dnn: {choose_box([r for r in rows if r['controller'] == 'tube-dnn'])}")
 
@@ -269,8 +270,8 @@ def _print_nominal() -> None:
         m = [simulate(make_controller(c, nominal_state=state), sc).metrics
              for sc in scenarios(tuning=True, friction=False)]
 
-        def mean(f: object, m: list = m) -> float:
-            return float(np.mean([f(r) for r in m]))  # type: ignore[operator]
+        def mean(f: Callable[[dict[str, Any]], float], m: list = m) -> float:
+            return float(np.mean([f(r) for r in m]))
 
         worse = mean(lambda r: max(r["rmse_e_y_m"], r["rmse_e_y_cg_m"]))
         print(f"| {c} | {state} | {100 * mean(lambda r: r['rmse_e_y_m']):.2f} "
@@ -281,22 +282,22 @@ def _print_nominal() -> None:
 
 
 def _dnn_means(model_file: str, scenario_ids: Sequence[str], controller: str = "tube-dnn",
-               **options: object) -> dict[str, object]:
+               **options: object) -> dict[str, Any]:
     opts = {} if controller.startswith("std") else {"model_file": model_file}
     m = [simulate(make_controller(controller, **opts, **options), get_scenario(s)).metrics
          for s in scenario_ids]
-    return {"rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),  # type: ignore[misc]
-            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),  # type: ignore[misc]
+    return {"rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),
+            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
             "diverged": sum(bool(r["diverged"]) for r in m),
-            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),  # type: ignore[call-overload]
+            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),
             "per_scenario": {s: {"rmse_e_y_m": r["rmse_e_y_m"], "rmse_e_y_cg_m":
                                  r["rmse_e_y_cg_m"], "violation_steps": r["violation_steps"],
                                  "diverged": r["diverged"]}
-                             for s, r in zip(scenario_ids, m, strict=True)}}  # type: ignore[dict-item]
+                             for s, r in zip(scenario_ids, m, strict=True)}}
 
 
 def feature_set_comparison(data_file: str, out_dir: str, paper_model: str | None = None
-                           ) -> dict[str, object]:
+                           ) -> dict[str, Any]:
     """Train the `mismatch` set (and the paper's unless `paper_model` is given) on `data_file`
     with the reproduction's settings, the tuning-scenario means of the Tube-DNN-MPC with each,
     the rule's decision, then (after it) the evaluation scenarios."""
@@ -323,23 +324,25 @@ def feature_set_comparison(data_file: str, out_dir: str, paper_model: str | None
             path = out / f"{features}.safetensors"
             save_model(path, model)
             files[features] = str(path)
-    rows: dict[str, dict[str, object]] = {}
+    rows: dict[str, dict[str, Any]] = {}
     tuning = [s.id for s in scenarios(tuning=True, friction=False)]
-    for features, path in files.items():
-        model = load_model(path, nominal, params)  # type: ignore[arg-type]
+    for features, model_file in files.items():
+        assert model_file is not None  # every entry is set by the loop above
+        model = load_model(model_file, nominal, params)
         h = model.info.history
         w = model.info.w_err
         rows[features] = {"best_epoch": h.best_epoch, "best_val_loss": min(h.val_loss),
                           "train_loss_at_best": h.train_loss[h.best_epoch],
                           "test_rmse": model.info.provenance["rmse"]["test"]["network"],
                           "w_err_i0": w[0].tolist(), "w_err_iN": w[-1].tolist(),
-                          "tuning": _dnn_means(path, tuning)}  # type: ignore[arg-type]
+                          "tuning": _dnn_means(model_file, tuning)}
     p, q = rows["paper"]["tuning"], rows["mismatch"]["tuning"]
-    adopt = (q["rmse_e_y_m"] < p["rmse_e_y_m"] and q["rmse_e_y_cg_m"] < p["rmse_e_y_cg_m"]  # type: ignore[index]
-             and q["diverged"] <= p["diverged"])  # type: ignore[index]
+    adopt = (q["rmse_e_y_m"] < p["rmse_e_y_m"] and q["rmse_e_y_cg_m"] < p["rmse_e_y_cg_m"]
+             and q["diverged"] <= p["diverged"])
     evaluation = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS)
-    for features, path in files.items():  # after the decision
-        rows[features]["evaluation"] = _dnn_means(path, evaluation)  # type: ignore[arg-type]
+    for features, model_file in files.items():  # after the decision
+        assert model_file is not None  # every entry is set by the first loop
+        rows[features]["evaluation"] = _dnn_means(model_file, evaluation)
     return {"files": files, "rows": rows, "adopt_mismatch": adopt}
 
 
@@ -348,7 +351,7 @@ JOINT_GRID = [(f, a, ff) for f in ("paper", "mismatch") for a in (0.9, 0.5, 0.0)
 
 
 def joint_choice(data_file: str, out_dir: str, paper_model: str, mismatch_model: str
-                 ) -> dict[str, object]:
+                 ) -> dict[str, Any]:
     """The rule of docs/method.md ("Features, alpha and feedforward chosen jointly") on the
     tuning scenarios, then (after the choice) every candidate on the evaluation scenarios."""
     from pathlib import Path
@@ -380,14 +383,14 @@ def joint_choice(data_file: str, out_dir: str, paper_model: str, mismatch_model:
     rows = []
     for features, alpha, ff in JOINT_GRID:
         m = _dnn_means(files[(features, alpha)], tuning, feedforward=ff)
-        ok = m["diverged"] == 0 and m["rmse_e_y_cg_m"] <= std[ff]["rmse_e_y_cg_m"]  # type: ignore[operator]
+        ok = m["diverged"] == 0 and m["rmse_e_y_cg_m"] <= std[ff]["rmse_e_y_cg_m"]
         rows.append({"features": features, "alpha": alpha, "feedforward": ff,
                      "qualifies": ok, "tuning": m})
     qualified = [r for r in rows if r["qualifies"]]
-    chosen = min(qualified, key=lambda r: r["tuning"]["rmse_e_y_m"]) if qualified else None  # type: ignore[index]
+    chosen = min(qualified, key=lambda r: r["tuning"]["rmse_e_y_m"]) if qualified else None
     evaluation = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS)
     for r in rows:  # after the choice
-        r["evaluation"] = _dnn_means(files[(str(r["features"]), float(r["alpha"]))],  # type: ignore[arg-type]
+        r["evaluation"] = _dnn_means(files[(str(r["features"]), float(r["alpha"]))],
                                      evaluation, feedforward=r["feedforward"])
     return {"std_tuning": std, "rows": rows,
             "chosen": None if chosen is None else {k: chosen[k] for k in
@@ -419,11 +422,12 @@ def dataset_size_sweep(data_file: str, epochs: int = 100,
     from tubempc.vehicle.params import VehicleParams
 
     ds = load_dataset(data_file, NominalSettings(), VehicleParams())
-    train_eps = list(ds.meta["splits"]["train"])  # type: ignore[index]
+    meta: dict[str, Any] = ds.meta  # the data set's JSON metadata
+    train_eps = list(meta["splits"]["train"])
     rows = []
     for share in shares:
         n = max(1, round(share * len(train_eps)))
-        splits = dict(ds.meta["splits"], train=train_eps[:n])  # type: ignore[arg-type]
+        splits = dict(meta["splits"], train=train_eps[:n])
         sub = replace(ds, meta=dict(ds.meta, splits=splits))
         model, report = train_model(sub, TrainingConfig(epochs=epochs), progress=False)
         w = report.w_err.w_bar["q90"]

@@ -192,7 +192,7 @@ def _check_layers(layers: Sequence[Layer], hidden: tuple[int, ...], n_in: int
 def _transposed(layers: Sequence[Layer], dtype: type) -> tuple[Layer, ...]:
     out = []
     for W, b in layers:
-        Wt = np.ascontiguousarray(W.T, dtype=dtype)
+        Wt: np.ndarray = np.ascontiguousarray(W.T, dtype=dtype)
         b = b.astype(dtype)
         Wt.setflags(write=False)
         b.setflags(write=False)

@@ -113,6 +113,7 @@ def _read(path: Path) -> tuple[dict[str, str] | None, dict[str, np.ndarray]]:
 def _parse_metadata(metadata: dict[str, str] | None) -> ModelInfo:
     require(metadata is not None and METADATA_KEY in metadata, "metadata",
             f"no {METADATA_KEY!r} entry in the header")
+    assert metadata is not None  # required just above
     try:
         header = json.loads(metadata[METADATA_KEY], parse_constant=_reject_constant)
     except ValueError as exc:

@@ -12,10 +12,13 @@ import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 
 from tubempc.errors import InvalidInputError, require
+
+_FloatOrArray = TypeVar("_FloatOrArray", float, np.ndarray)  # an elementwise helper's argument
 
 DEFAULT_DS = 0.05  # [m] largest sample spacing of the constructors
 HINT_WINDOW = 20.0  # [m] half-width of the arc-length window searched around a hint
@@ -118,7 +121,8 @@ class Path:
         w = (s - s_tab[k]) / (s_tab[k + 1] - s_tab[k])
         return values[k] + w * (values[k + 1] - values[k])
 
-    def project(self, point: np.ndarray, s_hint: float | None = None) -> tuple[float, float]:
+    def project(self, point: np.ndarray | tuple[float, float],
+                s_hint: float | None = None) -> tuple[float, float]:
         """Arc length s* [m] and signed lateral offset d [m] (positive = left) of `point` `(2,)`.
 
         s* solves (point - position(s*)) . t(s*) = 0 with t = (cos psi, sin psi), so that
@@ -346,7 +350,7 @@ def s_curve(peak_curvature: float, wavelength: float, lead_in: float, lead_out: 
     return Path(s=s, x=x, y=y, psi=psi, kappa=kappa, name=name)
 
 
-def _smoothstep(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _smoothstep(t: _FloatOrArray) -> tuple[_FloatOrArray, _FloatOrArray, _FloatOrArray]:
     """Quintic smoothstep S(t) = 6t^5 - 15t^4 + 10t^3 and its first two derivatives."""
     S = t**3 * (10.0 - 15.0 * t + 6.0 * t**2)
     dS = 30.0 * t**2 * (1.0 - t) ** 2

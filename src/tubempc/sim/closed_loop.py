@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -57,7 +57,7 @@ class SimResult:
     scenario: Scenario
     controller: str
     log: pd.DataFrame  # one row per control step, columns LOG_COLUMNS
-    metrics: dict[str, object]
+    metrics: dict[str, Any]  # by name: numbers, flags and labels (JSON-serialisable)
     plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (NaN: none)
     input_plans: np.ndarray  # (T, N_c) [rad] planned inputs of that prediction (NaN: none)
     tube_half_width: np.ndarray | None  # (T, N_p+1, 4) interval hull of X~_i (tube controllers)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 
@@ -28,9 +28,9 @@ from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.params import GRAVITY, MU_MAX, VehicleParams, check_mu, check_positive
 
 ProfileKind = Literal["step", "patch", "ramp"]
-PROFILE_KINDS: tuple[str, ...] = ("step", "patch", "ramp")
+PROFILE_KINDS: tuple[ProfileKind, ...] = ("step", "patch", "ramp")
 MuKnowledge = Literal["oracle", "stale", "estimated"]
-MU_KNOWLEDGE: tuple[str, ...] = ("oracle", "stale", "estimated")
+MU_KNOWLEDGE: tuple[MuKnowledge, ...] = ("oracle", "stale", "estimated")
 CONVERGED_MU = 0.05  # [-] the estimate has found the new mu once within this of it
 
 
@@ -97,14 +97,14 @@ def parse_mu_profile(spec: str) -> FrictionProfile | None:
     except ValueError:
         raise InvalidInputError(f"mu-profile: {spec!r} has a number that does not parse") \
             from None
-    return FrictionProfile(kind, *values)  # type: ignore[arg-type]
+    return FrictionProfile(kind, *values)  # in PROFILE_KINDS (above)
 
 
-def check_knowledge(knowledge: str) -> str:
+def check_knowledge(knowledge: str) -> MuKnowledge:
     """Validate a `MuKnowledge` name."""
     require(knowledge in MU_KNOWLEDGE, "mu-knowledge",
             f"must be one of {', '.join(MU_KNOWLEDGE)}, got {knowledge!r}")
-    return knowledge
+    return cast(MuKnowledge, knowledge)  # one of MU_KNOWLEDGE (required above)
 
 
 @dataclass(frozen=True)

@@ -108,10 +108,10 @@ def tube_containment(x: np.ndarray, plans: np.ndarray, tubes: Sequence[Tube],
             e = x[k + i] - plans[k, i]
             if not np.isfinite(e).all():
                 continue
-            if (np.abs(e) > tubes[k].half_width[i] + 1e-12).any():  # outside the interval hull
+            if (np.abs(e) > tubes[int(k)].half_width[i] + 1e-12).any():  # outside the interval hull
                 ok = False
             else:
-                ok = bool(tubes[k].sets[i].contains(e[None])[0])
+                ok = bool(tubes[int(k)].sets[i].contains(e[None])[0])
             counted[k] = True
             inside_all[k] &= ok
             hits[i - 1] += ok

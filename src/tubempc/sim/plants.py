@@ -19,7 +19,7 @@ import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -137,7 +137,8 @@ class TwoTrackPlant:
         return PlantReport(float(x[PlantState.X]), float(x[PlantState.Y]),
                            float(x[PlantState.PSI]), v_x, v_y, r, float(x[PlantState.DELTA]),
                            float(a_y), limited, float(torque),
-                           tuple(float(f) for f in loads),  # type: ignore[arg-type]
+                           cast("tuple[float, float, float, float]",
+                                tuple(float(f) for f in loads)),  # the four of `wheel_loads`
                            divergence_reason(v_x, v_y, r, True))
 
 

@@ -237,7 +237,7 @@ register(Scenario("dlc-80-0.85-drop-0.3", "dlc", 80.0, 0.85, 0.7, False,
                   "conventional condition, mu drops to 0.3 mid-maneuver", _MID_DROP))
 register(Scenario("dlc-100-0.85-drop-0.3", "dlc", 100.0, 0.85, 0.8, False,
                   "extreme condition reached by a drop from 0.85 mid-maneuver", _MID_DROP))
-for _id, _kind, _v, _mu, _frac, _summary in [
+_TUNING_ROWS: list[tuple[str, PathKind, float, float, float, str]] = [
     ("tune-dlc-60-0.5", "dlc", 60.0, 0.5, 0.7, "slow lane change, medium friction"),
     ("tune-dlc-90-0.6", "dlc", 90.0, 0.6, 0.75, "lane change between the evaluation speeds"),
     ("tune-dlc-120-0.9", "dlc", 120.0, 0.9, 0.7, "fast lane change, high friction"),
@@ -245,17 +245,19 @@ for _id, _kind, _v, _mu, _frac, _summary in [
     ("tune-circle-80-0.6", "circle", 80.0, 0.6, 0.7, "steady cornering"),
     ("tune-scurve-100-0.4", "s-curve", 100.0, 0.4, 0.75, "S-bend on a wet road"),
     ("tune-scurve-70-1.0", "s-curve", 70.0, 1.0, 0.7, "S-bend on dry asphalt"),
-]:
+]
+for _id, _kind, _v, _mu, _frac, _summary in _TUNING_ROWS:
     register(Scenario(_id, _kind, _v, _mu, _frac, True, _summary))
 # Tuning twins of the friction scenarios: a drop, a patch and a ramp elsewhere in speed and mu.
-for _id, _kind, _v, _mu, _frac, _summary, _profile in [
+_TUNING_FRICTION_ROWS: list[tuple[str, PathKind, float, float, float, str, FrictionProfile]] = [
     ("tune-dlc-90-0.7-drop-0.25", "dlc", 90.0, 0.7, 0.75, "lane change, drop to snow",
      FrictionProfile("step", 0.25)),
     ("tune-dlc-60-1.0-patch-0.4", "dlc", 60.0, 1.0, 0.75, "lane change over a wet patch",
      FrictionProfile("patch", 0.4, None, 30.0)),
     ("tune-scurve-110-0.9-ramp-0.4", "s-curve", 110.0, 0.9, 0.7, "S-bend into rain",
      FrictionProfile("ramp", 0.4, None, 60.0)),
-]:
+]
+for _id, _kind, _v, _mu, _frac, _summary, _profile in _TUNING_FRICTION_ROWS:
     register(Scenario(_id, _kind, _v, _mu, _frac, True, _summary, _profile))
 
 

@@ -20,6 +20,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 from tqdm import tqdm
@@ -30,7 +31,7 @@ from tubempc.control.interface import Command, Controller, Observation, Preparab
 from tubempc.errors import InvalidInputError, require
 from tubempc.processes import process_pool, stop_pool
 from tubempc.sim.closed_loop import simulate
-from tubempc.sim.friction import PROFILE_KINDS, FrictionProfile
+from tubempc.sim.friction import PROFILE_KINDS, FrictionProfile, ProfileKind
 from tubempc.sim.plants import DEFAULT_PLANT, Plant, make_plant, plant_identity
 from tubempc.sim.scenarios import (
     DROP_SCENARIOS,
@@ -38,6 +39,7 @@ from tubempc.sim.scenarios import (
     MATCHED_SCENARIOS,
     OFF_CENTRE_SCENARIOS,
     SEVERITY_RANGE,
+    PathKind,
     Scenario,
     get_scenario,
     max_lateral_acceleration,
@@ -141,7 +143,7 @@ def sample_episodes(envelope: Envelope, n_episodes: int, seed: int,
     require(isinstance(n_episodes, int) and n_episodes >= 1, "episodes",
             f"must be a positive integer, got {n_episodes!r}")
     rng, rng_profile = np.random.default_rng(seed), np.random.default_rng([seed, 2])
-    specs = []
+    specs: list[EpisodeSpec] = []
     while len(specs) < n_episodes:
         kind = str(envelope.kinds[rng.integers(len(envelope.kinds))])
         speed = float(rng.uniform(*envelope.speed_kmh))
@@ -152,7 +154,7 @@ def sample_episodes(envelope: Envelope, n_episodes: int, seed: int,
         if near_evaluation(speed, mu):
             continue
         i = len(specs)
-        task = Scenario(f"collect-{i:04d}", kind, round(speed, 3), round(mu, 4),
+        task = Scenario(f"collect-{i:04d}", cast(PathKind, kind), round(speed, 3), round(mu, 4),
                         round(fraction, 4), True, "drawn from the collection envelope")
         if rng_profile.uniform() < envelope.profile_share:
             task = task.with_friction(_draw_profile(rng_profile, envelope, task))
@@ -172,9 +174,9 @@ def _draw_profile(rng: np.random.Generator, envelope: Envelope, task: Scenario
         if not near_evaluation(task.speed_kmh, mu_new):
             break
     length = round(float(rng.uniform(1.0, 2.0)) * task.v_x, 2) if kind != "step" else 0.0
-    change = FrictionProfile(kind, mu_new, None, length)  # type: ignore[arg-type]
+    change = FrictionProfile(cast(ProfileKind, kind), mu_new, None, length)
     station = round(float(rng.uniform(0.3, 0.7)) * task.with_friction(change).path().length, 2)
-    return FrictionProfile(kind, mu_new, station, length)  # type: ignore[arg-type]
+    return FrictionProfile(cast(ProfileKind, kind), mu_new, station, length)
 
 
 class ExcitedController:
@@ -400,7 +402,7 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
     w = np.vstack([one_step_mismatch(d, nominal, params) for d in data])
     u = np.concatenate([utilisation(d.v_x[:-1], d.x[:-1, 3], d.mu[:-1]) for d in data])
     mu = np.concatenate([d.mu[:-1] for d in data])
-    provenance = {
+    provenance: dict[str, Any] = {
         "what": "componentwise statistics of |x_{k+1} - A_d x_k - B_d u_k - E_d rho_k| "
                 "(u_k commanded), Std MPC plus steering excitation in the loop",
         "envelope": envelope.as_dict(), "episodes": n_episodes, "seed": seed,
@@ -408,7 +410,7 @@ def measure_w_phys(envelope: Envelope = Envelope(), n_episodes: int = 64, seed: 
         "tubempc_version": __version__, "plant": plant_record(plant),
     }
     return bound_from_samples("W_phys", w, nominal, params, provenance,
-                              provenance["plant"]["name"], u, mu)  # type: ignore[index]
+                              provenance["plant"]["name"], u, mu)
 
 
 def plant_record(plant: PlantSpec) -> dict[str, str]:

@@ -13,6 +13,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -53,7 +54,7 @@ class Dataset:
     plan_u: np.ndarray  # (n, N_c) float32 [rad] its planned inputs
     delta: np.ndarray  # (n,) [rad] actual road-wheel angle at the step's start
     rho_next: np.ndarray  # (n,) [1/m] curvature at the next step's preview point
-    meta: dict[str, object]  # seed, envelope, settings, fingerprint, splits, hash, version
+    meta: dict[str, Any]  # seed, envelope, settings, fingerprint, splits, hash, version (JSON)
 
     def features(self, feature_set: str) -> np.ndarray:
         """The network's inputs (n, k) in `feature_set` (`learning.features.FEATURE_SETS`):
@@ -70,7 +71,7 @@ class Dataset:
     def rows(self, split: str) -> np.ndarray:
         """Boolean mask of the rows of `split` ("train", "val" or "test")."""
         require(split in SPLITS, "split", f"must be one of {SPLITS}, got {split!r}")
-        return np.isin(self.episode, np.asarray(self.meta["splits"][split], dtype=np.int64))  # type: ignore[index]
+        return np.isin(self.episode, np.asarray(self.meta["splits"][split], dtype=np.int64))
 
 
 def _hash_arrays(arrays: dict[str, np.ndarray]) -> str:
@@ -128,7 +129,7 @@ def collect_dataset(envelope: Envelope = Envelope(), n_episodes: int = 500, seed
                         progress=progress, plant=plant, journal=journal)
     parts = [episode_rows(d, nominal, params) for d in data]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in ARRAYS}
-    meta: dict[str, object] = {
+    meta: dict[str, Any] = {
         "format": FORMAT, "seed": seed, "episodes": n_episodes, "envelope": envelope.as_dict(),
         "lost_control_episodes": int(sum(d.lost_control for d in data)),
         "nominal": {"Ts": nominal.Ts, "t_pre": nominal.t_pre,
@@ -147,7 +148,7 @@ def _describe_option(name: str, value: object) -> str:
     """Provenance of a controller option; a model file by its content (SHA-256), not its path,
     so that the data do not depend on where the model was written."""
     if name == "model_file":
-        return "sha256:" + hashlib.sha256(Path(value).read_bytes()).hexdigest()  # type: ignore[arg-type]
+        return "sha256:" + hashlib.sha256(Path(str(value)).read_bytes()).hexdigest()
     return str(value)
 
 
@@ -157,16 +158,16 @@ def merge_datasets(base: Dataset, extra: Dataset) -> Dataset:
     for key in ("envelope", "nominal", "params_fingerprint", "plant"):
         require(base.meta[key] == extra.meta[key], "datasets",
                 f"cannot merge data of different {key}")
-    offset = int(base.meta["episodes"])  # type: ignore[call-overload]
+    offset = int(base.meta["episodes"])
     arrays = {k: np.concatenate([getattr(base, k), getattr(extra, k)
                                  + (offset if k == "episode" else 0)]) for k in ARRAYS}
-    splits = {s: [*base.meta["splits"][s],  # type: ignore[index]
-                  *(i + offset for i in extra.meta["splits"][s])]  # type: ignore[index]
+    splits = {s: [*base.meta["splits"][s],
+                  *(i + offset for i in extra.meta["splits"][s])]
               for s in SPLITS}
-    meta = dict(base.meta, episodes=offset + int(extra.meta["episodes"]),  # type: ignore[call-overload]
-                lost_control_episodes=int(base.meta["lost_control_episodes"])  # type: ignore[call-overload]
-                + int(extra.meta["lost_control_episodes"]),  # type: ignore[call-overload]
-                splits=splits, rounds=[*base.meta["rounds"], *extra.meta["rounds"]],  # type: ignore[misc]
+    meta = dict(base.meta, episodes=offset + int(extra.meta["episodes"]),
+                lost_control_episodes=int(base.meta["lost_control_episodes"])
+                + int(extra.meta["lost_control_episodes"]),
+                splits=splits, rounds=[*base.meta["rounds"], *extra.meta["rounds"]],
                 content_hash=_hash_arrays(arrays))
     return Dataset(**arrays, meta=meta)
 
@@ -181,7 +182,7 @@ def aggregate(ds: Dataset, model_file: str | os.PathLike[str], n_episodes: int, 
     The evaluation tasks stay out, as in every collection (`sample_episodes`)."""
     require(envelope.as_dict() == ds.meta["envelope"], "envelope",
             "must be the one the data were collected over")
-    require(all(r["seed"] != seed for r in ds.meta["rounds"]), "seed",  # type: ignore[attr-defined]
+    require(all(r["seed"] != seed for r in ds.meta["rounds"]), "seed",
             f"{seed} was already used by a round of these data")
     new = collect_dataset(envelope, n_episodes, seed, workers, nominal=nominal, params=params,
                           controller="tube-dnn",
@@ -209,7 +210,7 @@ def load_dataset(path: str | os.PathLike[str], nominal: NominalSettings,
             meta = json.loads(str(f["meta"]))
             known = isinstance(meta, dict) and meta.get("format") == FORMAT
             arrays = {k: f[k] for k in ARRAYS} if known else {}
-    except Exception as exc:  # noqa: BLE001 - this block only reads the file: zlib.error,
+    except Exception as exc:  # this block only reads the file: zlib.error,
         # zipfile's NotImplementedError (compression) and RuntimeError (encryption), ...
         raise InvalidInputError(f"{source}: not a readable dataset ({npz_reason(exc)})"
                                 ) from None
@@ -253,20 +254,20 @@ META_TYPES: dict[str, type | tuple[type, ...]] = {
     "nominal": dict, "params_fingerprint": str, "splits": dict, "content_hash": str}
 
 
-def _check_meta(meta: dict[str, object], source: str) -> None:
+def _check_meta(meta: dict[str, Any], source: str) -> None:
     """Refuse metadata lacking a key or holding one of the wrong type, naming it."""
     for key, kind in META_TYPES.items():
         require(key in meta, source,
                 f"its metadata have no {key!r} (not written by 'tubempc collect')")
         require(isinstance(meta[key], kind) and not isinstance(meta[key], bool), source,
-                f"metadata {key!r} must be a {kind.__name__}, got "  # type: ignore[union-attr]
+                f"metadata {key!r} must be a {getattr(kind, '__name__', kind)}, got "
                 f"{type(meta[key]).__name__}")
     nominal, splits = meta["nominal"], meta["splits"]
     for key in ("Ts", "t_pre", "preview_kinematics"):
-        require(key in nominal, source, f"its metadata 'nominal' have no {key!r}")  # type: ignore[operator]
-    require(set(splits) == set(SPLITS) and all(  # type: ignore[arg-type]
+        require(key in nominal, source, f"its metadata 'nominal' have no {key!r}")
+    require(set(splits) == set(SPLITS) and all(
         isinstance(v, list) and all(isinstance(i, int) for i in v)
-        for v in splits.values()), source,  # type: ignore[attr-defined]
+        for v in splits.values()), source,
         f"metadata 'splits' must map {SPLITS} to lists of episode numbers")
     plant = meta.get("plant", {"name": LEGACY_PLANT})
     require(isinstance(plant, dict) and isinstance(plant.get("name"), str), source,

@@ -11,7 +11,7 @@ import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -47,7 +47,8 @@ class TrainedModel:
         """The NumPy model for inference and saving, labelled with what it was trained for
         (and on which `plant`); `w_err` (k, 4) as in `ModelInfo` (empty until estimated)."""
         info = ModelInfo(self.config, self.history, settings, params.fingerprint(), data_hash,
-                         w_err, {} if provenance is None else provenance, plant)
+                         cast(np.ndarray, w_err),  # ModelInfo makes it an array (and checks it)
+                         {} if provenance is None else provenance, plant)
         return ResidualModel(self.layers, self.xi_scaler, self.w_scaler, info)
 
 

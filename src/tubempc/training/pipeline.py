@@ -78,7 +78,7 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
                                    xi[rows["val"]], ds.w[rows["val"]], config, progress,
                                    checkpoint)
     labelled = trained.residual_model(nominal, params, ds.content_hash,
-                                      plant=str(ds.meta["plant"]["name"]))  # type: ignore[index]
+                                      plant=str(ds.meta["plant"]["name"]))
     return assess_model(labelled, ds, nominal, params, alpha=alpha, statistic=statistic,
                         N_p=N_p)
 

@@ -34,12 +34,14 @@ def residual_errors(model: ResidualModel | None, ds: Dataset, rows: np.ndarray, 
     previewed ones."""
     check_alpha(alpha)
     mismatch = model is not None and model.info.config.features == "mismatch"
-    Ts = float(ds.meta["nominal"]["Ts"])  # type: ignore[index]
+    Ts = float(ds.meta["nominal"]["Ts"])
     out = []
     for ep in np.unique(ds.episode[rows]):
         idx = np.flatnonzero(ds.episode == ep)
         xi, w = ds.xi[idx], ds.w[idx]
-        prev, plan_at = None, None  # filter state; row of the latest solved plan
+        prev: np.ndarray | None = None  # filter state
+        plan_at: int | None = None  # row of the latest solved plan
+        plan: tuple[np.ndarray, np.ndarray] | None
         for k in range(len(idx)):
             if model is None:
                 W_f = np.zeros((N_p, N_X))
@@ -115,6 +117,7 @@ def open_loop_error(model: ResidualModel | None, ds: Dataset, rows: np.ndarray,
                                   params)
                 x_next = m.A_d @ x + m.B_d[:, 0] * xi[i, Feature.DELTA_F] + m.E_d[:, 0] * rho[i]
                 if model is not None:  # the recorded inputs beyond the state
+                    assert feats is not None  # set with the model
                     x_next += model.predict(np.concatenate((x, feats[idx[i], N_X:])))
                 x = x_next
             out.append(xi[k + N_p, :N_X] - x)

@@ -24,7 +24,7 @@ import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from typing import Any, cast
 
 from tubempc.errors import InvalidInputError, check_path, require
 from tubempc.vehicle.nominal import PREVIEW_KINEMATICS, NominalSettings, PreviewKinematics
@@ -222,7 +222,7 @@ def _known_keys(table: Mapping[str, Any], known: set[str], name: str) -> None:
 def _number(value: object, name: str) -> float:
     require(isinstance(value, int | float) and not isinstance(value, bool)
             and math.isfinite(value), name, f"must be a finite number, got {value!r}")
-    return float(value)  # type: ignore[arg-type]
+    return float(cast(float, value))  # a number: required just above
 
 
 def _positive(value: object, name: str) -> float:

@@ -141,7 +141,7 @@ PARAM_ALIASES = {"mass": "m", "inertia": "I_z"}  # readable names accepted by `w
 
 def check_mu(mu: float, name: str = "mu") -> float:
     """Validate a road friction coefficient in (0, 1.5] (a NumPy number too)."""
-    mu = plain(mu)  # type: ignore[assignment]
+    mu = plain(mu)
     require(isinstance(mu, int | float) and math.isfinite(mu) and 0.0 < mu <= MU_MAX, name,
             f"road friction must lie in (0, {MU_MAX}], got {mu!r}")
     return float(mu)
@@ -150,7 +150,7 @@ def check_mu(mu: float, name: str = "mu") -> float:
 def check_positive(value: float, name: str) -> float:
     """Validate a finite, strictly positive scalar (a sample time, a speed, a length; a NumPy
     number too)."""
-    value = plain(value)  # type: ignore[assignment]
+    value = plain(value)
     require(isinstance(value, int | float) and not isinstance(value, bool)
             and math.isfinite(value) and value > 0, name,
             f"must be a finite positive number, got {value!r}")

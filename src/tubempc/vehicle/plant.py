@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
@@ -179,6 +180,9 @@ class Plant:
 
     params: VehicleParams = VehicleParams()
     dt: float = 1e-3  # [s] RK4 step, <= 1 ms
+    if TYPE_CHECKING:  # not a field: set from `params` in __post_init__
+        @property
+        def _p(self) -> np.ndarray: ...
 
     def __post_init__(self) -> None:
         require(0 < self.dt <= 1e-3, "dt", f"RK4 step must lie in (0, 1 ms], got {self.dt}")
