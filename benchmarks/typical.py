@@ -74,7 +74,11 @@ class TypicalTubeDNN:
         cons = [x[0] == par["x0"]]
         cons += [x[i + 1] == A @ x[i] + B * u[min(i, N_c - 1)] + W[i] + E * par["rho"][i]
                  for i in range(N_p)]
-        cost = (cp.sum_squares(x[1:, :3] @ np.diag(np.sqrt(w.Q0))) + w.R_u * cp.sum_squares(u)
+        g_u, g_ephi, g_vy = qp.feedforward  # the steady-state references (zero: the paper's)
+        rho = par["rho"]
+        y_ref = cp.vstack([np.zeros(N_p), g_ephi * rho, g_vy * rho]).T  # of x_1..x_{N_p}
+        cost = (cp.sum_squares((x[1:, :3] - y_ref) @ np.diag(np.sqrt(w.Q0)))
+                + w.R_u * cp.sum_squares(u - g_u * rho[:N_c])
                 + w.R_du * cp.sum_squares(du) + qp.slack_linear * cp.sum(s)
                 + 0.5 * qp.slack_quadratic * cp.sum_squares(s))
         soft = cp.vstack([cp.multiply(np.array(qp.state_scale), s)] * N_p)

@@ -103,13 +103,20 @@ SMALL_EPISODES = 12
 
 @pytest.fixture(scope="session")
 def small_dataset():
-    """Twelve episodes of the default envelope on constant-mu roads (about 1800 steps), seed
-    11 (the episodes on a friction profile are tested in tests/training/test_collect.py)."""
-    from tubempc.training.collect import Envelope
+    """Twelve episodes of `SMALL_ENVELOPE` (about 1800 steps), seed 11 (the episodes on a
+    friction profile are tested in tests/training/test_collect.py)."""
     from tubempc.training.dataset import collect_dataset
 
-    return collect_dataset(Envelope(profile_share=0.0), n_episodes=SMALL_EPISODES, seed=11,
+    return collect_dataset(small_envelope(), n_episodes=SMALL_EPISODES, seed=11,
                            workers=1, progress=False)
+
+
+def small_envelope():
+    """The envelope of `small_dataset`: constant-mu roads at 60-120 km/h, where the preview
+    point's residual (the L_pre r term) dominates, so that twelve episodes teach it."""
+    from tubempc.training.collect import Envelope
+
+    return Envelope(speed_kmh=(60.0, 120.0), profile_share=0.0)
 
 
 @pytest.fixture(scope="session")

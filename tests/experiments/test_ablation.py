@@ -150,10 +150,11 @@ def test_quick_ablation_end_to_end(quick_reproduction_copy, capsys):
         assert set(table[row]) == set(TABLE_SCENARIOS[:2])  # the quick run's table_scenarios
         for sid, m in table[row].items():
             assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
-    # The main run's Tube-DNN-MPC and Tube-MPC are the paper's plus their one default beyond
-    # the paper, the tube cut to fit: same files, same options, same metrics as those rows.
+    # The main run's Tube-DNN-MPC and Tube-MPC are the paper's plus their defaults beyond the
+    # paper (the tube cut to fit; for tube-dnn the feedforward too): same files, same options,
+    # same metrics as those rows.
     for sid in table["tube-dnn-paper"]:
-        for row, main_name in (("tube-dnn+fit", "tube-dnn"), ("tube+fit", "tube")):
+        for row, main_name in (("tube-dnn+feedforward+fit", "tube-dnn"), ("tube+fit", "tube")):
             assert table[row][sid]["rmse_e_y_m"] == doc["scenarios"][sid][main_name]["rmse_e_y_m"]
     assert notes["greedy_path"][0]["variant"] == "tube-dnn-paper"
     de = notes["dagger_errors"]

@@ -111,8 +111,8 @@ def test_second_run_reuses_every_stage(quick_reproduction_copy, caplog):
     with caplog.at_level(logging.INFO):
         assert main(["reproduce", "--quick", "--out", str(quick_reproduction_copy)]) == 0
     doc = json.loads((quick_reproduction_copy / "results.json").read_text())
-    assert set(doc["cached_stages"]) == {"calibrate", "collect", "bound", "train", "simulate",
-                                         "severity", "friction"}
+    assert set(doc["cached_stages"]) == {"calibrate", "collect", "bound", "train",
+                                         "learned-plan", "simulate", "severity", "friction"}
     lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("stage train:")]
     assert lines and all("up to date (reused; it took" in m and "when computed" in m
                          for m in lines)

@@ -5,6 +5,7 @@ import hashlib
 import numpy as np
 import pytest
 
+from tests.conftest import small_envelope
 from tubempc.control.bound import w_err_of
 from tubempc.errors import InvalidInputError
 from tubempc.sim.scenarios import (
@@ -19,7 +20,7 @@ from tubempc.training.pipeline import assess_model
 from tubempc.training.w_err import estimate_w_err, residual_errors
 from tubempc.vehicle import NominalSettings, VehicleParams
 
-CONSTANT_MU = Envelope(profile_share=0.0)  # the envelope of the `small_dataset` fixture
+CONSTANT_MU = small_envelope()  # the envelope of the `small_dataset` fixture
 
 
 def test_an_aggregation_round_grows_the_data_deterministically(small_dataset, small_model_file):

@@ -41,7 +41,8 @@ def test_dataset_holds_the_actual_angle_and_the_next_curvature(small_dataset):
 def ds_envelope(ds):
     from tubempc.training.collect import Envelope
 
-    env = Envelope(profile_share=ds.meta["envelope"]["profile_share"])
+    env = Envelope(speed_kmh=tuple(ds.meta["envelope"]["speed_kmh"]),
+                   profile_share=ds.meta["envelope"]["profile_share"])
     assert env.as_dict() == ds.meta["envelope"]
     return env
 

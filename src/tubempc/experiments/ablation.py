@@ -116,6 +116,10 @@ class Variant:
                 "fit": lambda: replace(self, fit=True)}[ingredient]()
 
 
+DEFAULT_TUBE_DNN = Variant("tube-dnn", feedforward=True, fit=True)  # the package's `tube-dnn`
+# (its tube cut to fit: issue 30's rule; the feedforward: round 3 of the design rule)
+
+
 @dataclass(frozen=True)
 class Score:
     """A variant on the tuning scenarios: the means the choices use."""
@@ -499,8 +503,9 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
     best, path = greedy_combination(paper, INGREDIENTS, add, score, tube_cg)
     alone = [add(paper, i) for i in INGREDIENTS if i != "alpha"]
     rows = [paper, *alone, *alpha_rows]
-    if best not in rows:
-        rows.append(best)
+    for v in (best, DEFAULT_TUBE_DNN):
+        if v not in rows:
+            rows.append(v)
     rows += [Variant(c, **kw) for kw in ({}, {"rigid_body": True}, {"feedforward": True})
              for c in BASELINES]
     rows += [Variant("tube", fit=True), Variant("tube", operating_point=True),
