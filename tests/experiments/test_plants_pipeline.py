@@ -41,13 +41,15 @@ def _quick_config(tmp_path, plant: str, extra: list[str]) -> str:
 @pytest.mark.slow
 def test_stub_plant_and_own_controller_run_through_reproduce(tmp_path):
     out = tmp_path / "run"
-    assert main(["reproduce", "--config", _quick_config(tmp_path, STUB, [OWN]),
+    # the learned plan beside them: built on the run's model, not the packaged one (which the
+    # check before the stages refused: it was measured on the two-track plant)
+    assert main(["reproduce", "--config", _quick_config(tmp_path, STUB, [OWN, "tube-dnn-ltv"]),
                  "--out", str(out)]) == 0
     doc = json.loads((out / "results.json").read_text())
     assert doc["plant"]["name"] == "linear-single-track"
     for sid in ("dlc-80-0.85", "dlc-100-0.3"):
         by = doc["scenarios"][sid]
-        assert set(by) == {"std", "tube", "tube-dnn", OWN}
+        assert set(by) == {"std", "tube", "tube-dnn", OWN, "tube-dnn-ltv"}
         assert all(m["plant"] == "linear-single-track" for m in by.values())
         assert by[OWN]["controller"] == "preview-lqr-example"
     # W_phys of the linear plant against its own linear model: only the preview kinematics

@@ -56,7 +56,8 @@ from tubempc.sim.closed_loop import SimResult, simulate
 from tubempc.sim.scenarios import get_scenario
 from tubempc.vehicle.calibration import Car, car_to_toml
 
-FILE_CONTROLLERS = ("tube", "tube-dnn")  # plan with this run's W file / model (and presets)
+FILE_CONTROLLERS = ("tube", "tube-dnn", "tube-dnn-ltv")  # plan with this run's W file / model
+# (and their presets)
 log = logging.getLogger(__name__)
 
 FIGURES = {"dlc-80-0.85": "fig2.png", "dlc-100-0.3": "fig3.png"}
