@@ -5,7 +5,9 @@ sized by the network's remaining error W_err instead of W_phys.
 Per step: features along the previous plan shifted to now (`learning.residual.horizon_features`),
 one batched float32 forward of the network for the whole horizon, the filter of Eq. 9 across
 control steps (`filter_horizon`), all three in one compiled call
-(`residual_sequence_kernel`), then the tightened QP with W_f fixed.
+(`residual_sequence_kernel`), then the tightened QP with W_f fixed. Beyond the paper,
+`plan = "learned"` (`tube-dnn-ltv`) plans with the learned model instead: rolled out, linearised
+and one LTV QP per step (`plan_learned`; docs/method.md, "The learned plan").
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ class TubeDNNConfig(TubeMPCConfig):
     operating_point: bool = False
     # Beyond the paper (off by default; docs/method.md): re-evaluate the network along each new
     # plan and re-solve, up to `iterations` solves per step, until the planned inputs move less
-    # than `tolerance` [rad]. (Planning with the network's Jacobian is `LinearisedTubeDNNMPC`.)
+    # than `tolerance` [rad]. (Planning with the network's Jacobian is `plan = "learned"`.)
     iterations: int = 1
     tolerance: float = 1e-4
     # Beyond the paper (docs/method.md, "The learned plan"): "offset", the paper's residual
