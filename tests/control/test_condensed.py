@@ -395,3 +395,35 @@ def test_feedforward_cost_equals_least_squares_on_the_simulated_reference_cost(
     rest = -(D[:, 1] * g_ephi + D[:, 2] * g_vy + model.B_d[:, 0] * g_u + model.E_d[:, 0]) * rho0
     r_ss, *_ = np.linalg.lstsq(D[:, [3]], rest, rcond=None)
     np.testing.assert_allclose(D[:, [3]] @ r_ss, rest, atol=1e-12)
+
+
+def test_ltv_cg_weight_equals_least_squares_on_the_simulated_cost(model: NominalModel) -> None:
+    """Independent check of `cg_weight`: with loose bounds, the LTV QP's increments equal the
+    least-squares minimiser of the cost simulated by stepping the time-varying model,
+    sum_i Q0 y_i^2 + cg (e_y - L e_phi - L^2 rho_i' / 2)^2 + R_u u^2 + R_du du^2 (rho_i' the
+    curvature of x_i's preview point, the last held)."""
+    from tubempc.control.ltv import solve_ltv
+
+    rng = np.random.default_rng(21)
+    weights, cg, L = MPCWeights(), 30.0, 4.4
+    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, weights)
+    A = model.A_d + 0.02 * rng.normal(size=(10, 4, 4))
+    B = model.B_d[:, 0] + 0.05 * rng.normal(size=(10, 4))
+    c, rho = 0.01 * rng.normal(size=(10, 4)), 0.01 * rng.normal(size=10)
+    x0, u_prev = np.array([0.2, 0.01, 0.05, 0.02]), 0.01
+    sol = solve_ltv(qp, A, B, c, x0, u_prev, QPBounds(**loose_bounds(10, 10)), rho, cg, L)
+    assert sol.status is QPStatus.SOLVED
+    rho_next = np.append(rho[1:], rho[-1])
+
+    def residual(du):
+        u = u_prev + np.cumsum(du)
+        x, out = x0, []
+        for i in range(10):
+            x = A[i] @ x + B[i] * u[i] + c[i]
+            out += list(np.sqrt(weights.Q0) * x[[E_Y, E_PHI, V_Y]])
+            out.append(np.sqrt(cg) * (x[E_Y] - L * x[E_PHI] - 0.5 * L * L * rho_next[i]))
+        return np.concatenate((out, np.sqrt(weights.R_u) * u, np.sqrt(weights.R_du) * du))
+
+    r0 = residual(np.zeros(10))
+    J = np.column_stack([residual(e) - r0 for e in np.eye(10)])
+    np.testing.assert_allclose(sol.du, np.linalg.lstsq(J, -r0, rcond=None)[0], atol=1e-8)
