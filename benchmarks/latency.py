@@ -20,7 +20,7 @@ import numpy as np
 
 from benchmarks.typical import TypicalTubeDNN
 from tubempc.control import Observation, controller_names, make_controller, tube_dnn
-from tubempc.control.interface import Preparable
+from tubempc.control.interface import Command, Controller, Preparable
 from tubempc.control.qp import DAQP_PRIMAL_TOL, DAQPWorkspace, solve_qp_stacked
 from tubempc.control.tube_dnn import TubeDNNMPC
 from tubempc.learning.residual import filter_horizon, horizon_features, mlp_forward32
@@ -37,16 +37,16 @@ _XI_ARG = 11  # position of the feature buffer among residual_sequence_kernel's 
 class _Recorder:
     """A controller that keeps the observations it is given (everything else delegated)."""
 
-    def __init__(self, inner: object) -> None:
+    def __init__(self, inner: Controller) -> None:
         self.inner = inner
         self.observations: list[Observation] = []
 
     def __getattr__(self, name: str) -> object:
         return getattr(self.inner, name)
 
-    def step(self, obs: Observation) -> object:
+    def step(self, obs: Observation) -> Command:
         self.observations.append(obs)
-        return self.inner.step(obs)  # type: ignore[attr-defined]
+        return self.inner.step(obs)
 
 
 def record(name: str, max_steps: int | None) -> Episodes:
@@ -55,7 +55,7 @@ def record(name: str, max_steps: int | None) -> Episodes:
     episodes = []
     for scenario in EVALUATION_SCENARIOS:
         rec = _Recorder(make_controller(name))
-        duration = None if max_steps is None else max_steps * rec.nominal.Ts  # type: ignore[attr-defined]
+        duration = None if max_steps is None else max_steps * rec.inner.sample_time
         simulate(rec, get_scenario(scenario), duration=duration)  # type: ignore[arg-type]
         episodes.append(rec.observations[:max_steps])
     return episodes

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -34,12 +35,16 @@ def competitor() -> Iterator[None]:
         proc.wait()
 
 
-def _pair(measure: Callable[[], float]) -> tuple[float, float]:
-    """`measure()` alone, then beside the competitor."""
-    alone = measure()
-    with competitor():
-        loaded = measure()
-    return alone, loaded
+def _pair(measure: Callable[[], float], repeats: int = 1) -> tuple[float, float]:
+    """`measure()` alone, then beside the competitor; with `repeats` > 1, the medians of that
+    many such pairs (alone and loaded interleaved, so that a change of the machine's other
+    load falls on both)."""
+    alone, loaded = [], []
+    for _ in range(repeats):
+        alone.append(measure())
+        with competitor():
+            loaded.append(measure())
+    return statistics.median(alone), statistics.median(loaded)
 
 
 def step(controller: str = "tube-dnn", warm: bool = True) -> dict[str, float]:
@@ -75,10 +80,14 @@ def training(episodes: list, rows: int, epochs: int) -> dict[str, float]:
             "loaded_over_alone": loaded / alone}
 
 
-def quick_sweep(workers: int = 2, grid: dict[str, object] = QUICK_GRID) -> dict[str, float]:
+def quick_sweep(workers: int = 2, grid: dict[str, object] = QUICK_GRID, repeats: int = 3
+                ) -> dict[str, float]:
     """The quick grid (12 cases) on the local pool and on a local Ray, alone and loaded:
-    wall seconds of each sweep into a fresh store (Ray's start excluded; each backend warmed
-    by one unmeasured sweep first, so that no measurement pays for compiling the plant)."""
+    wall seconds of each sweep into a fresh store, medians of `repeats` (Ray's start
+    excluded; each backend warmed by one unmeasured sweep first, so that no measurement pays
+    for compiling the plant, and both measured warm: Ray's workers and the local pool, which
+    one process keeps between its sweeps; `local_s_first`: that first local sweep, the pool
+    forked and warmed)."""
     import ray
 
     from tubempc.experiments.sweep import cases_from_grid, sweep
@@ -91,15 +100,16 @@ def quick_sweep(workers: int = 2, grid: dict[str, object] = QUICK_GRID) -> dict[
             return sweep(cases, Path(tmp) / "s", backend=backend, workers=workers,
                          progress=False).seconds
 
-    timed("local")
-    out["local_s_alone"], out["local_s_loaded"] = _pair(lambda: timed("local"))
+    out["local_s_first"] = timed("local")
+    out["local_s_alone"], out["local_s_loaded"] = _pair(lambda: timed("local"), repeats)
     ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
     try:
         timed("ray")
-        out["ray_s_alone"], out["ray_s_loaded"] = _pair(lambda: timed("ray"))
+        out["ray_s_alone"], out["ray_s_loaded"] = _pair(lambda: timed("ray"), repeats)
     finally:
         ray.shutdown()
     out["local_loaded_over_alone"] = out["local_s_loaded"] / out["local_s_alone"]
+    out["local_over_ray_alone"] = out["local_s_alone"] / out["ray_s_alone"]
     out["local_over_ray_loaded"] = out["local_s_loaded"] / out["ray_s_loaded"]
     return out
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tubempc.control import Command, Observation
+from tubempc.control.interface import Command, NominalTimes, Observation
 from tubempc.control.lqr import dlqr
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import get_scenario
@@ -17,8 +17,9 @@ from tubempc.vehicle import VehicleParams
 from tubempc.vehicle.nominal import NominalSettings
 
 
-class PreviewLQR:
-    """A feedback law: no optimiser, so the default `Diagnostics` describe its steps."""
+class PreviewLQR(NominalTimes):
+    """A feedback law: no optimiser, so the default `Diagnostics` describe its steps;
+    `NominalTimes` gives the protocol's `sample_time` and `preview_time` from `nominal`."""
 
     name = "preview-lqr-example"
     horizon = 1  # it reads the curvature at the preview point only
@@ -58,5 +59,5 @@ def make_preview_lqr(**options: object) -> PreviewLQR:
 
 if __name__ == "__main__":
     m = simulate(make_preview_lqr(), get_scenario("dlc-80-0.85")).metrics
-    print(f"preview LQR: RMSE e_y {100 * m['rmse_e_y_m']:.2f} cm, CG "
-          f"{100 * m['rmse_e_y_cg_m']:.2f} cm, diverged {m['diverged']}")
+    print(f"preview LQR: RMSE e_y {100 * m.rmse_e_y_m:.2f} cm, CG "
+          f"{100 * m.rmse_e_y_cg_m:.2f} cm, diverged {m.diverged}")

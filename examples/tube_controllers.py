@@ -9,10 +9,10 @@ def main() -> None:
     for name, options in runs:
         m = tubempc.run(name, "dlc-100-0.3", **options).metrics
         label = name + "".join(f" {k}={v}" for k, v in options.items())
-        tube = (f", tube takes {m['corridor_tightening_iN_frac']:.0%} of the corridor at N_p"
-                if "corridor_tightening_iN_frac" in m else "")
-        print(f"{label:18s} RMSE e_y {100 * m['rmse_e_y_m']:.2f} cm, slack-free "
-              f"{m['feasibility_rate']:.0%} of steps{tube}")
+        tube = ("" if m.tube is None else
+                f", tube takes {m.tube.corridor_iN_frac:.0%} of the corridor at N_p")
+        print(f"{label:18s} RMSE e_y {100 * m.rmse_e_y_m:.2f} cm, slack-free "
+              f"{m.feasibility_rate:.0%} of steps{tube}")
 
 
 if __name__ == "__main__":

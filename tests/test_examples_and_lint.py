@@ -15,7 +15,8 @@ def test_examples_run(capsys):
 
 
 def test_ruff_check_is_clean():
-    proc = subprocess.run([sys.executable, "-m", "ruff", "check", "src", "tests", "examples"],
+    proc = subprocess.run([sys.executable, "-m", "ruff", "check", "src", "tests", "examples",
+                           "studies", "benchmarks"],
                           cwd=ROOT, capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import tubempc
 
 ROOT = Path(tubempc.__file__).parent
-LAYERS = {"errors": 0, "_version": 0, "processes": 0, "vehicle": 1, "reference": 1, "learning": 2,
-          "control": 3, "sim": 4, "training": 5, "experiments": 6}
+LAYERS = {"errors": 0, "_version": 0, "processes": 0, "registry": 0, "vehicle": 1,
+          "reference": 1, "learning": 2, "control": 3, "sim": 4, "training": 5, "experiments": 6}
 
 
 def _module_name(path: Path) -> str:

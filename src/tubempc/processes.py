@@ -12,18 +12,22 @@ threadpoolctl and torch. Imports nothing numerical at module level.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import ctypes
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import sys
+from collections.abc import Callable, Iterator
 
 from tubempc.errors import require
 
 DEFAULT_THREADS = 1
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                     "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMBA_NUM_THREADS")
+STOP_TIMEOUT = 5.0  # [s] for killed workers to be gone
 _PR_SET_PDEATHSIG = 1  # prctl(2) option: the signal a process gets when its parent dies
 
 log = logging.getLogger(__name__)
@@ -69,13 +73,78 @@ def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
         initargs=(os.getpid(), configured_threads()))
 
 
+@contextlib.contextmanager
+def worker_pool(workers: int) -> Iterator[concurrent.futures.ProcessPoolExecutor]:
+    """`process_pool(workers)` for the block: whatever leaves it early (Ctrl-C, SIGTERM, a
+    failed task, a generator closed before its end) stops the pool first (`stop_pool`), so
+    that leaving never waits for the queued tasks, the submissions included."""
+    pool = process_pool(workers)
+    try:
+        yield pool
+    except BaseException:
+        stop_pool(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+_KEPT: list[tuple[int, tuple[object, ...], concurrent.futures.ProcessPoolExecutor]] = []
+
+
+@contextlib.contextmanager
+def kept_pool(workers: int, token: object, start: Callable[[], None] | None = None
+              ) -> Iterator[concurrent.futures.ProcessPoolExecutor]:
+    """`worker_pool(workers)`, kept after the block for this process's next block with the
+    same workers, thread count and `token` (compared with ==: what the workers inherited at
+    their fork and must still hold), whose workers still have what they built (a warm pool,
+    as Ray's long-lived workers are); otherwise a new one, `start()` called first (before its
+    workers fork). One pool is kept at a time: a new one shuts the old one down. Whatever
+    leaves the block early stops the pool and drops it; at exit the kept workers are ended
+    (concurrent.futures joins them) or die with this process (PDEATHSIG)."""
+    key = (workers, configured_threads(), token)
+    pool = None
+    if _KEPT:
+        pid, old_key, old = _KEPT.pop()
+        broken = getattr(old, "_broken", False) or getattr(old, "_shutdown_thread", False)
+        if pid != os.getpid():
+            pass  # a fork of the process that kept it: not ours to use or to stop
+        elif old_key == key and not broken:
+            pool = old
+        else:
+            old.shutdown(wait=True)
+    if pool is None:
+        if start is not None:
+            start()
+        pool = process_pool(workers)
+    try:
+        yield pool
+    except BaseException:
+        stop_pool(pool)
+        raise
+    _KEPT.append((os.getpid(), key, pool))
+
+
 def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
     """Cancel the queued tasks of `pool` and kill its workers at once (an interrupted run must
-    not go on computing what nobody will read)."""
+    not go on computing what nobody will read).
+
+    A worker killed while it was sending its result leaves part of a message in the result
+    pipe (a 60 kB episode goes in two writes, and waits for the reader when the pipe is
+    full); the pool's thread, reading it, would wait for the rest for ever, and this process's
+    exit would wait for that thread (issue 33: `collect` did not exit after Ctrl-C, one run in
+    six under load). Once the workers are dead this process holds the pipe's last write end:
+    closing it ends the read (end of file), the pool counts as broken, its thread finishes."""
     processes = list((pool._processes or {}).values())  # no public handle
+    results = pool._result_queue  # shutdown() drops the pool's references
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         process.kill()
+    sentinels = [p.sentinel for p in processes]
+    gone = set(multiprocessing.connection.wait(sentinels, timeout=STOP_TIMEOUT)
+               if sentinels else ())
+    writer = getattr(results, "_writer", None)  # no public handle either
+    if writer is not None and gone == set(sentinels):
+        writer.close()
 
 
 def _init_worker(parent_pid: int, threads: int) -> None:

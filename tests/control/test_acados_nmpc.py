@@ -141,10 +141,10 @@ def test_closed_loop_tracks_like_the_ipopt_nmpc(controller):
     scenario = get_scenario("dlc-80-0.85")
     ours = simulate(controller, scenario).metrics
     ipopt = simulate(make_controller("nmpc"), scenario).metrics
-    assert not ours["diverged"] and ours["fallback_steps"] == 0
-    assert abs(ours["rmse_e_y_m"] - ipopt["rmse_e_y_m"]) < 0.1 * ipopt["rmse_e_y_m"]
-    assert abs(ours["rmse_e_y_cg_m"] - ipopt["rmse_e_y_cg_m"]) < 0.1 * ipopt["rmse_e_y_cg_m"]
-    assert ours["step_time_p50_ms"] < ipopt["step_time_p50_ms"]
+    assert not ours.diverged and ours.fallback_steps == 0
+    assert abs(ours.rmse_e_y_m - ipopt.rmse_e_y_m) < 0.1 * ipopt.rmse_e_y_m
+    assert abs(ours.rmse_e_y_cg_m - ipopt.rmse_e_y_cg_m) < 0.1 * ipopt.rmse_e_y_cg_m
+    assert ours.step_time_p50_ms < ipopt.step_time_p50_ms
 
 
 def test_second_construction_reuses_the_build(controller, cache_dir):

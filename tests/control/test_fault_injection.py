@@ -153,7 +153,7 @@ def test_solver_faults_in_the_closed_loop_are_counted_in_the_metrics(faults):
     faulty = simulate(make_controller("std"), scenario, duration=3.0)
     assert np.isfinite(faulty.log["delta_cmd"]).all()
     for key in ("fallback_steps", "infeasible_steps"):
-        assert faulty.metrics[key] == clean.metrics[key] + 10, key
+        assert getattr(faulty.metrics, key) == getattr(clean.metrics, key) + 10, key
 
 
 def _nan_at(a: np.ndarray, value: float) -> np.ndarray:

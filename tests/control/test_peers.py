@@ -137,7 +137,7 @@ def test_nmpc_solves_within_the_limits_and_starts_at_the_measurement():
     assert np.abs(u).max() <= P.delta_max + 1e-7
     steps = np.diff(np.column_stack((log["delta_cmd"].shift(1).fillna(0.0), u)), axis=1)
     assert np.abs(steps).max() <= P.delta_rate_max * 0.05 + 1e-6  # |du| <= rate Ts
-    assert res.metrics["violation_steps"] == 0 and not res.metrics["diverged"]
+    assert res.metrics.violation_steps == 0 and not res.metrics.diverged
 
 
 def test_nmpc_failure_is_counted_and_falls_back():

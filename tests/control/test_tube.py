@@ -240,12 +240,13 @@ def test_tube_mpc_completes_the_evaluation_scenarios(scenario):
     assert np.isfinite(res.log[["e_y", "e_phi", "v_y", "r", "delta_cmd"]].to_numpy()).all()
     for key in ("violation_steps", "clipped_steps", "slack_steps", "fallback_steps",
                 "infeasible_steps", "floored_steps"):
-        assert isinstance(m[key], int) and 0 <= m[key] <= m["steps"]
-    for key in ("feasibility_rate", "tube_containment", "tube_containment_i1",
-                "tube_containment_iN"):
-        assert 0.0 <= m[key] <= 1.0
-    assert 0 < m["corridor_tightening_i1_frac"] < m["corridor_tightening_iN_frac"]
-    assert res.tube_half_width.shape == (m["steps"], 11, 4)
+        assert isinstance(getattr(m, key), int) and 0 <= getattr(m, key) <= m.steps
+    assert m.tube is not None
+    for share in (m.feasibility_rate, m.tube.containment, m.tube.containment_i1,
+                  m.tube.containment_iN):
+        assert 0.0 <= share <= 1.0
+    assert 0 < m.tube.corridor_i1_frac < m.tube.corridor_iN_frac
+    assert res.tube_half_width.shape == (m.steps, 11, 4)
 
 
 def test_propagated_nominal_state_applies_K_times_the_error_and_reinitialises_outside():

@@ -91,9 +91,9 @@ def test_tube_dnn_completes_the_evaluation_scenarios(scenario, small_model_file)
     res = tubempc.run("tube-dnn", scenario, model_file=small_model_file[0])
     m = res.metrics
     assert np.isfinite(res.log[["e_y", "e_phi", "delta_cmd"]].to_numpy()).all()
-    assert m["controller"] == "tube-dnn" and 0 <= m["tube_containment"] <= 1
-    for key in ("violation_steps", "slack_steps", "fallback_steps", "infeasible_steps"):
-        assert 0 <= m[key] <= m["steps"]
+    assert m.controller == "tube-dnn" and m.tube is not None and 0 <= m.tube.containment <= 1
+    for count in (m.violation_steps, m.slack_steps, m.fallback_steps, m.infeasible_steps):
+        assert 0 <= count <= m.steps
 
 
 def test_packaged_model_matches_the_current_model_settings():

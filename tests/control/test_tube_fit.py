@@ -166,9 +166,9 @@ def test_closed_loop_with_the_fitted_tube_needs_no_slack_and_counts_what_it_hold
     a bound on some steps and says so; its per-step corridor share stays within the fit."""
     m = simulate(make_controller("tube+plan-fit"), get_scenario("tune-dlc-70-0.25"),
                  duration=6.0).metrics
-    assert m["feasibility_rate"] == 1.0 and m["floored_steps"] == 0 and not m["diverged"]
-    assert m["tube_held_steps"] > 0
-    assert max(m[f"tightening_corridor_i{i}_frac"] for i in range(1, 11)) <= 0.5 + 1e-12
+    assert m.feasibility_rate == 1.0 and m.floored_steps == 0 and not m.diverged
+    assert m.tube is not None and m.tube.held_steps > 0
+    assert len(m.tube.corridor) == 10 and max(m.tube.corridor) <= 0.5 + 1e-12
 
 
 @pytest.mark.parametrize("name", ["tube", "tube-dnn"])
@@ -178,8 +178,8 @@ def test_the_default_tube_controllers_plan_without_slack_on_a_tuning_lane_change
     the tube stops fitting, and no applied share of the corridor or the rate limit above
     0.5 (+1e-12)."""
     m = simulate(make_controller(name), get_scenario("tune-dlc-60-0.5")).metrics
-    assert m["feasibility_rate"] == 1.0 and m["floored_steps"] == 0
-    assert m["violation_steps"] == 0 and not m["diverged"] and m["tube_held_steps"] > 0
-    for key in ("corridor_i{}", "rate_j{}"):
-        shares = [v for k, v in m.items() if k.startswith("tightening_" + key.split("{")[0])]
-        assert shares and max(shares) <= 0.5 + 1e-12, key
+    assert m.feasibility_rate == 1.0 and m.floored_steps == 0
+    assert m.violation_steps == 0 and not m.diverged
+    assert m.tube is not None and m.tube.held_steps > 0
+    for bound, shares in (("corridor", m.tube.corridor), ("rate", m.tube.rate)):
+        assert shares and max(shares) <= 0.5 + 1e-12, bound

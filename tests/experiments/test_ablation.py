@@ -241,7 +241,7 @@ def test_every_ablation_artefact_comes_from_the_reproductions_plant(tmp_path):
 def test_report_says_when_the_jacobian_check_was_not_run():
     """The committed runs: on the two-track plant the report has the learned slopes' table; on
     CommonRoad's plant (`jacobian_check` null) one sentence saying it was not checked."""
-    from tubempc.experiments.report import ablation_markdown
+    from tubempc.experiments.ablation import ablation_markdown
 
     root = Path(__file__).resolve().parents[2] / "docs"
     runs = [(run, checked) for run, checked in (("reproduction", True),

@@ -4,6 +4,7 @@ configs and grids, the refusals, the structural rule, and reproduce's calibratio
 from __future__ import annotations
 
 import json
+import types
 
 import pytest
 
@@ -96,8 +97,8 @@ def _fake_metrics(table):
 
     def fake(ctrl, scenario, plant):
         rmse, cg, viol = table(ctrl.nominal.preview_kinematics, scenario.id)
-        return Result({"rmse_e_y_m": rmse, "rmse_e_y_cg_m": cg, "violation_steps": viol,
-                       "diverged": False})
+        return Result(types.SimpleNamespace(rmse_e_y_m=rmse, rmse_e_y_cg_m=cg,
+                                            violation_steps=viol, diverged=False))
     return fake
 
 

@@ -299,7 +299,7 @@ def test_numpy_scalars_are_valid_in_the_python_api():
     assert VehicleParams(m=np.float32(1800)).m == 1800.0
     result = tubempc.run("std", "tune-dlc-60-0.5", speed_kmh=np.int64(60), mu=np.float32(0.5),
                          plant_params={"mass": np.int64(1600)})
-    json.dumps(result.metrics)  # Python numbers all the way to the metrics
+    json.dumps(result.metrics.record())  # Python numbers all the way to the metrics
 
 
 @pytest.mark.parametrize("call, named", [
@@ -312,7 +312,7 @@ def test_numpy_scalars_are_valid_in_the_python_api():
     (lambda: make_controller("tube-dnn", nominal="x"), "nominal: must be a NominalSettings"),
     (lambda: make_plant(None), "plant: must be a name"),
     (lambda: make_plant("two-track", {"m": 1}), "plant params: must be VehicleParams"),
-    (lambda: tubempc.run("std", ["dlc-80-0.85"]), "scenario: unknown"),
+    (lambda: tubempc.run("std", ["dlc-80-0.85"]), "scenario: must be a name"),
     (lambda: tubempc.run("std", plant_params="mass"), "plant_params: must map"),
     (lambda: Scenario("x", "oval", 80, 0.5, 0.7, False, ""), "kind: must be one of"),
     (lambda: Scenario(5, "dlc", 80, 0.5, 0.7, False, ""), "id: must be a non-empty string"),

@@ -23,7 +23,7 @@ from tubempc.experiments.artifacts import PACKAGE_ROOT
 from tubempc.experiments.cli import DEFAULT_PLANT, main
 from tubempc.experiments.stages import ROOT, code_fingerprint
 from tubempc.experiments.sweep import MAX_CASES, cases_from_grid
-from tubempc.processes import process_pool, set_threads
+from tubempc.processes import kept_pool, process_pool, set_threads
 from tubempc.sim import plants
 from tubempc.sim.friction import parse_mu_profile
 from tubempc.sim.scenarios import get_scenario
@@ -122,6 +122,51 @@ def test_a_pool_worker_exits_on_sigterm():
         while _alive(pid) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not _alive(pid)
+
+
+def test_a_worker_killed_while_sending_its_result_does_not_hang_the_exit():
+    """One `collect --workers 2` in six under load did not exit after Ctrl-C: a worker killed
+    while sending its result (60 kB, two writes) left part of a message in the pipe, and the
+    pool's thread waited for the rest for ever, and the interpreter's exit for that thread."""
+    code = textwrap.dedent("""
+        import os, struct, sys, time
+        from tubempc.processes import worker_pool
+
+        def half_sent():  # what a worker killed mid-send leaves: a header, part of a body
+            queue = sys._getframe(1).f_locals["result_queue"]  # concurrent.futures' worker
+            os.write(queue._writer.fileno(), struct.pack("!i", 1000) + b"part")
+            time.sleep(60)
+
+        try:
+            with worker_pool(1) as pool:
+                pool.submit(half_sent)
+                time.sleep(1.0)  # the pool's thread is reading the message
+                raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+    """)
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=30)
+    assert out.stdout.strip() == "interrupted", out.stderr
+    assert time.monotonic() - t0 < 10.0
+
+
+def test_a_kept_pool_serves_the_next_block_only_with_the_same_token():
+    """Each sweep forked a new pool whose workers built every controller, tube and kernel
+    again: 3x a warm Ray on the quick grid."""
+    with kept_pool(1, "a") as pool:
+        first = pool.submit(_own_pid).result()
+    with kept_pool(1, "a") as pool:
+        assert pool.submit(_own_pid).result() == first
+    with kept_pool(1, "b") as pool:
+        assert pool.submit(_own_pid).result() != first
+    assert not _alive(first)
+    with pytest.raises(ZeroDivisionError), kept_pool(1, "b") as pool:
+        pool.submit(_own_pid).result()
+        raise ZeroDivisionError  # an interrupted block stops and drops its pool
+    with kept_pool(1, "b") as pool:
+        assert pool.submit(_own_pid).result() != first
 
 
 # --- silent overwrites -------------------------------------------------------------------------

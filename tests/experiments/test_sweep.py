@@ -106,7 +106,7 @@ def test_a_sweep_stores_every_case_once_and_a_rerun_skips_them(tmp_path):
     direct = simulate(make_controller("std"), get_scenario("dlc-80-0.85").with_overrides(
         severity=1.1), duration=3.0).metrics
     row = table[(table["controller"] == "std") & (table["severity"] == 1.1)].iloc[0]
-    assert row["rmse_e_y_m"] == direct["rmse_e_y_m"]
+    assert row["rmse_e_y_m"] == direct.rmse_e_y_m
     assert len(pd.read_csv(tmp_path / "results.csv")) == 4
     assert "| std | two-track | dlc-80-0.85 |" in (tmp_path / "summary.md").read_text()
     for name in ("severity.png", "heatmap_rmse.png", "failures.png"):

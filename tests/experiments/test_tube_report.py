@@ -40,8 +40,7 @@ def test_the_design_rule_ranks_failures_then_the_worst_common_case():
     m and C's 0.2995 m, within the 1 mm tie of the simpler A, so A is chosen; with C at 0.2 m
     C is."""
     import pandas as pd
-
-    from tubempc.experiments.tube_design import choose, rank
+    from studies.tube_design import choose, rank
 
     def row(label, cond, worse, failed=False):
         return {"controller": label, "scenario": "s", "speed_kmh": 40.0, "mu": 0.25,

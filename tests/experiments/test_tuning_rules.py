@@ -1,6 +1,6 @@
 """The pre-registered choice rules of `experiments.tuning`, on hand-made rows."""
 
-from tubempc.experiments.tuning import BOXES, choose_box
+from studies.tuning import BOXES, choose_box
 
 
 def _rows(*cells):

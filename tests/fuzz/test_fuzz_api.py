@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 import tubempc
 from tests.fuzz.harness import check_api, fuzz_settings
 from tubempc.control import MPCConfig, controller_names, make_controller, register_controller
-from tubempc.control.interface import _REGISTRY
+from tubempc.control.interface import CONTROLLERS
 from tubempc.sim.plants import make_plant
 from tubempc.sim.scenarios import Scenario
 from tubempc.vehicle import VehicleParams
@@ -101,10 +101,10 @@ def test_scenario(id_, kind, speed, mu, severity, tuning):
 @fuzz_settings(40)
 @given(name=ANY, factory=st.one_of(ANY, st.just(len)))
 def test_register_controller_refuses_what_is_not_a_name_and_a_callable(name, factory):
-    before = set(_REGISTRY)
+    before = set(CONTROLLERS.names())
     try:
         check_api(lambda: register_controller(name, factory), ("controller",))
     finally:
-        for added in set(_REGISTRY) - before:
-            del _REGISTRY[added]
+        for added in set(CONTROLLERS.names()) - before:
+            del CONTROLLERS._entries[added]  # the registry has no removal: a test's own undo
     assert set(controller_names()) == before

@@ -125,15 +125,16 @@ def test_the_loop_tells_each_knowledge_and_steps_the_plant_on_the_road_mu():
         assert log["mu"].iloc[0] == 0.85 and log["mu"].iloc[-1] == 0.3
         station = sc.change_station(sc.path())
         np.testing.assert_array_equal(log["mu"], np.where(log["s_cg"] < station, 0.85, 0.3))
-        m = res.metrics
-        assert m["mu_profile"] == "step:0.3@mid" and m["mu_knowledge"] == knowledge
+        m = res.metrics.friction
+        assert m is not None
+        assert m.mu_profile == "step:0.3@mid" and m.mu_knowledge == knowledge
         if knowledge == "oracle":
             np.testing.assert_array_equal(log["mu_known"], log["mu"])
-            assert m["mu_delay_s"] == 0.0 and m["mu_known_rmse"] == 0.0
+            assert m.mu_delay_s == 0.0 and m.mu_known_rmse == 0.0
         elif knowledge == "stale":
-            assert (log["mu_known"] == 0.85).all() and math.isnan(m["mu_delay_s"])
+            assert (log["mu_known"] == 0.85).all() and math.isnan(m.mu_delay_s)
         else:
-            assert log["mu_sigma"].gt(0).all() and 0 < m["mu_known_rmse"] < 0.55
+            assert log["mu_sigma"].gt(0).all() and 0 < m.mu_known_rmse < 0.55
 
 
 def test_estimated_mu_follows_a_drop_on_the_two_track_plant():
@@ -141,9 +142,10 @@ def test_estimated_mu_follows_a_drop_on_the_two_track_plant():
     (Stanley: no learned model involved; 1.3 s in the committed run), and on a constant road
     the estimate stays within 0.05 of the truth (RMSE)."""
     drop = tubempc.run("stanley", "dlc-100-0.85-drop-0.3", mu_knowledge="estimated").metrics
-    assert drop["mu_delay_s"] < 2.0 and not drop["diverged"]
+    assert drop.friction is not None and drop.friction.mu_delay_s < 2.0
+    assert not drop.diverged
     steady = tubempc.run("std", "dlc-80-0.85", mu_knowledge="estimated").metrics
-    assert steady["mu_known_rmse"] < 0.05
+    assert steady.friction is not None and steady.friction.mu_known_rmse < 0.05
 
 
 def test_simulate_cli_takes_a_profile_and_a_knowledge(tmp_path, capsys):

@@ -59,7 +59,7 @@ def test_plant_parameters_are_independent_of_the_controller() -> None:
     model does not (its QP at a speed is the one of Table I)."""
     base = tubempc.run("std", "dlc-80-0.85")
     heavy = tubempc.run("std", "dlc-80-0.85", plant_params={"mass": 1836.0})
-    assert heavy.metrics["rmse_e_y_cg_m"] > 1.2 * base.metrics["rmse_e_y_cg_m"]
+    assert heavy.metrics.rmse_e_y_cg_m > 1.2 * base.metrics.rmse_e_y_cg_m
     assert make_controller("std").params == VehicleParams()
     with pytest.raises(InvalidInputError, match="wheelbase_m: not a vehicle parameter"):
         tubempc.run("std", "dlc-80-0.85", plant_params={"wheelbase_m": 3.0})
@@ -70,9 +70,9 @@ def test_a_third_party_plant_runs_through_simulate_and_the_cli(tmp_path) -> None
     the Std MPC tracks it with a fraction of the two-track plant's error."""
     result = simulate(make_controller("std"), get_scenario("dlc-80-0.85"),
                       plant=make_plant(STUB))
-    assert result.metrics["plant"] == "linear-single-track"
-    assert not result.metrics["diverged"] and result.metrics["steps"] > 100
-    assert result.metrics["rmse_e_y_m"] < 0.2
+    assert result.metrics.plant == "linear-single-track"
+    assert not result.metrics.diverged and result.metrics.steps > 100
+    assert result.metrics.rmse_e_y_m < 0.2
     out = tmp_path / "m.json"
     assert main(["simulate", "--controller", "examples.own_controller:make_preview_lqr",
                  "--scenario", "dlc-80-0.85", "--plant", STUB, "--json", str(out)]) == 0
@@ -100,8 +100,8 @@ class _SpinningPlant(TwoTrackPlant):
 def test_divergence_stops_the_run_and_is_reported() -> None:
     result = simulate(make_controller("std"), get_scenario("dlc-80-0.85"), plant=_SpinningPlant())
     m = result.metrics
-    assert m["diverged"] is True and m["diverged_reason"] == "spin-out (test)"
-    assert m["steps"] == 30 and len(result.log) == 30 and result.plans.shape[0] == 30
+    assert m.diverged is True and m.diverged_reason == "spin-out (test)"
+    assert m.steps == 30 and len(result.log) == 30 and result.plans.shape[0] == 30
 
 
 def test_leaving_the_task_stops_the_run() -> None:
@@ -110,7 +110,7 @@ def test_leaving_the_task_stops_the_run() -> None:
 
     class Left:
         name, horizon = "left", 1
-        nominal = make_controller("std").nominal
+        sample_time, preview_time = 0.05, 0.4  # [s] plain attributes meet the protocol
 
         def reset(self) -> None:
             pass
@@ -119,5 +119,5 @@ def test_leaving_the_task_stops_the_run() -> None:
             return tubempc.control.Command(0.05)
 
     m = simulate(Left(), get_scenario("dlc-80-0.85")).metrics
-    assert m["diverged"] is True and m["diverged_reason"].startswith("left the task")
-    assert m["steps"] < 200 and np.isfinite(m["rmse_e_y_m"])
+    assert m.diverged is True and m.diverged_reason.startswith("left the task")
+    assert m.steps < 200 and np.isfinite(m.rmse_e_y_m)

@@ -28,22 +28,25 @@ def test_prediction_error_equals_a_direct_loop_over_steps_and_horizon():
         expected[i - 1] = np.sqrt(sq / n)
     np.testing.assert_allclose(prediction_error(x, plans), expected, rtol=1e-13, atol=0)
     m = prediction_metrics(expected)
-    assert m["pred_rmse_e_y_i1_m"] == expected[0, 0]
-    assert m["pred_rmse_r_iN_radps"] == expected[-1, 3]
+    assert m is not None
+    assert m.e_y_i1_m == expected[0, 0]
+    assert m.r_iN_radps == expected[-1, 3]
+    assert m.record()["pred_rmse_r_iN_radps"] == expected[-1, 3]
 
 
 def test_a_perfect_prediction_has_zero_error_and_no_plan_no_metrics():
     x = np.cumsum(np.ones((12, 4)), axis=0)
     plans = np.stack([x[np.minimum(np.arange(k, k + 4), 11)] for k in range(12)])
     assert np.allclose(prediction_error(x, plans), 0.0, atol=0)
-    assert prediction_metrics(prediction_error(x, np.full((12, 4, 4), np.nan))) == {}
+    assert prediction_metrics(prediction_error(x, np.full((12, 4, 4), np.nan))) is None
 
 
 @pytest.mark.parametrize("controller, planned", [("std", True), ("pure-pursuit", False)])
 def test_every_controller_that_plans_reports_its_prediction_error(controller, planned):
     m = simulate(make_controller(controller), get_scenario("tune-dlc-60-0.5")).metrics
-    assert ("pred_rmse_e_y_iN_m" in m) is planned
-    if planned:  # the nominal model errs more 10 steps out than one step out
-        assert 0 < m["pred_rmse_e_y_i1_m"] < m["pred_rmse_e_y_iN_m"] < 1.0
-        assert all(math.isfinite(m[f"pred_rmse_{s}_i1_{u}"]) for s, u in
-                   (("e_phi", "rad"), ("v_y", "mps"), ("r", "radps")))
+    p = m.prediction
+    assert (p is not None) is planned
+    assert ("pred_rmse_e_y_iN_m" in m.record()) is planned
+    if p is not None:  # the nominal model errs more 10 steps out than one step out
+        assert 0 < p.e_y_i1_m < p.e_y_iN_m < 1.0
+        assert all(math.isfinite(v) for v in (p.e_phi_i1_rad, p.v_y_i1_mps, p.r_i1_radps))

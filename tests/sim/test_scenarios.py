@@ -1,5 +1,7 @@
 """Scenario registry and geometry scaling."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -60,9 +62,26 @@ def test_unknown_scenario_is_refused_with_the_known_ids():
 
 @pytest.mark.parametrize("mu", [0.3, 0.85])
 def test_stored_limit_table_matches_the_plant(mu):
-    # The stored constants must be what the current plant measures (re-run the command if not).
+    # The stored table must be what the current plant measures (if not: `python -m
+    # studies.handling --write`).
     assert max_steady_lateral_acceleration(mu) == pytest.approx(MAX_LATERAL_ACCELERATION[mu],
                                                                 rel=1e-3)
+
+
+def test_the_limit_table_is_the_studys_output_not_a_copy(tmp_path, monkeypatch, capsys):
+    """The package reads the file `studies.handling --write` wrote, entry for entry, and the
+    study writes the same file again on the current plant (into a temporary file here)."""
+    from studies import difficulty, handling
+
+    stored = json.loads(handling.LIMITS_FILE.read_text())
+    monkeypatch.setattr(handling, "LIMITS_FILE", tmp_path / "limits.json")
+    assert handling.main(["--write"]) == 0
+    assert json.loads((tmp_path / "limits.json").read_text()) == stored
+    assert {float(m): a for m, a in stored["max_lateral_acceleration_m_s2"].items()} \
+        == MAX_LATERAL_ACCELERATION
+    assert stored["source"] == "python -m studies.handling --write"
+    matched = json.loads(difficulty.SEVERITIES_FILE.read_text())["severity"]
+    assert {sid: get_scenario(sid).severity for sid in matched} == matched
 
 
 def test_limit_interpolation_hits_table_entries():
@@ -72,15 +91,15 @@ def test_limit_interpolation_hits_table_entries():
 
 @pytest.mark.parametrize("sid, paper_m", [("paper-80-0.85", 0.0970), ("paper-100-0.3", 0.3315)])
 def test_difficulty_matched_scenarios_still_give_the_papers_std_error(sid, paper_m):
-    """The registered severity (bisection, `python -m tubempc.experiments.difficulty`) still
+    """The registered severity (bisection, `python -m studies.difficulty`) still
     gives the paper's Std MPC RMSE e_y within 5 %: a change to the plant, the path or the Std
     MPC that moves it fails here (re-derive and re-register)."""
     from tubempc.control import make_controller
     from tubempc.sim.closed_loop import simulate
 
     m = simulate(make_controller("std"), get_scenario(sid)).metrics
-    assert m["rmse_e_y_m"] == pytest.approx(paper_m, rel=0.05)
-    assert m["severity"] == get_scenario(sid).severity
+    assert m.rmse_e_y_m == pytest.approx(paper_m, rel=0.05)
+    assert m.severity == get_scenario(sid).severity
 
 
 def test_severity_override_rescales_the_path_and_is_validated():

@@ -104,7 +104,7 @@ def test_tube_dnn_runs_with_the_mismatch_model_on_both_paths(mismatch_model):
     path, model = mismatch_model[0], mismatch_model[1]
     ctrl = make_controller("tube-dnn", model_file=path)
     res = simulate(ctrl, get_scenario("dlc-80-0.85"), duration=3.0)
-    assert not res.metrics["diverged"] and res.metrics["fallback_steps"] == 0
+    assert not res.metrics.diverged and res.metrics.fallback_steps == 0
     log = res.log
     ctrl.reset()
     previous, plan = None, None

@@ -1,10 +1,18 @@
-"""Control: the condensed MPC QP, its solver adapter, and the controllers behind one interface."""
+"""Control: the controllers behind one interface, their configurations, and their registry.
+
+The public names are what a user's script needs: the interface (`Controller`, `Observation`,
+`Command`, `Diagnostics`, `Fallback`, `QPStatus`), the controllers and their configurations, and
+the registry `CONTROLLERS` (`tubempc.registry.Registry`) under the names the package calls its
+methods by: `register_controller`, `make_controller`, `controller_names`,
+`controller_summary`, plus `register_preset` (a registered controller with options fixed). The
+QP, its lifting and its solver adapter are internals: import them from their modules
+(`control.condensed`, `control.lifting`, `control.qp`).
+"""
 
 from tubempc.control.acados_nmpc import AcadosNMPC, make_acados_nmpc
-from tubempc.control.condensed import CondensedQP, MPCSolution, build_condensed_qp
-from tubempc.control.constraint_rows import QPBounds
 from tubempc.control.geometric import PurePursuit, Stanley, make_pure_pursuit, make_stanley
 from tubempc.control.interface import (
+    CONTROLLERS,
     Command,
     Controller,
     Diagnostics,
@@ -16,13 +24,13 @@ from tubempc.control.interface import (
     register_controller,
     register_preset,
 )
-from tubempc.control.lifting import Lifted, MPCWeights, lifted_matrices
+from tubempc.control.lifting import MPCWeights
 from tubempc.control.mpc import ConstraintSet, MPCConfig
 from tubempc.control.nmpc import NMPC, make_nmpc
 from tubempc.control.preview_lqr import PreviewLQR, make_preview_lqr
-from tubempc.control.qp import QPResult, QPStatus, solve_qp
+from tubempc.control.qp import QPStatus
 from tubempc.control.std_mpc import StdMPC, make_std_mpc
-from tubempc.control.tube import LQRWeights, Tube, build_tube
+from tubempc.control.tube import LQRWeights, Tube
 from tubempc.control.tube_dnn import (
     TubeDNNConfig,
     TubeDNNMPC,
@@ -69,14 +77,11 @@ register_controller("acados-nmpc", make_acados_nmpc, "peer: the nmpc problem by 
                     "real-time iteration, HPIPM, generated code cached (extra 'acados')")
 
 __all__ = [
-    "Command", "CondensedQP", "ConstraintSet", "Controller", "Diagnostics", "Fallback",
-    "LQRWeights", "Lifted", "MPCConfig", "MPCSolution", "MPCWeights", "Observation", "QPBounds",
-    "QPResult", "QPStatus", "StdMPC", "Tube", "TubeDNNConfig", "TubeDNNMPC", "TubeMPC",
-    "TubeMPCConfig", "build_condensed_qp", "build_tube", "controller_names", "lifted_matrices",
-    "make_controller", "make_tube_dnn", "make_tube_mpc", "register_controller", "solve_qp",
-    "controller_summary", "register_preset", "NMPC", "AcadosNMPC", "PreviewLQR", "PurePursuit",
-    "Stanley",
-    "PEERS",
+    "CONTROLLERS", "NMPC", "PEERS", "AcadosNMPC", "Command", "ConstraintSet", "Controller",
+    "Diagnostics", "Fallback", "LQRWeights", "MPCConfig", "MPCWeights", "Observation",
+    "PreviewLQR", "PurePursuit", "QPStatus", "Stanley", "StdMPC", "Tube", "TubeDNNConfig",
+    "TubeDNNMPC", "TubeMPC", "TubeMPCConfig", "controller_names", "controller_summary",
+    "make_controller", "register_controller", "register_preset",
 ]
 
 # the peers of the reproduce report

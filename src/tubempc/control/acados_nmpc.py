@@ -58,7 +58,14 @@ from typing import Any
 
 import numpy as np
 
-from tubempc.control.interface import Command, Diagnostics, Fallback, FromOptions, Observation
+from tubempc.control.interface import (
+    Command,
+    Diagnostics,
+    Fallback,
+    FromOptions,
+    NominalTimes,
+    Observation,
+)
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.mpc import YAW_RATE_SCALE, ConstraintSet
 from tubempc.control.nmpc import N_Z, SUBSTEPS, rk4_step
@@ -392,7 +399,7 @@ class _CSolver:
             self._capsule = None
 
 
-class AcadosNMPC:
+class AcadosNMPC(NominalTimes):
     """acados real-time iteration on `nmpc`'s nonlinear single-track model; one build per
     structure (cached on disk), speed, mu, curvature and weights its stage parameters."""
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tubempc.control.interface import Command, FromOptions, Observation
+from tubempc.control.interface import Command, FromOptions, NominalTimes, Observation
 from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.nominal import NominalSettings, TrackingState
 from tubempc.vehicle.params import VehicleParams, check_positive
@@ -128,7 +128,7 @@ class StanleyConfig(GeometricConfig):
         require(isinstance(self.feedforward, bool), "feedforward", "must be true or false")
 
 
-class _Geometric:
+class _Geometric(NominalTimes):
     """What both trackers share: a law of the local path with no memory."""
 
     name: str

@@ -2,32 +2,31 @@
 
 A controller is stateful over an episode (previous plan, filter states, nominal state), owns
 that state itself, and clears it with `reset()`. Per step: `step(Observation) -> Command`.
-`Controller` is the loop's whole contract: a class with `name`, `nominal`, `horizon`, `reset`
-and `step` runs in `simulate`, the metrics, `reproduce` and the sweeps (see
+`Controller` is the loop's whole contract: a class with `name`, `sample_time`, `preview_time`,
+`horizon`, `reset` and `step` runs in `simulate`, the metrics, `reproduce` and the sweeps (see
 `examples/own_controller.py`). Three optional capabilities, found by `isinstance`:
-`Preparable.prepare(v_lo, v_hi)` builds per-speed data before the first step, and
-`HasTube.tube_at(v_x)` exposes a tube controller's reachable sets (containment metrics, plots),
-and `MeasuredOn.measured_on()` names the plants its measured artefacts (W files, models) came
-from, so that the loop refuses to run it on another plant.
+`Preparable.prepare(v_lo, v_hi)` builds per-speed data before the first step,
+`HasTube` exposes a tube controller's reachable sets (the tube each step planned with, for the
+containment metrics and plots), and `MeasuredOn.measured_on()` names the plants its measured
+artefacts (W files, models) came from, so that the loop refuses to run it on another plant.
 """
 
 from __future__ import annotations
 
 import enum
 import functools
-import importlib
-import os
 import sys
 import types
 import typing
-from collections.abc import Callable, Mapping
-from dataclasses import Field, dataclass, fields, replace
+from collections.abc import Mapping
+from dataclasses import Field, dataclass, fields
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
 from tubempc.control.qp import QPStatus
-from tubempc.errors import InvalidInputError, plain
+from tubempc.errors import InvalidInputError
+from tubempc.registry import Entry, Registry
 from tubempc.vehicle.nominal import NominalSettings
 from tubempc.vehicle.params import VehicleParams
 
@@ -88,13 +87,21 @@ class Command:
 class Controller(Protocol):
     """The loop's whole contract with a controller.
 
-    `nominal.Ts` is the control period [s] and `nominal.t_pre` the preview time [s] at which
+    `sample_time` is the control period [s] and `preview_time` the preview time [s] at which
     the loop measures e_y and e_phi; `horizon` is how many samples of previewed curvature each
-    `Observation.rho` carries (one per control period from the preview point on).
+    `Observation.rho` carries (one per control period from the preview point on). Plain
+    attributes or read-only properties (`NominalTimes`).
     """
 
     name: str
-    nominal: NominalSettings
+
+    @property
+    def sample_time(self) -> float:
+        """T_s [s], the control period."""
+
+    @property
+    def preview_time(self) -> float:
+        """t_pre [s], where the loop measures e_y and e_phi ahead of the CG."""
 
     @property
     def horizon(self) -> int:
@@ -107,6 +114,22 @@ class Controller(Protocol):
         """One control step."""
 
 
+class NominalTimes:
+    """For a controller with `nominal` settings: the protocol's times are theirs."""
+
+    nominal: NominalSettings
+
+    @property
+    def sample_time(self) -> float:
+        """T_s [s] of the nominal settings."""
+        return self.nominal.Ts
+
+    @property
+    def preview_time(self) -> float:
+        """t_pre [s] of the nominal settings."""
+        return self.nominal.t_pre
+
+
 @runtime_checkable
 class Preparable(Protocol):
     """Optional: build what depends on the speed before the loop starts."""
@@ -117,15 +140,17 @@ class Preparable(Protocol):
 
 @runtime_checkable
 class HasTube(Protocol):
-    """Optional: a tube controller's reachable sets X~_i at a speed (`control.tube.Tube`), and
-    the vehicle parameters whose steering limits the tube tightens. A controller whose tube
-    depends on more than the speed also has `tube_for(obs) -> Tube`, the tube of that step
-    (the loop's containment metrics use it when present)."""
+    """Optional: a tube controller's reachable sets X~_i (`control.tube.Tube`), and the
+    vehicle parameters whose steering limits the tube tightens."""
 
     params: VehicleParams
 
     def tube_at(self, v_x: float) -> Tube:
-        """The tube used at `v_x` [m/s]."""
+        """The tube of the global box at `v_x` [m/s] (the reference for the shares)."""
+
+    def tube_for(self, obs: Observation) -> Tube:
+        """The tube the step at `obs` plans with (after that step: the loop's containment
+        metrics)."""
 
 
 @runtime_checkable
@@ -220,40 +245,23 @@ def _describe(hint: object) -> str:
     return words.get(hint, f"of type {getattr(hint, '__name__', None) or hint}")
 
 
-ControllerFactory = Callable[..., Controller]
+CONTROLLER_MEMBERS = ("name", "sample_time", "preview_time", "horizon", "reset",
+                      "step")  # `Controller`: what a user's module:factory must return
+CONTROLLERS: Registry[Controller] = Registry("controller", CONTROLLER_MEMBERS)
+"""The controllers and presets by name (`tubempc.registry.Registry`; `tubempc controllers`)."""
 
-
-@dataclass(frozen=True)
-class ControllerEntry:
-    """A registered controller: its factory, one line about it, and for a preset the base
-    controller and options it fixes (a variant is a preset, not a flag inside `step`)."""
-
-    factory: ControllerFactory
-    summary: str = ""
-    base: str | None = None  # a preset: the registered controller it configures
-    options: tuple[tuple[str, object], ...] = ()  # ... and the options it fixes
-
-
-_REGISTRY: dict[str, ControllerEntry] = {}
-
-
-def register_controller(name: str, factory: ControllerFactory, summary: str = "") -> None:
-    """Make `make_controller(name, **options)` call `factory(**options)`."""
-    if not isinstance(name, str) or not name or ":" in name:
-        raise InvalidInputError(f"controller: name must be a non-empty string without ':', "
-                                f"got {name!r}")
-    if not callable(factory):
-        raise InvalidInputError(f"controller: factory for {name!r} must be callable, "
-                                f"got {factory!r}")
-    if name in _REGISTRY:
-        raise InvalidInputError(f"controller: {name!r} is already registered")
-    _REGISTRY[name] = ControllerEntry(factory, summary)
+# The registry's methods under the names the package and its users call them by.
+register_controller = CONTROLLERS.register
+make_controller = CONTROLLERS.make
+controller_names = CONTROLLERS.names
+controller_summary = CONTROLLERS.summary
+base_controller = CONTROLLERS.base  # the registered controller a preset configures
 
 
 def register_preset(name: str, base: str, summary: str, **options: object) -> None:
     """Register `name` as the registered controller `base` with `options` fixed; options given
     to `make_controller(name, ...)` are added (a fixed one may not be given again)."""
-    if base not in _REGISTRY or _REGISTRY[base].base is not None:
+    if base not in CONTROLLERS or CONTROLLERS.entry(base).base is not None:
         raise InvalidInputError(f"controller: preset {name!r} needs a registered base "
                                 f"controller, got {base!r}")
 
@@ -262,97 +270,8 @@ def register_preset(name: str, base: str, summary: str, **options: object) -> No
         if clash:
             raise InvalidInputError(f"{clash[0]}: fixed by the preset {name!r} "
                                     f"(use {base!r} to set it)")
-        return _named(_REGISTRY[base].factory(**options, **more), name)
+        controller = CONTROLLERS.make(base, **options, **more)
+        controller.name = name  # logs and metrics report the preset
+        return controller
 
-    register_controller(name, factory, summary)
-    _REGISTRY[name] = replace(_REGISTRY[name], base=base, options=tuple(options.items()))
-
-
-def _named(controller: Controller, name: str) -> Controller:
-    """`controller` reporting `name` in logs and metrics."""
-    controller.name = name
-    return controller
-
-
-def make_controller(name: str, **options: object) -> Controller:
-    """A new controller registered as `name`, or made by the factory `module:function` (a
-    user's controller, imported on demand), built with `options` (NumPy numbers among them
-    become Python ones)."""
-    if not isinstance(name, str):
-        raise InvalidInputError(f"controller: must be a name (str), got {name!r}")
-    options = {key: plain(value) for key, value in options.items()}
-    if ":" in name:
-        return call_factory(name, "controller", CONTROLLER_MEMBERS, **options)
-    if name not in _REGISTRY:
-        raise InvalidInputError(f"controller: unknown {name!r}; known: "
-                                f"{', '.join(sorted(_REGISTRY))} (or module:factory)")
-    return _REGISTRY[name].factory(**options)
-
-
-def load_factory(spec: str, what: str) -> Callable[..., Any]:
-    """The callable `function` of `module` named by "module:function" (a user's controller or
-    plant), the current directory first on the import path (as uvicorn and gunicorn do); an
-    unimportable module or a missing or non-callable attribute is refused by name."""
-    module, _, attribute = spec.partition(":")
-    if not module or not attribute:
-        raise InvalidInputError(f"{what}: {spec!r} is not of the form module:factory")
-    if os.getcwd() not in sys.path:
-        sys.path.insert(0, os.getcwd())
-    try:
-        imported = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        raise InvalidInputError(f"{what}: cannot import {module!r} ({exc})") from None
-    except Exception as exc:  # the user's module raised (SyntaxError included): their line
-        first = (str(exc).strip().splitlines() or [""])[0]
-        raise InvalidInputError(f"{what}: importing module {module!r} failed: "
-                                f"{type(exc).__name__}: {first} (-v shows the traceback)"
-                                ) from exc
-    try:
-        factory = getattr(imported, attribute)
-    except AttributeError:
-        raise InvalidInputError(f"{what}: module {module!r} has no {attribute!r}") from None
-    if not callable(factory):
-        raise InvalidInputError(f"{what}: {spec!r} is not callable")
-    return factory
-
-
-CONTROLLER_MEMBERS = ("name", "nominal", "horizon", "reset", "step")  # `Controller`
-
-
-def call_factory(spec: str, what: str, members: tuple[str, ...], *args: object,
-                 **options: object) -> Any:
-    """The object a user's "module:function" `spec` makes from the arguments; a factory
-    that does not take them (TypeError) or returns something without the protocol's
-    `members` is refused naming `spec`."""
-    factory = load_factory(spec, what)
-    try:
-        made = factory(*args, **options)
-    except TypeError as exc:
-        raise InvalidInputError(f"{what}: {spec!r} cannot be called with "
-                                f"{sorted(options) or 'these arguments'} ({exc})") from None
-    missing = [m for m in members if not hasattr(made, m)]
-    if missing:
-        raise InvalidInputError(f"{what}: {spec!r} returned a {type(made).__name__}, not a "
-                                f"{what} (it has no {', '.join(missing)})")
-    return made
-
-
-def base_controller(name: str) -> str:
-    """The registered controller a preset fixes options of; `name` itself otherwise (also for
-    a name that is not registered)."""
-    entry = _REGISTRY.get(name)
-    return name if entry is None or entry.base is None else entry.base
-
-
-def controller_names() -> list[str]:
-    """Names of the registered controllers and presets."""
-    return sorted(_REGISTRY)
-
-
-def controller_summary(name: str) -> str:
-    """One line about a registered controller; a preset says what it fixes."""
-    entry = _REGISTRY[name]
-    if entry.base is None:
-        return entry.summary
-    fixed = ", ".join(f"{k}={v!r}" for k, v in entry.options)
-    return f"{entry.summary} (preset: {entry.base} with {fixed})"
+    CONTROLLERS.register(name, Entry(factory, summary, base, tuple(options.items())))

@@ -11,7 +11,14 @@ import numpy as np
 
 from tubempc.control.condensed import CondensedQP, MPCSolution, build_condensed_qp
 from tubempc.control.constraint_rows import QPBounds
-from tubempc.control.interface import Command, Diagnostics, Fallback, FromOptions, Observation
+from tubempc.control.interface import (
+    Command,
+    Diagnostics,
+    Fallback,
+    FromOptions,
+    NominalTimes,
+    Observation,
+)
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.qp import SOLVERS, QPStatus
 from tubempc.errors import InvalidInputError, require
@@ -92,7 +99,7 @@ class SpeedPoint:
     tube: Tube | None = None
 
 
-class CondensedMPC:
+class CondensedMPC(NominalTimes):
     """Shared machinery of the condensed-QP controllers: QP cache per speed, bounds, fallbacks."""
 
     name = "condensed"

@@ -29,7 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from tubempc.control.interface import Command, Diagnostics, Fallback, FromOptions, Observation
+from tubempc.control.interface import (
+    Command,
+    Diagnostics,
+    Fallback,
+    FromOptions,
+    NominalTimes,
+    Observation,
+)
 from tubempc.control.lifting import MPCWeights
 from tubempc.control.mpc import YAW_RATE_SCALE, ConstraintSet
 from tubempc.control.qp import QPStatus
@@ -119,7 +126,7 @@ def axle_lateral_force(ca: Any, alpha: Any, K: float, D: Any, C: float, E: float
     return -D * ca.sin(C * ca.atan(Ba - E * (Ba - ca.atan(Ba))))
 
 
-class NMPC:
+class NMPC(NominalTimes):
     """IPOPT on the nonlinear single-track model; one NLP built per controller, speed, mu,
     curvature and initial state being its parameters."""
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from tubempc.control.interface import Command, FromOptions, Observation
+from tubempc.control.interface import Command, FromOptions, NominalTimes, Observation
 from tubempc.control.lifting import MPCWeights
 from tubempc.errors import InvalidInputError, NumericalError, require
 from tubempc.vehicle.nominal import N_X, NominalSettings
@@ -91,7 +91,7 @@ def preview_gain(A: np.ndarray, B: np.ndarray, E: np.ndarray, weights: MPCWeight
     return K
 
 
-class PreviewLQR:
+class PreviewLQR(NominalTimes):
     """Gain-scheduled preview LQR on the nominal model (no constraints, no optimiser)."""
 
     name = "preview-lqr"

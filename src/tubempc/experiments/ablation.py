@@ -12,7 +12,11 @@ choice is made on the tuning scenarios with rules fixed in this file before any 
 the alpha ingredient takes the alpha with the best tuning score, and the best combination grows
 greedily from the paper's controller. The table is then run on the two evaluation scenarios and
 the two off-centre ones, all on the reproduction's plant (`Inputs.plant`). Every artefact is a
-cached stage of `reproduce`.
+cached stage (`stages.Stage`) in the reproduction's stage folder, run by the ablation's own
+`stages.StageRunner` the first time a variant needs it: those of fixed name are declared in
+`ablation_stages`, the closed loops and the re-estimated W_err per variant in `sim_stage` and
+`relabel_stage`. `run_ablation` returns the table, its notes and that run (`AblationResult`);
+`ablation_markdown` is its section of report.md.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import math
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypedDict
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,13 +35,15 @@ from tubempc.control.bound import save_bound
 from tubempc.control.interface import Controller
 from tubempc.control.tube_mpc import FIT_SHARE
 from tubempc.experiments.config import ReproduceConfig
-from tubempc.experiments.stages import cached_stage, file_hash, stage_key
+from tubempc.experiments.stages import Stage, StageRun, StageRunner, file_hash
+from tubempc.experiments.tables import COMPONENTS, PAPER_REDUCTION_PCT, cell
 from tubempc.learning.config import TrainingConfig
 from tubempc.sim.plants import DEFAULT_PLANT
 from tubempc.sim.scenarios import (
     EVALUATION_SCENARIOS,
     MATCHED_SCENARIOS,
     OFF_CENTRE_SCENARIOS,
+    get_scenario,
     scenarios,
 )
 from tubempc.training.collect import PlantSpec
@@ -170,19 +176,11 @@ def greedy_combination(start: Variant, ingredients: Iterable[str],
     return best, path
 
 
-class _RunCache(TypedDict, total=False):
-    """`Inputs.cache`: what one ablation run remembers."""
-
-    paths: dict[tuple[object, ...], Path]  # `_once`: a stage's artefact by its key
-    models: dict[tuple[bool, bool], tuple[Path, Path]]  # `model_and_data` by its arguments
-    rounds: dict[str, list[Path]]  # the DAgger rounds' collections per model tag
-    seconds: dict[str, float]  # time spent per kind of stage
-    cached: set[str]  # the stages reused from an earlier run
-
-
 @dataclass(frozen=True)
 class Inputs:
-    """What the ablation starts from: the reproduction's artefacts and settings."""
+    """What the ablation starts from: the reproduction's artefacts and settings; the context
+    of the ablation's stages (`stages.StageContext`), with the runner of this ablation run and
+    the artefacts it has so far by stage name."""
 
     stages: Path
     code: str
@@ -192,7 +190,15 @@ class Inputs:
     w_phys_path: Path
     plant: PlantSpec = PlantSpec()  # the plant of every closed loop and collection
     force: bool = False  # redo every stage
-    cache: _RunCache = field(default_factory=_RunCache, compare=False)  # memo of this run
+    runner: StageRunner = field(default_factory=lambda: StageRunner(announce=False),
+                                compare=False)  # runs each stage once in this run
+    artefacts: dict[str, Path] = field(default_factory=dict, compare=False)
+    relabelled: dict[tuple[bool, bool, float], Path] = field(default_factory=dict,
+                                                             compare=False)  # its memo
+
+    @property
+    def folder(self) -> Path:
+        return self.stages
 
 
 def _nominal(rigid_body: bool) -> NominalSettings:
@@ -204,105 +210,145 @@ def _retrain_config(inputs: Inputs) -> TrainingConfig:
     return replace(inputs.config.train, epochs=a.retrain_epochs, patience=a.patience)
 
 
-def _train_stage(inputs: Inputs, name: str, data_path: Path, rigid_body: bool,
-                 alpha: float) -> Path:
-    from tubempc.learning.model_file import save_model
-    from tubempc.training.dataset import load_dataset
-    from tubempc.training.pipeline import train_model
+def _tag(rigid_body: bool) -> str:
+    return "rb" if rigid_body else "paper"
 
-    nominal, cfg = _nominal(rigid_body), _retrain_config(inputs)
-    ctrl = inputs.config.controllers
 
-    def train(tmp: str) -> None:
-        ds = load_dataset(data_path, nominal, VehicleParams())
-        model, _ = train_model(ds, cfg, nominal, alpha=alpha, statistic=ctrl.statistic,
-                               progress=False)
+def ablation_stages(config: ReproduceConfig) -> list[Stage[Inputs]]:
+    """The ablation's stages of fixed name, each run when a variant first needs it
+    (`_artefact`): the rigid-body collection, W_phys and model, the DAgger rounds of both
+    models (collection with the previous round's model in the loop, then retraining on the
+    union), and the DAgger measurement. The closed loops (`sim_stage`) and the W_err
+    re-estimated per alpha (`relabel_stage`) are declared per variant."""
+    rounds = range(1, config.ablation.dagger_rounds + 1)
+    return [
+        Stage("ablation-collect-rb", ".npz", _collect_rb_key, _collect_rb, kind="collect"),
+        Stage("ablation-bound-rb", ".json", _bound_rb_key, _bound_rb, kind="bound"),
+        _train_stage("ablation-train-rb", lambda i: base_data(i, True), True),
+        *(s for rb in (False, True) for r in rounds for s in _dagger_round(rb, r)),
+        Stage("ablation-dagger-measure", ".npz", _measure_key, _measure, kind="collect"),
+        Stage("ablation-dagger-errors", ".json", _errors_key, _errors, kind="dagger-errors"),
+    ]
+
+
+def _artefact(inputs: Inputs, name: str) -> Path:
+    """The artefact of the ablation's stage `name` (`ablation_stages`), run the first time it
+    is asked for."""
+    if name not in inputs.artefacts:
+        (stage,) = (s for s in ablation_stages(inputs.config) if s.name == name)
+        inputs.runner.run(stage, inputs)
+    return inputs.artefacts[name]
+
+
+def _collect_rb_key(i: Inputs) -> tuple[object, ...]:
+    d = i.config.data
+    return ("ablation-collect-rb", d.episodes, d.seed, i.code)
+
+
+def _collect_rb(i: Inputs, tmp: str) -> None:
+    from tubempc.training.dataset import collect_dataset, save_dataset
+
+    d = i.config.data
+    save_dataset(collect_dataset(n_episodes=d.episodes, seed=d.seed, workers=d.workers,
+                                 nominal=_nominal(True), progress=False, plant=i.plant), tmp)
+
+
+def _bound_rb_key(i: Inputs) -> tuple[object, ...]:
+    d = i.config.data
+    return ("ablation-bound-rb", d.w_phys_episodes, d.w_phys_seed, i.code)
+
+
+def _bound_rb(i: Inputs, tmp: str) -> None:
+    from tubempc.training.collect import Envelope, measure_w_phys
+
+    d = i.config.data
+    save_bound(measure_w_phys(Envelope(), d.w_phys_episodes, d.w_phys_seed, d.workers,
+                              nominal=_nominal(True), progress=False, plant=i.plant), tmp)
+
+
+def _train_stage(name: str, data: Callable[[Inputs], Path], rigid_body: bool
+                 ) -> Stage[Inputs]:
+    """A model retrained (`_retrain_config`) on the collection `data` gives."""
+    def key(i: Inputs) -> tuple[object, ...]:
+        ctrl = i.config.controllers
+        return (name, asdict(_retrain_config(i)), ctrl.alpha, ctrl.statistic,
+                file_hash(data(i)), i.code)
+
+    def train(i: Inputs, tmp: str) -> None:
+        from tubempc.learning.model_file import save_model
+        from tubempc.training.dataset import load_dataset
+        from tubempc.training.pipeline import train_model
+
+        nominal, ctrl = _nominal(rigid_body), i.config.controllers
+        ds = load_dataset(data(i), nominal, VehicleParams())
+        model, _ = train_model(ds, _retrain_config(i), nominal, alpha=ctrl.alpha,
+                               statistic=ctrl.statistic, progress=False)
         save_model(tmp, model)
 
-    path, seconds, cached = cached_stage(inputs.stages, name, stage_key(name, asdict(cfg), alpha,
-                                                        ctrl.statistic, file_hash(data_path),
-                                                        inputs.code),
-                              ".safetensors", train, inputs.force)
-    _note(inputs, "train", seconds, cached)
-    return path
+    return Stage(name, ".safetensors", key, train, kind="train")
 
 
-def _once(inputs: Inputs, key: tuple[object, ...], compute: Callable[[], Path]) -> Path:
-    """`compute()` the first time `key` is asked for in this run (so `force` redoes a stage
-    once, not at every use)."""
-    memo = inputs.cache.setdefault("paths", {})
-    if key not in memo:
-        memo[key] = compute()
-    return memo[key]
+def _dagger_round(rigid_body: bool, r: int) -> tuple[Stage[Inputs], Stage[Inputs]]:
+    """DAgger round `r` of a model variant: its collection, then its model."""
+    collection = f"ablation-dagger-{_tag(rigid_body)}-{r}"
+
+    def data(i: Inputs) -> Path:
+        return _artefact(i, collection)
+
+    return (_dagger_stage(rigid_body, r),
+            _train_stage(f"ablation-train-dagger-{_tag(rigid_body)}-{r}", data, rigid_body))
 
 
-def _note(inputs: Inputs, stage: str, seconds: float, cached: bool) -> None:
-    spent = inputs.cache.setdefault("seconds", {})
-    spent[stage] = spent.get(stage, 0.0) + seconds
-    if cached:
-        inputs.cache.setdefault("cached", set()).add(f"ablation-{stage}")
+def _dagger_stage(rigid_body: bool, r: int) -> Stage[Inputs]:
+    """DAgger round `r` of a model variant: the previous round's collection (round 1: the
+    variant's base collection) aggregated with episodes run with the previous round's model in
+    the loop (round r draws its episodes from the data seed + r)."""
+    name, tag = f"ablation-dagger-{_tag(rigid_body)}-{r}", _tag(rigid_body)
+
+    def data(i: Inputs) -> Path:
+        return (base_data(i, rigid_body) if r == 1
+                else _artefact(i, f"ablation-dagger-{tag}-{r - 1}"))
+
+    def model(i: Inputs) -> Path:
+        return (_base_model(i, rigid_body) if r == 1
+                else _artefact(i, f"ablation-train-dagger-{tag}-{r - 1}"))
+
+    def key(i: Inputs) -> tuple[object, ...]:
+        a, d = i.config.ablation, i.config.data
+        return (name, a.dagger_episodes, d.seed + r, asdict(i.config.controllers),
+                file_hash(data(i)), file_hash(model(i)), i.code)
+
+    def collect(i: Inputs, tmp: str) -> None:
+        from tubempc.training.dataset import aggregate, load_dataset, save_dataset
+
+        a, d, nominal = i.config.ablation, i.config.data, _nominal(rigid_body)
+        ds = load_dataset(data(i), nominal, VehicleParams())
+        save_dataset(aggregate(ds, model(i), a.dagger_episodes, d.seed + r, d.workers,
+                               nominal=nominal, options=_tube_options(i), progress=False,
+                               plant=i.plant), tmp)
+
+    return Stage(name, ".npz", key, collect, kind="collect")
 
 
 def base_data(inputs: Inputs, rigid_body: bool) -> Path:
     """The collection a model variant starts from: the main one, or the same episodes with
     the rigid-body Std MPC in the loop (its nominal model defines the residual targets)."""
-    if not rigid_body:
-        return inputs.dataset_path
-    return _once(inputs, ("data-rb",), lambda: _collect_rb(inputs))
+    return _artefact(inputs, "ablation-collect-rb") if rigid_body else inputs.dataset_path
 
 
-def _collect_rb(inputs: Inputs) -> Path:
-    from tubempc.training.dataset import collect_dataset, save_dataset
-
-    d = inputs.config.data
-    path, seconds, cached = cached_stage(
-        inputs.stages, "ablation-collect-rb", stage_key("ablation-collect-rb", d.episodes, d.seed,
-                                                   inputs.code), ".npz",
-        lambda tmp: save_dataset(collect_dataset(n_episodes=d.episodes, seed=d.seed,
-                                                 workers=d.workers, nominal=_nominal(True),
-                                                 progress=False, plant=inputs.plant), tmp),
-        inputs.force)
-    _note(inputs, "collect", seconds, cached)
-    return path
+def _base_model(inputs: Inputs, rigid_body: bool) -> Path:
+    return _artefact(inputs, "ablation-train-rb") if rigid_body else inputs.model_path
 
 
 def model_and_data(inputs: Inputs, rigid_body: bool, dagger: bool) -> tuple[Path, Path]:
     """(model file, its training data) of a model variant; DAgger rounds chain on the model
-    of the previous round (round r draws its episodes from the data seed + r)."""
-    from tubempc.training.dataset import aggregate, load_dataset, save_dataset
-
-    memo = inputs.cache.setdefault("models", {})
-    if (rigid_body, dagger) in memo:
-        return memo[(rigid_body, dagger)]
-    alpha = inputs.config.controllers.alpha
-    data = base_data(inputs, rigid_body)
-    if not dagger:
-        model = (inputs.model_path if not rigid_body else
-                 _train_stage(inputs, "ablation-train-rb", data, True, alpha))
-    else:
-        a, d = inputs.config.ablation, inputs.config.data
-        model, _ = model_and_data(inputs, rigid_body, False)
-        nominal = _nominal(rigid_body)
-        tag = "rb" if rigid_body else "paper"
-        for r in range(1, a.dagger_rounds + 1):
-            def collect(tmp: str, data: Path = data, model: Path = model, r: int = r) -> None:
-                ds = load_dataset(data, nominal, VehicleParams())
-                save_dataset(aggregate(ds, model, a.dagger_episodes, d.seed + r, d.workers,
-                                       nominal=nominal, options=_tube_options(inputs),
-                                       progress=False, plant=inputs.plant), tmp)
-
-            name = f"ablation-dagger-{tag}-{r}"
-            data, seconds, cached = cached_stage(inputs.stages, name,
-                                      stage_key(name, a.dagger_episodes, d.seed + r,
-                                           asdict(inputs.config.controllers), file_hash(data),
-                                           file_hash(model), inputs.code),
-                                      ".npz", collect, inputs.force)
-            _note(inputs, "collect", seconds, cached)
-            model = _train_stage(inputs, f"ablation-train-dagger-{tag}-{r}", data, rigid_body,
-                                 alpha)
-            inputs.cache.setdefault("rounds", {}).setdefault(tag, []).append(data)
-    memo[(rigid_body, dagger)] = (model, data)
-    return model, data
+    of the previous round (`_dagger_stage`)."""
+    rounds = inputs.config.ablation.dagger_rounds
+    if not dagger or rounds == 0:
+        return _base_model(inputs, rigid_body), base_data(inputs, rigid_body)
+    tag = _tag(rigid_body)
+    return (_artefact(inputs, f"ablation-train-dagger-{tag}-{rounds}"),
+            _artefact(inputs, f"ablation-dagger-{tag}-{rounds}"))
 
 
 def _tube_options(inputs: Inputs) -> dict[str, object]:
@@ -312,56 +358,42 @@ def _tube_options(inputs: Inputs) -> dict[str, object]:
 
 def relabelled_model(inputs: Inputs, rigid_body: bool, dagger: bool, alpha: float) -> Path:
     """The model variant's file with W_err re-estimated for `alpha` (same weights)."""
-    model_path, data_path = model_and_data(inputs, rigid_body, dagger)
+    model_path, _ = model_and_data(inputs, rigid_body, dagger)
     if math.isclose(alpha, inputs.config.controllers.alpha):
         return model_path
-    return _once(inputs, ("alpha", rigid_body, dagger, alpha),
-                 lambda: _relabel(inputs, model_path, data_path, rigid_body, alpha))
+    memo = (rigid_body, dagger, alpha)
+    if memo not in inputs.relabelled:
+        inputs.relabelled[memo] = inputs.runner.run(relabel_stage(rigid_body, dagger, alpha),
+                                                    inputs)
+    return inputs.relabelled[memo]
 
 
-def _relabel(inputs: Inputs, model_path: Path, data_path: Path, rigid_body: bool,
-             alpha: float) -> Path:
-    from tubempc.learning.model_file import load_model, save_model
-    from tubempc.training.dataset import load_dataset
-    from tubempc.training.pipeline import assess_model
+def relabel_stage(rigid_body: bool, dagger: bool, alpha: float) -> Stage[Inputs]:
+    """The model variant's W_err re-estimated for `alpha` on its training data."""
+    def key(i: Inputs) -> tuple[object, ...]:
+        model_path, data_path = model_and_data(i, rigid_body, dagger)
+        return ("ablation-alpha", alpha, file_hash(model_path), file_hash(data_path),
+                i.config.controllers.statistic, i.code)
 
-    nominal, params = _nominal(rigid_body), VehicleParams()
+    def relabel(i: Inputs, tmp: str) -> None:
+        from tubempc.learning.model_file import load_model, save_model
+        from tubempc.training.dataset import load_dataset
+        from tubempc.training.pipeline import assess_model
 
-    def relabel(tmp: str) -> None:
+        nominal, params = _nominal(rigid_body), VehicleParams()
+        model_path, data_path = model_and_data(i, rigid_body, dagger)
         model, _ = assess_model(load_model(model_path, nominal, params),
                                 load_dataset(data_path, nominal, params), nominal, params,
-                                alpha=alpha, statistic=inputs.config.controllers.statistic)
+                                alpha=alpha, statistic=i.config.controllers.statistic)
         save_model(tmp, model)
 
-    path, seconds, cached = cached_stage(inputs.stages, "ablation-alpha",
-                              stage_key("ablation-alpha", alpha, file_hash(model_path),
-                                   file_hash(data_path), inputs.config.controllers.statistic,
-                                   inputs.code), ".safetensors", relabel, inputs.force)
-    _note(inputs, "relabel", seconds, cached)
-    return path
+    return Stage("ablation-alpha", ".safetensors", key, relabel, kind="relabel")
 
 
 def w_phys_file(inputs: Inputs, rigid_body: bool) -> Path:
     """W_phys of the nominal model: the main one, or measured again under the rigid-body
     kinematics (same episodes and seed)."""
-    if not rigid_body:
-        return inputs.w_phys_path
-    return _once(inputs, ("w_phys-rb",), lambda: _w_phys_rb(inputs))
-
-
-def _w_phys_rb(inputs: Inputs) -> Path:
-    from tubempc.training.collect import Envelope, measure_w_phys
-
-    d = inputs.config.data
-    path, seconds, cached = cached_stage(
-        inputs.stages, "ablation-bound-rb",
-        stage_key("ablation-bound-rb", d.w_phys_episodes, d.w_phys_seed, inputs.code), ".json",
-        lambda tmp: save_bound(measure_w_phys(Envelope(), d.w_phys_episodes, d.w_phys_seed,
-                                              d.workers, nominal=_nominal(True),
-                                              progress=False, plant=inputs.plant), tmp),
-        inputs.force)
-    _note(inputs, "bound", seconds, cached)
-    return path
+    return _artefact(inputs, "ablation-bound-rb") if rigid_body else inputs.w_phys_path
 
 
 def controller_for(inputs: Inputs, v: Variant) -> Controller:
@@ -393,59 +425,74 @@ def metrics_of(inputs: Inputs, v: Variant, scenario_ids: Iterable[str]
                ) -> dict[str, dict[str, object]]:
     """Closed-loop metrics of `v` per scenario (one cached stage per variant and scenario; the
     runs are sequential in this process, so their step times are comparable)."""
-    from tubempc.sim.closed_loop import simulate
-    from tubempc.sim.scenarios import get_scenario
+    return {sid: json.loads(inputs.runner.run(sim_stage(v, sid), inputs).read_text())
+            for sid in scenario_ids}
 
-    out: dict[str, dict[str, object]] = {}
-    for sid in scenario_ids:
-        def run(tmp: str, sid: str = sid) -> None:
-            result = simulate(controller_for(inputs, v), get_scenario(sid),
-                              plant=inputs.plant.make())
-            Path(tmp).write_text(json.dumps(dict(result.metrics, variant=v.name)))
 
+def sim_stage(v: Variant, sid: str) -> Stage[Inputs]:
+    """Variant `v`'s closed loop on scenario `sid`: its metrics, named by the variant."""
+    name = f"ablation-sim-{v.name}-{sid}"
+
+    def key(i: Inputs) -> tuple[object, ...]:
+        alpha = i.config.controllers.alpha if v.alpha is None else v.alpha
         files = [] if v.controller == "std" else [
-            file_hash(w_phys_file(inputs, v.rigid_body)) if v.controller == "tube" else
-            file_hash(relabelled_model(inputs, v.rigid_body, v.dagger,
-                                        inputs.config.controllers.alpha if v.alpha is None
-                                        else v.alpha))]
-        name = f"ablation-sim-{v.name}-{sid}"
-        path, seconds, cached = cached_stage(inputs.stages, name,
-                                       stage_key(name, asdict(v),
-                                                 asdict(inputs.config.controllers), files,
-                                                 inputs.code), ".json", run, inputs.force)
-        _note(inputs, "simulate", seconds, cached)
-        out[sid] = json.loads(path.read_text())
-    return out
+            file_hash(w_phys_file(i, v.rigid_body)) if v.controller == "tube" else
+            file_hash(relabelled_model(i, v.rigid_body, v.dagger, alpha))]
+        return (name, asdict(v), asdict(i.config.controllers), files, i.code)
+
+    def run(i: Inputs, tmp: str) -> None:
+        from tubempc.sim.closed_loop import simulate
+
+        result = simulate(controller_for(i, v), get_scenario(sid), plant=i.plant.make())
+        Path(tmp).write_text(json.dumps(dict(result.metrics.record(), variant=v.name)))
+
+    return Stage(name, ".json", key, run, kind="simulate")
 
 
 def dagger_errors(inputs: Inputs) -> dict[str, object]:
     """One-step residual RMSE per component on the states the controllers visit: the paper
     model on the first round's data (its own states), and the paper model and the final
     DAgger model on a fresh collection with the final DAgger model in the loop."""
+    return json.loads(_artefact(inputs, "ablation-dagger-errors").read_text())
+
+
+def _measure_seed(i: Inputs) -> int:
+    return i.config.data.seed + i.config.ablation.dagger_rounds + 1
+
+
+def _measure_key(i: Inputs) -> tuple[object, ...]:
+    final, _ = model_and_data(i, False, True)
+    return ("ablation-dagger-measure", i.config.ablation.dagger_episodes, _measure_seed(i),
+            asdict(i.config.controllers), file_hash(final), i.code)
+
+
+def _measure(i: Inputs, tmp: str) -> None:
+    """A fresh collection with the final DAgger model in the loop."""
     from tubempc.training.dataset import collect_dataset, save_dataset
 
-    a, d = inputs.config.ablation, inputs.config.data
-    final, _ = model_and_data(inputs, False, True)
-    seed = d.seed + a.dagger_rounds + 1
-    name = "ablation-dagger-measure"
-    path, seconds, cached = cached_stage(
-        inputs.stages, name, stage_key(name, a.dagger_episodes, seed,
-                                  asdict(inputs.config.controllers), file_hash(final),
-                                  inputs.code),
-        ".npz", lambda tmp: save_dataset(collect_dataset(
-            n_episodes=a.dagger_episodes, seed=seed, workers=d.workers, controller="tube-dnn",
-            options={**_tube_options(inputs), "model_file": str(final)},
-            progress=False, plant=inputs.plant), tmp), inputs.force)
-    _note(inputs, "collect", seconds, cached)
-    first_round = inputs.cache["rounds"]["paper"][0]
-    name = "ablation-dagger-errors"
-    key = stage_key(name, file_hash(path), file_hash(final), file_hash(inputs.model_path),
-                    file_hash(first_round), file_hash(inputs.dataset_path), inputs.code)
-    errors, seconds, cached = cached_stage(
-        inputs.stages, name, key, ".json", lambda tmp: Path(tmp).write_text(json.dumps(
-            _dagger_rmse(inputs, path, final, first_round))), inputs.force)
-    _note(inputs, "dagger-errors", seconds, cached)
-    return json.loads(errors.read_text())
+    final, _ = model_and_data(i, False, True)
+    save_dataset(collect_dataset(
+        n_episodes=i.config.ablation.dagger_episodes, seed=_measure_seed(i),
+        workers=i.config.data.workers, controller="tube-dnn",
+        options={**_tube_options(i), "model_file": str(final)}, progress=False,
+        plant=i.plant), tmp)
+
+
+def _errors_inputs(i: Inputs) -> tuple[Path, Path, Path]:
+    """(fresh collection, final DAgger model, round 1's collection) of `dagger_errors`."""
+    final, _ = model_and_data(i, False, True)
+    return (_artefact(i, "ablation-dagger-measure"), final,
+            _artefact(i, "ablation-dagger-paper-1"))
+
+
+def _errors_key(i: Inputs) -> tuple[object, ...]:
+    fresh, final, first_round = _errors_inputs(i)
+    return ("ablation-dagger-errors", file_hash(fresh), file_hash(final),
+            file_hash(i.model_path), file_hash(first_round), file_hash(i.dataset_path), i.code)
+
+
+def _errors(i: Inputs, tmp: str) -> None:
+    Path(tmp).write_text(json.dumps(_dagger_rmse(i, *_errors_inputs(i))))
 
 
 def _dagger_rmse(inputs: Inputs, fresh_path: Path, final: Path, first_round: Path
@@ -474,9 +521,23 @@ def _dagger_rmse(inputs: Inputs, fresh_path: Path, final: Path, first_round: Pat
             "rows": {"round1": int(round1_rows.sum()), "fresh": len(fresh.w)}}
 
 
-def run_ablation(inputs: Inputs) -> dict[str, object]:
+@dataclass(frozen=True)
+class AblationResult:
+    """The ablation: its table (variant -> scenario -> metrics), the notes the report reads
+    and what its stages did (seconds per kind of stage, the kinds reused)."""
+
+    table: dict[str, dict[str, dict[str, object]]]
+    notes: dict[str, Any]
+    run: StageRun
+
+    def record(self) -> dict[str, object]:
+        """results.json's `ablation` and `ablation_notes`."""
+        return {"ablation": self.table, "ablation_notes": self.notes}
+
+
+def run_ablation(inputs: Inputs) -> AblationResult:
     """Choose on the tuning scenarios, then measure the table; the `ablation` entry of
-    results.json and what the report needs (`notes`)."""
+    results.json, what the report needs (`notes`) and the run of its stages."""
     a = inputs.config.ablation
     tuning = [s.id for s in scenarios(tuning=True, friction=False)][:a.tuning_scenarios]
     scores: dict[str, Score] = {}
@@ -524,11 +585,12 @@ def run_ablation(inputs: Inputs) -> dict[str, object]:
         "dagger_errors": dagger_errors(inputs),
         "jacobian_check": (plant_jacobian_check(inputs.model_path, inputs.dataset_path)
                            if inputs.plant == PlantSpec(DEFAULT_PLANT) else None),
-        "stage_seconds": dict(inputs.cache.get("seconds", {})),
-        "cached_stages": sorted(inputs.cache.get("cached", set())),
     }
+    run = inputs.runner.record()
+    notes["stage_seconds"] = dict(run.seconds)
+    notes["cached_stages"] = sorted(run.prefixed("ablation-").cached)
     notes["verdict"] = verdict(table, best.name, notes["tube_reference"])
-    return {"ablation": table, "ablation_notes": notes}
+    return AblationResult(table, notes, run)
 
 
 def reduction_pct(table: dict[str, dict[str, dict[str, Any]]], row: str, tube: str,
@@ -543,8 +605,6 @@ def verdict(table: dict[str, dict[str, dict[str, Any]]], best: str,
     """The issue's bar for the best variant, and whether it wins across the table against the
     paper's controller (lower RMSE e_y at the preview point and at the CG on every condition,
     step p99 under the bar everywhere), which alone would make it the default."""
-    from tubempc.experiments.report import PAPER_REDUCTION_PCT
-
     tube = tube_reference[best]
     b, p, t = table[best], table["tube-dnn-paper"], table[tube]
     bar = {sid: {"reduction_pct": reduction_pct(table, best, tube, sid),
@@ -635,3 +695,101 @@ def plant_jacobian_check(model_path: Path, dataset_path: Path, n_samples: int = 
             "median_abs_gap": g.tolist(), "median_abs_plant": p.tolist(),
             "gap_share_by_input": (np.linalg.norm(g, axis=0) / ref).tolist(),
             "plant_share_by_input": (np.linalg.norm(p, axis=0) / ref).tolist()}
+
+
+# The ablation's section of report.md
+
+ABLATION_COLUMNS = (  # key, label, scale
+    ("rmse_e_y_m", "RMSE e_y", 100.0), ("max_e_y_m", "max e_y", 100.0),
+    ("rmse_e_y_cg_m", "RMSE CG", 100.0), ("max_e_y_cg_m", "max CG", 100.0),
+    ("rmse_e_phi_rad", "RMSE e_phi", 100.0), ("steering_rate_rms_rad_s", "rate RMS", 1.0),
+    ("feasibility_rate", "feasible", 1.0), ("tube_containment", "contained", 1.0),
+    ("step_time_p50_ms", "p50 [ms]", 1.0), ("step_time_p99_ms", "p99 [ms]", 1.0),
+)
+
+
+def default_note(doc: dict) -> str:
+    """The report's sentence on whether the ablation's best variant beats the paper's."""
+    if "ablation" not in doc:
+        return " (run `reproduce --ablation` for the variants beyond the paper)"
+    v = doc["ablation_notes"]["verdict"]
+    best = doc["ablation_notes"]["best"]
+    if v["becomes_default"]:
+        return f"; the ablation's best variant `{best}` beats `tube-dnn-paper` across its table"
+    return (f"; the ablation's best variant `{best}` does not beat `tube-dnn-paper` across "
+            "its table")
+
+
+def ablation_markdown(doc: dict) -> list[str]:
+    """The ablation's section of report.md (from results.json's `ablation` and
+    `ablation_notes`): choices on the tuning scenarios, one table per condition."""
+    table, notes = doc["ablation"], doc["ablation_notes"]
+    tuning = notes["tuning_scores"]
+    lines = ["## Ablation: what each ingredient beyond the paper earns", "",
+             f"Choices on the tuning scenarios only ({', '.join(notes['tuning_scenarios'])}): "
+             "mean RMSE e_y at the preview point and at the CG, median step p99. Rule fixed "
+             "before any result: the lowest tuning RMSE e_y among variants whose CG RMSE is no "
+             "worse than the Tube-MPC's with the same kinematics and whose p99 is under 2 ms; "
+             "alpha takes the best of its candidates, then the combination grows greedily.", "",
+             "| variant (tuning) | RMSE e_y [cm] | RMSE CG [cm] | p99 [ms] |",
+             "|---|---:|---:|---:|"]
+    lines += [f"| `{k}` | {100 * s['rmse_e_y_m']:.2f} | {100 * s['rmse_e_y_cg_m']:.2f} "
+              f"| {s['step_p99_ms']:.2f} |" for k, s in tuning.items()]
+    lines += ["", f"Chosen alpha: {notes['chosen_alpha']}. Greedy path: "
+              + " -> ".join(f"`{p['variant']}`" for p in notes["greedy_path"])
+              + f". Best: **`{notes['best']}`**.", ""]
+    for sid in next(iter(table.values())):
+        sc = get_scenario(sid)
+        lines += [f"### `{sid}` ({sc.speed_kmh:.0f} km/h, mu {sc.mu}; cm, 1e-2 rad, rad/s)", "",
+                  "| variant | " + " | ".join(c[1] for c in ABLATION_COLUMNS)
+                  + " | vs Tube |", "|---|" + "---:|" * (len(ABLATION_COLUMNS) + 1)]
+        for row, by in table.items():
+            m = by[sid]
+            ref = table[notes["tube_reference"][row]][sid]["rmse_e_y_m"]
+            red = "-" if row.startswith("tube+") or row == "tube" else \
+                f"{100 * (1 - m['rmse_e_y_m'] / ref):+.1f} %"
+            cells = [cell(m.get(k), scale, None) for k, _, scale in ABLATION_COLUMNS]
+            lines.append(f"| `{row}` | " + " | ".join(cells) + f" | {red} |")
+        lines.append("")
+    v = notes["verdict"]
+    lines += ["The bar (best variant against the Tube-MPC with the same kinematics):", ""]
+    for sid, r in v["bar"].items():
+        lines.append(f"- `{sid}`: reduction {r['reduction_pct']:.1f} % (paper "
+                     f"{r['paper_pct']:.1f} %), CG no worse: {'yes' if r['cg_not_worse'] else 'no'}"
+                     f", step p99 {r['step_p99_ms']:.2f} ms")
+    lines += [f"- bar met: **{'yes' if v['bar_met'] else 'no'}**; wins against "
+              "`tube-dnn-paper` on every condition (RMSE e_y and CG, p99 < 2 ms): "
+              + ", ".join(f"`{k}` {'yes' if w else 'no'}" for k, w in v["wins_vs_paper"].items())
+              + f"; across the table: **{'yes' if v['becomes_default'] else 'no'}** "
+              "(`becomes_default` in results.json; `tube-dnn`'s defaults come from the tuning "
+              "rules of docs/method.md)", ""]
+    de = notes["dagger_errors"]
+    lines += ["Data aggregation: one-step residual RMSE on the states the controllers visit "
+              f"({de['rows']['round1']} rows of round 1, {de['rows']['fresh']} fresh rows with "
+              "the final DAgger model in the loop):", "",
+              "| predictor, states | " + " | ".join(COMPONENTS) + " |", "|---|---|---|---|---|"]
+    for key in ("zero_on_final_states", "paper_model_on_its_own_states",
+                "paper_model_on_final_states", "dagger_model_on_its_own_states"):
+        lines.append(f"| {key.replace('_', ' ')} | "
+                     + " | ".join(f"{x:.3g}" for x in de[key]) + " |")
+    jc = notes["jacobian_check"]
+    if jc is None:  # it sets the two-track plant's hidden states: not run on another plant
+        lines += ["", "Learned linearisation against the plant: not checked on this plant "
+                  "(ablation.py: plant_jacobian_check steps the built-in two-track plant)."]
+    else:
+        lines += _jacobian_lines(jc)
+    lines += ["", "Ablation stage seconds: " + ", ".join(
+        f"{k} {s:.0f}" for k, s in notes["stage_seconds"].items()) + ".", ""]
+    return lines
+
+
+def _jacobian_lines(jc: dict) -> list[str]:
+    """The ablation's check of the learned slopes against the plant's (`jacobian_check`)."""
+    return ["", f"Learned linearisation against the plant ({jc['rows']} test rows; "
+            "ablation.py: plant_jacobian_check): per input, the column norm of the median "
+            "|J_net - J_plant| and of the median |J_plant| as a share of [A_d, B_d]'s:", "",
+            "| | " + " | ".join(jc["inputs"]) + " |", "|---|" + "---:|" * len(jc["inputs"]),
+            "| network's slope error | " + " | ".join(f"{x:.3f}" for x in
+                                                    jc["gap_share_by_input"]) + " |",
+            "| plant's correction to A_d, B_d | " + " | ".join(
+                f"{x:.3f}" for x in jc["plant_share_by_input"]) + " |"]

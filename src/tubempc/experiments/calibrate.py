@@ -10,7 +10,7 @@ import json
 import logging
 import math
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,10 +18,10 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from tubempc.control import make_controller
-from tubempc.control.interface import load_factory
 from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import write_all_atomic
-from tubempc.experiments.stages import cached_stage, file_hash, stage_key
+from tubempc.experiments.stages import file_hash, stage_key
+from tubempc.registry import load_factory
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.identify import Identification, identify
 from tubempc.sim.plants import DEFAULT_PLANT, make_plant
@@ -158,13 +158,13 @@ def choose_structure(car: Car, plant: str, plant_params: VehicleParams | None = 
         for sid in tuning:
             m = simulate(make_controller(JUDGE, **controller_options(trial, nominal)),
                          get_scenario(sid), plant=make_plant(plant, plant_params)).metrics
-            violations = int(m["violation_steps"])
-            failed = bool(m["diverged"]) or violations > 0
-            rmse, rmse_cg = float(m["rmse_e_y_m"]), float(m["rmse_e_y_cg_m"])
+            violations = int(m.violation_steps)
+            failed = bool(m.diverged) or violations > 0
+            rmse, rmse_cg = float(m.rmse_e_y_m), float(m.rmse_e_y_cg_m)
             failures += failed
             worst = max(worst, rmse, rmse_cg) if math.isfinite(rmse + rmse_cg) else math.inf
             rows[sid] = {"rmse_e_y_m": rmse, "rmse_e_y_cg_m": rmse_cg,
-                         "violation_steps": violations, "diverged": bool(m["diverged"]),
+                         "violation_steps": violations, "diverged": bool(m.diverged),
                          "failed": failed}
         rank[kin] = (failures, worst)
         candidates[kin] = {"scenarios": rows, "failures": failures,
@@ -229,21 +229,28 @@ class CalibrationResult:
     record: dict[str, object]
 
 
-def calibration_stage(stages: Path, plant: str, vehicle: str, code: str, force: bool,
-                      note: Callable[[str, float, bool], None]
-                      ) -> tuple[CalibrationResult, Path | None]:
-    """Run (or reuse) the calibration stage on `plant`; the car `vehicle` names and the path
-    of the fit figure (None if it is gone)."""
-    key = stage_key("calibrate", plant, CALIBRATION_SEED, code, file_hash(Path(__file__)))
-    figure = stages / f"calibrate-{key[:16]}.png"
+def calibration_key(plant: str, code: str) -> tuple[object, ...]:
+    """What keys the calibration stage on `plant` (its arguments of `stage_key`)."""
+    return ("calibrate", plant, CALIBRATION_SEED, code, file_hash(Path(__file__)))
 
-    def compute(tmp: str) -> None:
-        doc, fig = calibrate(plant)
-        write_all_atomic({figure: lambda t: fig.savefig(t, dpi=110, format="png")})
-        save_stage(doc, tmp)
 
-    path, seconds, cached = cached_stage(stages, "calibrate", key, ".json", compute, force)
-    note("calibrate", seconds, cached)
+def calibration_figure(stages: Path, plant: str, code: str) -> Path:
+    """Where the calibration stage keeps its fit figure, beside its artefact."""
+    return stages / f"calibrate-{stage_key(*calibration_key(plant, code))[:16]}.png"
+
+
+def compute_calibration(plant: str, figure: Path, tmp: str) -> None:
+    """The calibration stage's work: identify and choose on `plant`, the fit figure to
+    `figure` and the stage's JSON to `tmp`."""
+    doc, fig = calibrate(plant)
+    write_all_atomic({figure: lambda t: fig.savefig(t, dpi=110, format="png")})
+    save_stage(doc, tmp)
+
+
+def calibration_result(path: Path, plant: str, vehicle: str, figure: Path
+                       ) -> tuple[CalibrationResult, Path | None]:
+    """From the calibration stage's artefact `path` on `plant`: the car `vehicle` names, and
+    the fit figure (None if it is gone)."""
     stage_doc = json.loads(path.read_text(encoding="utf-8"))
     car, used = car_for_reproduction(vehicle, plant, stage_doc)
     identified = stage_doc["record"]

@@ -201,7 +201,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if warning is not None:
         log.warning(warning)
     result = simulate(controller, task, plant=plant, mu_knowledge=args.mu_knowledge)
-    metrics = dict(result.metrics, seed=args.seed)
+    metrics = dict(result.metrics.record(), seed=args.seed)
     print(_metrics_table(metrics))
     files: dict[Path, Callable[[str], object]] = {}
     if out is not None:

@@ -28,8 +28,8 @@ def prediction_doc(results: Mapping[str, Mapping[str, SimResult]]) -> dict[str, 
             curve = prediction_error(result.log[["e_y", "e_phi", "v_y", "r"]].to_numpy(),
                                      result.plans)
             metrics = prediction_metrics(curve)
-            if metrics:
-                entry[name] = {**metrics, "curve": {
+            if metrics is not None:
+                entry[name] = {**metrics.record(), "curve": {
                     state: [None if not np.isfinite(v) else float(v) for v in curve[:, j]]
                     for j, (state, _) in enumerate(PREDICTED_STATES)}}
         doc[sid] = entry

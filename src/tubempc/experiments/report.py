@@ -6,11 +6,13 @@ from collections.abc import Sequence
 
 from matplotlib.figure import Figure
 
+from tubempc.experiments.ablation import ablation_markdown, default_note
 from tubempc.experiments.calibrate import calibration_markdown
 from tubempc.experiments.config import ReproduceConfig
 from tubempc.experiments.friction import friction_markdown
 from tubempc.experiments.plots import tightening_share, tracking_figure
 from tubempc.experiments.prediction import prediction_markdown
+from tubempc.experiments.tables import COMPONENTS, PAPER_REDUCTION_PCT, cell
 from tubempc.sim.closed_loop import SimResult
 from tubempc.sim.scenarios import get_scenario
 
@@ -34,7 +36,6 @@ PAPER: dict[str, dict[str, dict[str, float]]] = {  # Tables III-IV of the paper 
                      "step_time_mean_ms": 25.15},
     },
 }
-PAPER_REDUCTION_PCT = {"dlc-80-0.85": 71.8, "dlc-100-0.3": 51.7}
 MATCHED = {"paper-80-0.85": "dlc-80-0.85", "paper-100-0.3": "dlc-100-0.3"}  # same condition
 
 
@@ -66,7 +67,6 @@ COUNT_ROWS = ("diverged", "feasibility_rate", "tube_containment", "slack_steps",
 TABLE_NAMES = {"dlc-80-0.85": "Table III", "dlc-100-0.3": "Table IV",
                "paper-80-0.85": "Table III, difficulty matched",
                "paper-100-0.3": "Table IV, difficulty matched"}
-COMPONENTS = ("e_y [m]", "e_phi [rad]", "v_y [m/s]", "r [rad/s]")
 
 
 def figure_for(results: Sequence[SimResult], scenario: str) -> Figure:
@@ -75,13 +75,6 @@ def figure_for(results: Sequence[SimResult], scenario: str) -> Figure:
     name = {"dlc-80-0.85": "Fig. 2", "dlc-100-0.3": "Fig. 3"}.get(scenario, scenario)
     return tracking_figure(results, f"{name}: {sc.speed_kmh:.0f} km/h, mu = {sc.mu} "
                                     "(Std MPC, Tube-MPC, Tube-DNN-MPC)")
-
-
-def _cell(value: object, scale: float, paper: float | None) -> str:
-    if not isinstance(value, int | float):
-        return "-"
-    ours = f"{float(value) * scale:.2f}"
-    return ours if paper is None else f"{ours} ({paper * scale:.2f})"
 
 
 def _scenario_table(sid: str, ours: dict, paper: dict, peers: Sequence[str]) -> list[str]:
@@ -94,7 +87,7 @@ def _scenario_table(sid: str, ours: dict, paper: dict, peers: Sequence[str]) -> 
              "| Metric | " + " | ".join(TITLES.get(c, f"`{c}`") for c in columns) + " |",
              "|---|" + "---:|" * len(columns)]
     for key, label, scale in TABLE_ROWS:
-        cells = [_cell(ours[c].get(key), scale, paper.get(c, {}).get(key)) for c in columns]
+        cells = [cell(ours[c].get(key), scale, paper.get(c, {}).get(key)) for c in columns]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     for key in COUNT_ROWS:
         cells = []
@@ -160,7 +153,7 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
               "paper, as the Tube-MPC's: each bound's tightening is cut where the tube stops "
               "fitting half the bound (`fit_share = 0.5`), chosen on a tuning grid by a rule "
               "written before the run (docs/method.md); `tube-dnn-paper` is the paper's, "
-              "uncut" + _default_note(doc) + ".", ""]
+              "uncut" + default_note(doc) + ".", ""]
     lines += _claims(doc)
     lines += _peers_markdown(doc)
     if "prediction_error" in doc:
@@ -171,7 +164,7 @@ def report_markdown(doc: dict, config: ReproduceConfig) -> str:
     lines += _evidence(doc)
     lines += tube_markdown(doc)
     if "ablation" in doc:
-        lines += ablation_markdown(doc)
+        lines += ablation_markdown(doc)  # the ablation's own section
     lines += ["## Run", "", "| stage | seconds |", "|---|---:|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in doc["stage_seconds"].items()]
     lines += ["", f"Reused from the cache: {', '.join(doc['cached_stages']) or 'nothing'}. "
@@ -341,97 +334,3 @@ def tube_markdown(doc: dict) -> list[str]:
                          f"{ends(m, 'yaw_rate', 'i')} | {ends(m, 'steering', 'j')} | "
                          f"{ends(m, 'rate', 'j')} |")
     return lines + [""]
-
-
-ABLATION_COLUMNS = (  # key, label, scale
-    ("rmse_e_y_m", "RMSE e_y", 100.0), ("max_e_y_m", "max e_y", 100.0),
-    ("rmse_e_y_cg_m", "RMSE CG", 100.0), ("max_e_y_cg_m", "max CG", 100.0),
-    ("rmse_e_phi_rad", "RMSE e_phi", 100.0), ("steering_rate_rms_rad_s", "rate RMS", 1.0),
-    ("feasibility_rate", "feasible", 1.0), ("tube_containment", "contained", 1.0),
-    ("step_time_p50_ms", "p50 [ms]", 1.0), ("step_time_p99_ms", "p99 [ms]", 1.0),
-)
-
-
-def _default_note(doc: dict) -> str:
-    if "ablation" not in doc:
-        return " (run `reproduce --ablation` for the variants beyond the paper)"
-    v = doc["ablation_notes"]["verdict"]
-    best = doc["ablation_notes"]["best"]
-    if v["becomes_default"]:
-        return f"; the ablation's best variant `{best}` beats `tube-dnn-paper` across its table"
-    return (f"; the ablation's best variant `{best}` does not beat `tube-dnn-paper` across "
-            "its table")
-
-
-def ablation_markdown(doc: dict) -> list[str]:
-    """The ablation section: choices on the tuning scenarios, one table per condition."""
-    table, notes = doc["ablation"], doc["ablation_notes"]
-    tuning = notes["tuning_scores"]
-    lines = ["## Ablation: what each ingredient beyond the paper earns", "",
-             f"Choices on the tuning scenarios only ({', '.join(notes['tuning_scenarios'])}): "
-             "mean RMSE e_y at the preview point and at the CG, median step p99. Rule fixed "
-             "before any result: the lowest tuning RMSE e_y among variants whose CG RMSE is no "
-             "worse than the Tube-MPC's with the same kinematics and whose p99 is under 2 ms; "
-             "alpha takes the best of its candidates, then the combination grows greedily.", "",
-             "| variant (tuning) | RMSE e_y [cm] | RMSE CG [cm] | p99 [ms] |",
-             "|---|---:|---:|---:|"]
-    lines += [f"| `{k}` | {100 * s['rmse_e_y_m']:.2f} | {100 * s['rmse_e_y_cg_m']:.2f} "
-              f"| {s['step_p99_ms']:.2f} |" for k, s in tuning.items()]
-    lines += ["", f"Chosen alpha: {notes['chosen_alpha']}. Greedy path: "
-              + " -> ".join(f"`{p['variant']}`" for p in notes["greedy_path"])
-              + f". Best: **`{notes['best']}`**.", ""]
-    for sid in next(iter(table.values())):
-        sc = get_scenario(sid)
-        lines += [f"### `{sid}` ({sc.speed_kmh:.0f} km/h, mu {sc.mu}; cm, 1e-2 rad, rad/s)", "",
-                  "| variant | " + " | ".join(c[1] for c in ABLATION_COLUMNS)
-                  + " | vs Tube |", "|---|" + "---:|" * (len(ABLATION_COLUMNS) + 1)]
-        for row, by in table.items():
-            m = by[sid]
-            ref = table[notes["tube_reference"][row]][sid]["rmse_e_y_m"]
-            red = "-" if row.startswith("tube+") or row == "tube" else \
-                f"{100 * (1 - m['rmse_e_y_m'] / ref):+.1f} %"
-            cells = [_cell(m.get(k), scale, None) for k, _, scale in ABLATION_COLUMNS]
-            lines.append(f"| `{row}` | " + " | ".join(cells) + f" | {red} |")
-        lines.append("")
-    v = notes["verdict"]
-    lines += ["The bar (best variant against the Tube-MPC with the same kinematics):", ""]
-    for sid, r in v["bar"].items():
-        lines.append(f"- `{sid}`: reduction {r['reduction_pct']:.1f} % (paper "
-                     f"{r['paper_pct']:.1f} %), CG no worse: {'yes' if r['cg_not_worse'] else 'no'}"
-                     f", step p99 {r['step_p99_ms']:.2f} ms")
-    lines += [f"- bar met: **{'yes' if v['bar_met'] else 'no'}**; wins against "
-              "`tube-dnn-paper` on every condition (RMSE e_y and CG, p99 < 2 ms): "
-              + ", ".join(f"`{k}` {'yes' if w else 'no'}" for k, w in v["wins_vs_paper"].items())
-              + f"; across the table: **{'yes' if v['becomes_default'] else 'no'}** "
-              "(`becomes_default` in results.json; `tube-dnn`'s defaults come from the tuning "
-              "rules of docs/method.md)", ""]
-    de = notes["dagger_errors"]
-    lines += ["Data aggregation: one-step residual RMSE on the states the controllers visit "
-              f"({de['rows']['round1']} rows of round 1, {de['rows']['fresh']} fresh rows with "
-              "the final DAgger model in the loop):", "",
-              "| predictor, states | " + " | ".join(COMPONENTS) + " |", "|---|---|---|---|---|"]
-    for key in ("zero_on_final_states", "paper_model_on_its_own_states",
-                "paper_model_on_final_states", "dagger_model_on_its_own_states"):
-        lines.append(f"| {key.replace('_', ' ')} | "
-                     + " | ".join(f"{x:.3g}" for x in de[key]) + " |")
-    jc = notes["jacobian_check"]
-    if jc is None:  # it sets the two-track plant's hidden states: not run on another plant
-        lines += ["", "Learned linearisation against the plant: not checked on this plant "
-                  "(ablation.py: plant_jacobian_check steps the built-in two-track plant)."]
-    else:
-        lines += _jacobian_lines(jc)
-    lines += ["", "Ablation stage seconds: " + ", ".join(
-        f"{k} {s:.0f}" for k, s in notes["stage_seconds"].items()) + ".", ""]
-    return lines
-
-
-def _jacobian_lines(jc: dict) -> list[str]:
-    """The ablation's check of the learned slopes against the plant's (`jacobian_check`)."""
-    return ["", f"Learned linearisation against the plant ({jc['rows']} test rows; "
-            "ablation.py: plant_jacobian_check): per input, the column norm of the median "
-            "|J_net - J_plant| and of the median |J_plant| as a share of [A_d, B_d]'s:", "",
-            "| | " + " | ".join(jc["inputs"]) + " |", "|---|" + "---:|" * len(jc["inputs"]),
-            "| network's slope error | " + " | ".join(f"{x:.3f}" for x in
-                                                    jc["gap_share_by_input"]) + " |",
-            "| plant's correction to A_d, B_d | " + " | ".join(
-                f"{x:.3f}" for x in jc["plant_share_by_input"]) + " |"]

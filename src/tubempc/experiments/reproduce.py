@@ -1,10 +1,12 @@
 """`tubempc reproduce`: collect -> W_phys -> train -> simulate the three controllers on the
 evaluation scenarios -> report, each stage cached by a content hash of its inputs.
 
-A stage's artefact lives in DIR/stages/ under a name that carries its key (configuration, code
-fingerprint, upstream artefacts); it is written atomically, and a small JSON beside it records
-how long it took. A second run reuses every artefact whose key is unchanged; `force` redoes
-them; an interrupted run leaves only complete artefacts and the next run resumes.
+The stages are declared (`reproduction_stages`: name, the inputs that key it, how it computes
+its artefact) and run in order by `stages.run_stages` against the cache: a stage's artefact
+lives in DIR/stages/ under a name that carries its key (configuration, code fingerprint,
+upstream artefacts); it is written atomically, and a small JSON beside it records how long it
+took. A second run reuses every artefact whose key is unchanged; `force` redoes them; an
+interrupted run leaves only complete artefacts and the next run resumes.
 """
 
 from __future__ import annotations
@@ -14,9 +16,10 @@ import logging
 import resource
 import shutil
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -27,7 +30,11 @@ from tubempc.errors import InvalidInputError
 from tubempc.experiments.artifacts import json_writer, png_writer, remove_stale, write_all_atomic
 from tubempc.experiments.calibrate import (
     CALIBRATION_FIGURE,
-    calibration_stage,
+    CalibrationResult,
+    calibration_figure,
+    calibration_key,
+    calibration_result,
+    compute_calibration,
     controller_options,
     options_for,
 )
@@ -46,15 +53,26 @@ from tubempc.experiments.report import (
 )
 from tubempc.experiments.severity import severity_curves, severity_figure
 from tubempc.experiments.stages import (
-    cached_stage,
+    Stage,
+    StageRun,
     code_fingerprint,
     file_hash,
+    run_stages,
     stage_key,
     versions,
 )
 from tubempc.sim.closed_loop import SimResult, simulate
+from tubempc.sim.metrics import EpisodeMetrics, steps_of
 from tubempc.sim.scenarios import get_scenario
 from tubempc.vehicle.calibration import Car, car_to_toml
+from tubempc.vehicle.nominal import NominalSettings
+from tubempc.vehicle.params import VehicleParams
+
+if TYPE_CHECKING:
+    from tubempc.learning.inference import ResidualModel
+    from tubempc.training.checkpoint import Checkpointing
+    from tubempc.training.collect import PlantSpec
+    from tubempc.training.dataset import Dataset
 
 FILE_CONTROLLERS = ("tube", "tube-dnn", "tube-dnn-ltv")  # plan with this run's W file / model
 # (and their presets)
@@ -68,7 +86,7 @@ def _save_result(result: SimResult, tmp: str) -> None:
     extra = {} if result.tube_half_width is None else {"tube_half_width": result.tube_half_width}
     with open(tmp, "wb") as fh:
         np.savez_compressed(fh, plans=result.plans, input_plans=result.input_plans,
-                            metrics=np.array(json.dumps(result.metrics)),
+                            metrics=np.array(json.dumps(result.metrics.record())),
                             **arrays, **extra)  # type: ignore[arg-type]  # stubs: allow_pickle
 
 
@@ -76,8 +94,274 @@ def _load_result(path: Path, controller: str, scenario: str) -> SimResult:
     with np.load(path, allow_pickle=False) as f:
         log_ = pd.DataFrame({k[4:]: f[k] for k in f.files if k.startswith("log.")})
         half = f["tube_half_width"] if "tube_half_width" in f.files else None
-        return SimResult(get_scenario(scenario), controller, log_,
-                         json.loads(str(f["metrics"])), f["plans"], f["input_plans"], half)
+        return SimResult(get_scenario(scenario), controller, steps_of(log_),
+                         EpisodeMetrics.from_record(json.loads(str(f["metrics"]))), f["plans"],
+                         f["input_plans"], half)
+
+
+@dataclass(kw_only=True)
+class ReproduceContext:
+    """What the reproduction's stages read: the configuration, the plant, the code
+    fingerprint, the calibrated car, `force` and `progress`, and the artefacts of the stages
+    run so far by stage name (`artefacts`, filled by the runner); what several stages derive
+    from those artefacts is computed once here."""
+
+    folder: Path  # OUT/stages
+    config: ReproduceConfig
+    plant: PlantSpec
+    code: str  # `code_fingerprint()` of what the stages run
+    force: bool = False
+    progress: bool = True
+    ablation: bool = False  # the ablation study follows (it runs with the paper's car only)
+    artefacts: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def calibration_figure(self) -> Path:
+        return calibration_figure(self.folder, self.plant.name, self.code)
+
+    @cached_property
+    def calibrated(self) -> tuple[CalibrationResult, Path | None]:
+        """The calibration stage's car and record, and its fit figure (None: gone)."""
+        return calibration_result(self.artefacts["calibrate"], self.plant.name,
+                                  self.config.vehicle, self.calibration_figure)
+
+    @property
+    def calibration(self) -> CalibrationResult:
+        return self.calibrated[0]
+
+    @property
+    def car(self) -> Car:
+        return self.calibration.car
+
+    @property
+    def nominal(self) -> NominalSettings:
+        return self.car.nominal()
+
+    @property
+    def params(self) -> VehicleParams:
+        return self.car.params
+
+    @property
+    def car_key(self) -> tuple[object, ...]:
+        """The car every stage after the calibration predicts with: joins each of their keys."""
+        return self.params.fingerprint(), self.nominal.preview_kinematics
+
+    @cached_property
+    def dataset(self) -> Dataset:
+        from tubempc.training.dataset import load_dataset
+
+        return load_dataset(self.artefacts["collect"], self.nominal, self.params)
+
+    @cached_property
+    def checkpoint(self) -> Checkpointing:
+        """Where an interrupted training resumes from (to the same model); removed once the
+        model is saved."""
+        from tubempc.training.checkpoint import Checkpointing
+
+        return Checkpointing(self.folder / f"train-{stage_key(*_train_key(self))[:16]}.checkpoint")
+
+    @cached_property
+    def model(self) -> ResidualModel:
+        from tubempc.learning.model_file import load_model
+
+        return load_model(self.artefacts["learned-plan"], self.nominal, self.params)
+
+    @cached_property
+    def controllers(self) -> tuple[str, ...]:
+        """The paper's three, the peers and the extra ones."""
+        ctrl = self.config.controllers
+        return (*CONTROLLERS, *ctrl.peers, *ctrl.extra)
+
+    @cached_property
+    def upstream(self) -> dict[str, tuple[str, ...]]:
+        """Per controller, the hashes of the files of this run it plans with."""
+        w_phys, model = (file_hash(self.artefacts[s]) for s in ("bound", "learned-plan"))
+        upstream: dict[str, tuple[str, ...]] = {"std": (), "tube": (w_phys,),
+                                                "tube-dnn": (model,), "tube-dnn-ltv": (model,)}
+        upstream.update({c: upstream[base_controller(c)] for c in self.controllers
+                         if base_controller(c) in upstream})
+        return upstream
+
+    @cached_property
+    def options(self) -> dict[str, dict[str, object]]:
+        """Per controller, its options: the peers and the extra ones with their own defaults;
+        every one predicts with the car, and a tube controller (or a preset of one, `extra`'s
+        `tube+uncut`) plans with this run's W file or model, not the packaged one."""
+        ctrl = self.config.controllers
+        model = self.artefacts["learned-plan"]
+        own: dict[str, dict[str, object]] = {
+            "tube": {"w_phys_file": self.artefacts["bound"], "statistic": ctrl.statistic,
+                     "lqr": ctrl.lqr},
+            "tube-dnn": {"model_file": model, "statistic": ctrl.statistic, "lqr": ctrl.lqr,
+                         "alpha": ctrl.alpha},
+            "tube-dnn-ltv": {"model_file": model, "statistic": ctrl.statistic,
+                             "lqr": ctrl.lqr}}  # alpha: its W_err's (no filter)
+        return {c: {**options_for(c, self.car), **own.get(base_controller(c), {})}
+                for c in self.controllers}
+
+
+def _calibrated(c: ReproduceContext) -> None:
+    """Once the car is known: refuse the ablation on another car, and build the peers and the
+    extra controllers with the car they will predict with."""
+    from tubempc.training.collect import plant_record
+
+    if c.ablation and not c.car.is_table1:
+        raise InvalidInputError(f"--ablation: runs with the paper's car only (vehicle = "
+                                f"\"table1\"), not {c.car.label()}")
+    if controller_options(c.car):
+        ctrl = c.config.controllers
+        _check_extra_controllers((*ctrl.peers, *ctrl.extra), plant_record(c.plant)["name"],
+                                 c.car)
+
+
+def _collect_key(c: ReproduceContext) -> tuple[object, ...]:
+    d = c.config.data
+    return ("collect", d.episodes, d.seed, c.plant.name, c.code, *c.car_key)
+
+
+def _collect(c: ReproduceContext, tmp: str) -> None:
+    from tubempc.training.dataset import collect_dataset, save_dataset
+
+    d = c.config.data
+    save_dataset(collect_dataset(n_episodes=d.episodes, seed=d.seed, workers=d.workers,
+                                 nominal=c.nominal, params=c.params, progress=c.progress,
+                                 plant=c.plant), tmp)
+
+
+def _bound_key(c: ReproduceContext) -> tuple[object, ...]:
+    d = c.config.data
+    return ("bound", d.w_phys_episodes, d.w_phys_seed, c.plant.name, c.code, *c.car_key)
+
+
+def _bound(c: ReproduceContext, tmp: str) -> None:
+    from tubempc.training.collect import Envelope, measure_w_phys
+
+    d = c.config.data
+    save_bound(measure_w_phys(Envelope(), d.w_phys_episodes, d.w_phys_seed, d.workers,
+                              nominal=c.nominal, params=c.params, progress=c.progress,
+                              plant=c.plant), tmp)
+
+
+def _train_key(c: ReproduceContext) -> tuple[object, ...]:
+    ctrl = c.config.controllers
+    return ("train", asdict(c.config.train), ctrl.alpha, ctrl.statistic, c.dataset.content_hash,
+            c.code, *c.car_key)
+
+
+def _train(c: ReproduceContext, tmp: str) -> None:
+    from tubempc.learning.model_file import save_model
+    from tubempc.training.pipeline import train_model
+
+    ctrl = c.config.controllers
+    model, _ = train_model(c.dataset, c.config.train, c.nominal, c.params, alpha=ctrl.alpha,
+                           statistic=ctrl.statistic, progress=c.progress,
+                           checkpoint=c.checkpoint)
+    save_model(tmp, model)
+
+
+def _learned_plan_key(c: ReproduceContext) -> tuple[object, ...]:
+    d = c.config.data
+    return ("learned-plan", file_hash(c.artefacts["train"]), d.learned_plan_episodes,
+            d.learned_plan_seed, c.plant.name, c.code, *c.car_key)
+
+
+def _learned_plan(c: ReproduceContext, tmp: str) -> None:
+    from tubempc.learning.model_file import save_model
+    from tubempc.training.pipeline import dagger_learned_plan
+
+    d = c.config.data
+    save_model(tmp, dagger_learned_plan(c.artefacts["train"], d.learned_plan_episodes,
+                                        d.learned_plan_seed, d.workers, nominal=c.nominal,
+                                        params=c.params, progress=c.progress, plant=c.plant))
+
+
+def simulate_stage_name(controller: str, scenario: str) -> str:
+    """The stage (and artefact) name of `controller`'s closed loop on `scenario`."""
+    return f"simulate-{controller.replace(':', '.')}-{scenario}"
+
+
+def _simulate_stage(controller: str, scenario: str, title: str) -> Stage[ReproduceContext]:
+    """One controller's closed loop on one scenario."""
+    def key(c: ReproduceContext) -> tuple[object, ...]:
+        return ("simulate", controller, scenario, asdict(c.config.controllers),
+                c.upstream.get(controller, ()), c.plant.name, c.code, *c.car_key)
+
+    def run(c: ReproduceContext, tmp: str) -> None:
+        from tubempc.control import make_controller
+
+        _save_result(simulate(make_controller(controller, **c.options.get(controller, {})),
+                              get_scenario(scenario), plant=c.plant.make()), tmp)
+
+    return Stage(simulate_stage_name(controller, scenario), ".npz", key, run, kind="simulate",
+                 title=title)
+
+
+def _severity_key(c: ReproduceContext) -> tuple[object, ...]:
+    return ("severity", asdict(c.config.severity), asdict(c.config.controllers), c.upstream,
+            c.plant.name, c.code, *c.car_key)
+
+
+def _severity(c: ReproduceContext, tmp: str) -> None:
+    sev = c.config.severity
+    doc = severity_curves(_curve_controllers(c), c.plant, sev.conditions, sev.severities,
+                          c.config.data.workers)
+    Path(tmp).write_text(json.dumps(doc))
+
+
+def _curve_controllers(c: ReproduceContext) -> dict[str, dict[str, object]]:
+    return {name: c.options.get(name, {}) for name in c.controllers}
+
+
+def _friction_key(c: ReproduceContext) -> tuple[object, ...]:
+    return ("friction", asdict(c.config.friction), asdict(c.config.controllers), c.upstream,
+            c.plant.name, c.code, *c.car_key)
+
+
+def _friction(c: ReproduceContext, tmp: str) -> None:
+    fr = c.config.friction
+    chosen = {name: o for name, o in _curve_controllers(c).items()
+              if not fr.controllers or name in fr.controllers}
+    doc = {"closed_loop": friction_study(chosen, c.plant, fr, c.config.data.workers),
+           "network": network_under_wrong_mu(c.model, c.dataset),
+           "scenarios": {sid: get_scenario(sid).describe() for sid in fr.scenarios}}
+    Path(tmp).write_text(json.dumps(doc))
+
+
+def reproduction_stages(config: ReproduceConfig, plant: str) -> list[Stage[ReproduceContext]]:
+    """The reproduction's stages, in order: calibrate (identify the plant's car, choose the
+    structure), collect, W_phys, train, the learned plan, one closed loop per scenario and
+    controller, the severity curves and the friction study (each keyed by exactly its
+    inputs)."""
+    d, ctrl = config.data, config.controllers
+    controllers = (*CONTROLLERS, *ctrl.peers, *ctrl.extra)
+    runs = [(scenario, c) for scenario in config.scenarios for c in controllers]
+    return [
+        Stage("calibrate", ".json", lambda c: calibration_key(c.plant.name, c.code),
+              lambda c, tmp: compute_calibration(c.plant.name, c.calibration_figure, tmp),
+              title=f"stage 0/6: calibrate on {plant} (identify, choose the structure)",
+              after=_calibrated),
+        Stage("collect", ".npz", _collect_key, _collect,
+              title=f"stage 1/6: collect {d.episodes} episodes on {plant}"),
+        Stage("bound", ".json", _bound_key, _bound,
+              title=f"stage 2/6: W_phys from {d.w_phys_episodes} episodes"),
+        Stage("train", ".safetensors", _train_key, _train,
+              title=f"stage 3/6: train ({config.train.epochs} epochs)",
+              after=lambda c: c.checkpoint.remove()),
+        Stage("learned-plan", ".safetensors", _learned_plan_key, _learned_plan,
+              title=f"stage 3/6: the learned plan's W_err ({d.learned_plan_episodes} episodes "
+                    "with it in the loop)"),
+        *(_simulate_stage(c, scenario, f"stage 4/6: simulate {c} on {scenario} "
+                                       f"({n + 1}/{len(runs)})")
+          for n, (scenario, c) in enumerate(runs)),
+        Stage("severity", ".json", _severity_key, _severity,
+              title=f"stage 5/6: severity curves ({len(config.severity.conditions)} conditions"
+                    f" x {len(config.severity.severities)} severities x {len(controllers)} "
+                    "controllers)"),
+        Stage("friction", ".json", _friction_key, _friction,
+              title=f"stage 6/6: friction ({len(config.friction.scenarios)} scenarios x "
+                    f"{len(controllers)} controllers x {len(config.friction.knowledge)} "
+                    "knowledge)"),
+    ]
 
 
 def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
@@ -85,201 +369,23 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     """Run (or reuse) every stage and write report.md, fig2.png, fig3.png, results.json and
     config.toml into `out` (with `ablation`, the ablation study too); returns the results
     document."""
-    from tubempc.control import make_controller
-    from tubempc.control.bound import w_err_of
-    from tubempc.learning.model_file import load_model, save_model
-    from tubempc.training.checkpoint import Checkpointing
     from tubempc.training.collect import PlantSpec, plant_record
-    from tubempc.training.dataset import (
-        collect_dataset,
-        envelope_exceedance,
-        feature_box,
-        load_dataset,
-        save_dataset,
-    )
-    from tubempc.training.pipeline import dagger_learned_plan, train_model
 
     plant = PlantSpec(config.plant)
     peers_and_extra = (*config.controllers.peers, *config.controllers.extra)
     _check_extra_controllers(peers_and_extra, plant_record(plant)["name"], None)  # before all
-    stages = out / "stages"
+    folder = out / "stages"
     code = code_fingerprint()
-    seconds: dict[str, float] = {}
-    cached: list[str] = []
-    data_cfg, ctrl_cfg = config.data, config.controllers
-
-    def note(name: str, s: float, was_cached: bool) -> None:
-        seconds[name] = seconds.get(name, 0.0) + s
-        if was_cached:
-            cached.append(name)
-        if was_cached:  # its seconds are the original run's, not now's
-            log.info("stage %s: up to date (reused; it took %.1f s when computed)", name, s)
-        else:
-            log.info("stage %s: done (%.1f s)", name, s)
-
-    log.info("stage 0/6: calibrate on %s (identify, choose the structure)", plant.name)
-    calibration, figure = calibration_stage(stages, plant.name, config.vehicle, code, force,
-                                            note)
-    if ablation and not calibration.car.is_table1:
-        raise InvalidInputError(f"--ablation: runs with the paper's car only (vehicle = "
-                                f"\"table1\"), not {calibration.car.label()}")
-    car = calibration.car
-    nominal, params = car.nominal(), car.params
-    car_key = (params.fingerprint(), nominal.preview_kinematics)  # joins every later key
-    if controller_options(car):  # ... and with the car they will predict with
-        _check_extra_controllers(peers_and_extra, plant_record(plant)["name"], car)
-    log.info("stage 1/6: collect %d episodes on %s", data_cfg.episodes, plant.name)
-    data_path, s, c = cached_stage(stages, "collect",
-                                   stage_key("collect", data_cfg.episodes, data_cfg.seed,
-                                             plant.name, code, *car_key), ".npz",
-                             lambda tmp: save_dataset(collect_dataset(
-                                 n_episodes=data_cfg.episodes, seed=data_cfg.seed,
-                                 workers=data_cfg.workers, nominal=nominal, params=params,
-                                 progress=progress, plant=plant), tmp), force)
-    note("collect", s, c)
-    log.info("stage 2/6: W_phys from %d episodes", data_cfg.w_phys_episodes)
-    from tubempc.training.collect import Envelope, measure_w_phys
-    w_phys_path, s, c = cached_stage(stages, "bound", stage_key("bound", data_cfg.w_phys_episodes,
-                                                     data_cfg.w_phys_seed, plant.name, code,
-                                                     *car_key),
-                               ".json",
-                               lambda tmp: save_bound(measure_w_phys(
-                                   Envelope(), data_cfg.w_phys_episodes, data_cfg.w_phys_seed,
-                                   data_cfg.workers, nominal=nominal, params=params,
-                                   progress=progress, plant=plant), tmp),
-                               force)
-    note("bound", s, c)
-    dataset = load_dataset(data_path, nominal, params)
-    log.info("stage 3/6: train (%d epochs)", config.train.epochs)
-
-    train_key = stage_key("train", asdict(config.train), ctrl_cfg.alpha, ctrl_cfg.statistic,
-                          dataset.content_hash, code, *car_key)
-    # an interrupted training resumes from here (to the same model); removed once it is saved
-    checkpoint = Checkpointing(stages / f"train-{train_key[:16]}.checkpoint")
-
-    def train(tmp: str) -> None:
-        model, _ = train_model(dataset, config.train, nominal, params, alpha=ctrl_cfg.alpha,
-                               statistic=ctrl_cfg.statistic, progress=progress,
-                               checkpoint=checkpoint)
-        save_model(tmp, model)
-
-    trained_path, s, c = cached_stage(stages, "train", train_key, ".safetensors", train, force)
-    checkpoint.remove()
-    note("train", s, c)
-    log.info("stage 3/6: the learned plan's W_err (%d episodes with it in the loop)",
-             data_cfg.learned_plan_episodes)
-    model_path, s, c = cached_stage(
-        stages, "learned-plan", stage_key("learned-plan", file_hash(trained_path),
-                                          data_cfg.learned_plan_episodes,
-                                          data_cfg.learned_plan_seed, plant.name, code,
-                                          *car_key), ".safetensors",
-        lambda tmp: save_model(tmp, dagger_learned_plan(
-            trained_path, data_cfg.learned_plan_episodes, data_cfg.learned_plan_seed,
-            data_cfg.workers, nominal=nominal, params=params, progress=progress,
-            plant=plant)), force)
-    note("learned-plan", s, c)
-    model = load_model(model_path, nominal, params)
-    box = feature_box(dataset)
-    w_phys = load_bound(w_phys_path)
-    upstream = {"std": (), "tube": (file_hash(w_phys_path),),
-                "tube-dnn": (file_hash(model_path),), "tube-dnn-ltv": (file_hash(model_path),)}
-    # a preset of a tube controller (`extra`'s `tube+uncut`) plans with this run's W file or
-    # model, as its base does, not the packaged one
-    own: dict[str, dict[str, object]] = {
-        "tube": {"w_phys_file": w_phys_path, "statistic": ctrl_cfg.statistic,
-                 "lqr": ctrl_cfg.lqr},
-        "tube-dnn": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
-                     "lqr": ctrl_cfg.lqr, "alpha": ctrl_cfg.alpha},
-        "tube-dnn-ltv": {"model_file": model_path, "statistic": ctrl_cfg.statistic,
-                         "lqr": ctrl_cfg.lqr}}  # alpha: its W_err's (no filter)
-    # the peers and the extra ones with their own defaults; every one predicts with the car
-    controllers = (*CONTROLLERS, *ctrl_cfg.peers, *ctrl_cfg.extra)
-    options = {c: {**options_for(c, car), **own.get(base_controller(c), {})}
-               for c in controllers}
-    upstream.update({c: upstream[base_controller(c)] for c in controllers
-                     if base_controller(c) in upstream})
+    ctx = ReproduceContext(folder=folder, config=config, plant=plant, code=code, force=force,
+                           progress=progress, ablation=ablation)
+    run = run_stages(reproduction_stages(config, plant.name), ctx)
     results: dict[str, dict[str, SimResult]] = {}
-    for n, (scenario, ctrl) in enumerate((s_, c_) for s_ in config.scenarios
-                                         for c_ in controllers):
-        log.info("stage 4/6: simulate %s on %s (%d/%d)", ctrl, scenario, n + 1,
-                 len(config.scenarios) * len(controllers))
-
-        def run(tmp: str, ctrl: str = ctrl, scenario: str = scenario) -> None:
-            _save_result(simulate(make_controller(ctrl, **options.get(ctrl, {})),
-                                  get_scenario(scenario), plant=plant.make()), tmp)
-
-        path, s, c = cached_stage(stages, f"simulate-{ctrl.replace(':', '.')}-{scenario}",
-                            stage_key("simulate", ctrl, scenario, asdict(ctrl_cfg),
-                                 upstream.get(ctrl, ()), plant.name, code, *car_key),
-                            ".npz", run, force)
-        note("simulate", s, c)
-        results.setdefault(scenario, {})[ctrl] = _load_result(path, ctrl, scenario)
-
-    log.info("stage 5/6: severity curves (%d conditions x %d severities x %d controllers)",
-             len(config.severity.conditions), len(config.severity.severities), len(controllers))
-    curve_controllers = {c: options.get(c, {}) for c in controllers}
-
-    def curves(tmp: str) -> None:
-        doc = severity_curves(curve_controllers, plant, config.severity.conditions,
-                              config.severity.severities, data_cfg.workers)
-        Path(tmp).write_text(json.dumps(doc))
-
-    curves_path, s, c = cached_stage(stages, "severity",
-                                     stage_key("severity", asdict(config.severity),
-                                               asdict(ctrl_cfg), upstream, plant.name, code,
-                                               *car_key),
-                                     ".json", curves, force)
-    note("severity", s, c)
-    curve_doc = json.loads(curves_path.read_text())
-    log.info("stage 6/6: friction (%d scenarios x %d controllers x %d knowledge)",
-             len(config.friction.scenarios), len(controllers), len(config.friction.knowledge))
-
-    def friction(tmp: str) -> None:
-        chosen = {c: o for c, o in curve_controllers.items()
-                  if not config.friction.controllers or c in config.friction.controllers}
-        doc = {"closed_loop": friction_study(chosen, plant, config.friction, data_cfg.workers),
-               "network": network_under_wrong_mu(model, dataset),
-               "scenarios": {sid: get_scenario(sid).describe()
-                             for sid in config.friction.scenarios}}
-        Path(tmp).write_text(json.dumps(doc))
-
-    friction_path, s, c = cached_stage(stages, "friction",
-                                       stage_key("friction", asdict(config.friction),
-                                                 asdict(ctrl_cfg), upstream, plant.name, code,
-                                                 *car_key),
-                                       ".json", friction, force)
-    note("friction", s, c)
+    for scenario in config.scenarios:
+        for c in ctx.controllers:
+            results.setdefault(scenario, {})[c] = _load_result(
+                run.paths[simulate_stage_name(c, scenario)], c, scenario)
     log.info("report")
-
-    w_err = w_err_of(model, str(model_path))
-    doc: dict[str, Any] = {
-        "scenarios": {sc: {c: r.metrics for c, r in by.items()} for sc, by in results.items()},
-        "paper": {sc: PAPER[paper_condition(sc)] for sc in config.scenarios
-                  if paper_condition(sc) in PAPER},
-        "reduction_vs_tube_pct": {
-            sc: 100.0 * (1.0 - by["tube-dnn"].metrics["rmse_e_y_m"]
-                         / by["tube"].metrics["rmse_e_y_m"]) for sc, by in results.items()},
-        "w_phys": w_phys.w_bar[ctrl_cfg.statistic][0].tolist(),
-        "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
-        "statistic": ctrl_cfg.statistic,
-        "plant": plant_record(plant),
-        "calibration": calibration.record,
-        "severity_curves": curve_doc,
-        "peers": peers_summary(results, curve_doc, ctrl_cfg.peers),
-        "prediction_error": prediction_doc(results),
-        "friction": json.loads(friction_path.read_text()),
-        "envelope": dataset.meta["envelope"],
-        "envelope_exceedance": {sc: {c: envelope_exceedance(r.log, box) for c, r in by.items()}
-                                for sc, by in results.items()},
-        "hashes": {"code": code, "dataset": dataset.content_hash,
-                   "w_phys": upstream["tube"][0], "model": upstream["tube-dnn"][0]},
-        "versions": versions(),
-        "stage_seconds": seconds,
-        "cached_stages": sorted(set(cached)),
-        "peak_rss_mb": max(resource.getrusage(who).ru_maxrss for who in
-                           (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024,
-        "training": model.info.provenance,
-    }
+    doc = results_document(ctx, run, results)
     if ablation:
         from tubempc.experiments.ablation import Inputs, run_ablation
 
@@ -287,12 +393,65 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         # ablation.py defines its artefacts, so its code joins theirs in their keys, and so
         # does the plant they all run on
         ablation_code = stage_key(code_fingerprint("tubempc.experiments.ablation"), plant.name)
-        doc.update(run_ablation(Inputs(stages, ablation_code, config, data_path, model_path,
-                                       w_phys_path, plant, force)))
-        notes = doc["ablation_notes"]
-        for stage, s in notes["stage_seconds"].items():
-            seconds[f"ablation-{stage}"] = s
-        doc["cached_stages"] = [*doc["cached_stages"], *notes["cached_stages"]]
+        study = run_ablation(Inputs(folder, ablation_code, config, run.paths["collect"],
+                                    run.paths["learned-plan"], run.paths["bound"], plant, force))
+        doc.update(study.record())
+        own = study.run.prefixed("ablation-")
+        doc["stage_seconds"] = dict(run.merged(own).seconds)
+        doc["cached_stages"] = [*doc["cached_stages"], *sorted(own.cached)]
+    _write_outputs(out, ctx, doc, results, ctx.calibrated[1])
+    return doc
+
+
+def results_document(ctx: ReproduceContext, run: StageRun,
+                     results: dict[str, dict[str, SimResult]]) -> dict[str, Any]:
+    """results.json (and, under `training`, the model's provenance the report reads) of the
+    reproduction's stages."""
+    from tubempc.control.bound import w_err_of
+    from tubempc.training.collect import plant_record
+    from tubempc.training.dataset import envelope_exceedance, feature_box
+
+    config, ctrl_cfg, model, dataset = ctx.config, ctx.config.controllers, ctx.model, ctx.dataset
+    box = feature_box(dataset)
+    w_phys = load_bound(run.paths["bound"])
+    w_err = w_err_of(model, str(run.paths["learned-plan"]))
+    curve_doc = json.loads(run.paths["severity"].read_text())
+    return {
+        "scenarios": {sc: {c: r.metrics.record() for c, r in by.items()}
+                      for sc, by in results.items()},
+        "paper": {sc: PAPER[paper_condition(sc)] for sc in config.scenarios
+                  if paper_condition(sc) in PAPER},
+        "reduction_vs_tube_pct": {
+            sc: 100.0 * (1.0 - by["tube-dnn"].metrics.rmse_e_y_m
+                         / by["tube"].metrics.rmse_e_y_m) for sc, by in results.items()},
+        "w_phys": w_phys.w_bar[ctrl_cfg.statistic][0].tolist(),
+        "w_err": w_err.w_bar[ctrl_cfg.statistic].tolist(),
+        "statistic": ctrl_cfg.statistic,
+        "plant": plant_record(ctx.plant),
+        "calibration": ctx.calibration.record,
+        "severity_curves": curve_doc,
+        "peers": peers_summary(results, curve_doc, ctrl_cfg.peers),
+        "prediction_error": prediction_doc(results),
+        "friction": json.loads(run.paths["friction"].read_text()),
+        "envelope": dataset.meta["envelope"],
+        "envelope_exceedance": {sc: {c: envelope_exceedance(r.log, box).record()
+                                     for c, r in by.items()} for sc, by in results.items()},
+        "hashes": {"code": ctx.code, "dataset": dataset.content_hash,
+                   "w_phys": ctx.upstream["tube"][0], "model": ctx.upstream["tube-dnn"][0]},
+        "versions": versions(),
+        "stage_seconds": dict(run.seconds),
+        "cached_stages": sorted(run.cached),
+        "peak_rss_mb": max(resource.getrusage(who).ru_maxrss for who in
+                           (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024,
+        "training": model.info.provenance,
+    }
+
+
+def _write_outputs(out: Path, ctx: ReproduceContext, doc: dict[str, Any],
+                   results: dict[str, dict[str, SimResult]], figure: Path | None) -> None:
+    """report.md, results.json, config.toml, the figures (and car.toml for a calibrated car),
+    all at once; an earlier configuration's figures are removed."""
+    car, config = ctx.car, ctx.config
     files: dict[Path, Callable[[str], object]] = {
         out / "results.json": json_writer({k: v for k, v in doc.items() if k != "training"}),
         out / "report.md": _text_writer(report_markdown(doc, config)),
@@ -300,12 +459,12 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
     }
     if not car.is_table1:  # the car every stage used: `simulate --vehicle OUT/car.toml ...`
         files[out / "car.toml"] = _text_writer(car_to_toml(
-            car, f"calibrated by tubempc reproduce on {plant.name}"))
+            car, f"calibrated by tubempc reproduce on {ctx.plant.name}"))
     for sc, by in results.items():
         fig = figure_for([by[c] for c in CONTROLLERS], sc)
         name = FIGURES.get(sc, f"fig-{sc}.png")
         files[out / name] = png_writer(fig, dpi=120)
-    fig4 = severity_figure(curve_doc)
+    fig4 = severity_figure(doc["severity_curves"])
     files[out / "fig4.png"] = png_writer(fig4, dpi=120)
     fig_pred = prediction_figure(doc["prediction_error"])
     files[out / PREDICTION_FIGURE] = png_writer(fig_pred, dpi=120)
@@ -315,7 +474,6 @@ def reproduce(out: Path, config: ReproduceConfig, *, force: bool = False,
         files[out / CALIBRATION_FIGURE] = lambda tmp: shutil.copyfile(figure, tmp)
     write_all_atomic(files)
     remove_stale(out, "fig*.png", files)  # an earlier configuration's figures
-    return doc
 
 
 PEER_KEYS = ("rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m", "rmse_e_phi_rad",
@@ -331,7 +489,7 @@ def peers_summary(results: dict[str, dict[str, SimResult]], curves: dict[str, di
 
     shown = (*CONTROLLERS, *peers)
     return {"controllers": list(shown),
-            "scenarios": {sc: {c: {k: by[c].metrics.get(k) for k in PEER_KEYS}
+            "scenarios": {sc: {c: {k: getattr(by[c].metrics, k) for k in PEER_KEYS}
                                for c in shown if c in by} for sc, by in results.items()},
             "fails_at": {cond: {c: first_failure(points) for c, points in by.items()
                                 if c in shown} for cond, by in curves.items()}}

@@ -25,7 +25,9 @@ import json
 import logging
 import math
 import os
+import sys
 import tempfile
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -43,7 +45,7 @@ from tubempc.errors import InvalidInputError, require
 from tubempc.experiments.artifacts import png_writer, read_toml, write_all_atomic
 from tubempc.experiments.calibrate import controller_options as car_options
 from tubempc.experiments.stages import code_fingerprint
-from tubempc.processes import process_pool, stop_pool, thread_environment
+from tubempc.processes import configured_threads, kept_pool, thread_environment
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.friction import MuKnowledge, check_knowledge, parse_mu_profile
 from tubempc.sim.plants import make_plant
@@ -329,12 +331,16 @@ def controller_options(case: Case) -> dict[str, object]:
 _CONTROLLERS: OrderedDict[tuple[object, ...], Any] = OrderedDict()  # per worker process
 
 
+def _controller_key(case: Case, options: Mapping[str, object]) -> tuple[object, ...]:
+    shas = tuple(_file_sha(str(options[k])) for k in FILE_OPTIONS if k in options)
+    return (case.controller_name, case.controller_options, case.vehicle,
+            shas)  # a rewritten file: a new one
+
+
 def _controller(case: Case, options: Mapping[str, object]) -> Controller:
     """A controller for the case, reused across a worker's cases with the same settings (its
     QPs, tubes and compiled kernels are built once; `simulate` resets its episode state)."""
-    shas = tuple(_file_sha(str(options[k])) for k in FILE_OPTIONS if k in options)
-    key = (case.controller_name, case.controller_options, case.vehicle,
-           shas)  # a rewritten file: a new one
+    key = _controller_key(case, options)
     ctrl = _CONTROLLERS.pop(key, None)
     if ctrl is None:
         ctrl = make_controller(case.controller_name, **options)
@@ -358,7 +364,8 @@ def run_case(case: Case, case_id: str, files: Mapping[str, str] | None = None
                        else None)
     try:
         metrics = simulate(_controller(case, options), task(case), plant=plant,
-                           duration=case.duration_s, mu_knowledge=case.mu_knowledge).metrics
+                           duration=case.duration_s, mu_knowledge=case.mu_knowledge
+                           ).metrics.record()
     except Exception as exc:  # a case that fails is a row that says why
         metrics = {"error": f"{type(exc).__name__}: {exc}"}
     # the metrics' speed, mu and severity are the resolved ones; the labels name the rest
@@ -404,19 +411,75 @@ def _append(fh: BinaryIO, row: Mapping[str, object]) -> None:
 # --- backends --------------------------------------------------------------------------------
 
 def run_local(todo: Sequence[tuple[Case, str]], workers: int) -> Iterator[dict[str, object]]:
-    """Rows of the cases (with their ids) as they finish, on a fork pool of `workers`."""
+    """Rows of the cases (with their ids) as they finish, on a fork pool of `workers`: the one
+    an earlier sweep of this process kept, its workers warm (controllers, tubes, kernels),
+    else a new one forked once this process is warm (`warm_up`)."""
     if workers == 1:
         for case, cid in todo:
             yield run_case(case, cid)
         return
-    with process_pool(workers) as pool:
-        futures = [pool.submit(run_case, case, cid) for case, cid in todo]
-        try:
-            for f in concurrent.futures.as_completed(futures):
-                yield f.result()
-        except BaseException:  # Ctrl-C, SIGTERM, a failed case: stop the workers now
-            stop_pool(pool)
-            raise
+    cases = [case for case, _ in todo]
+    with kept_pool(workers, _inherited(), lambda: warm_up(cases)) as pool:  # Ctrl-C, SIGTERM,
+        futures = [pool.submit(run_case, case, cid) for case, cid in todo]  # a failed case:
+        for f in concurrent.futures.as_completed(futures):  # the workers stopped at once
+            yield f.result()
+
+
+def _inherited() -> tuple[object, ...]:
+    """What a pool worker took from this process at its fork and a case depends on, beyond
+    the case's fields and files (`Case.key`): a kept pool (`kept_pool`) serves a later sweep
+    only while all of it is unchanged (the registries' entries, the working directory, the
+    import path, the variables the package reads: HOME, XDG_CACHE_HOME, ACADOS_*; not the whole
+    environment, which libraries write to as they load). A module attribute replaced after
+    the fork is not seen."""
+    from tubempc.control.interface import CONTROLLERS
+    from tubempc.sim.plants import PLANTS
+    from tubempc.sim.scenarios import SCENARIOS
+
+    registries = tuple(tuple((name, r.entry(name)) for name in r)
+                       for r in (CONTROLLERS, PLANTS, SCENARIOS))
+    read = sorted((k, v) for k, v in os.environ.items()
+                  if k in ("HOME", "XDG_CACHE_HOME") or k.startswith("ACADOS"))
+    return (registries, os.getcwd(), tuple(sys.path), tuple(read))
+
+
+WARM_STEPS = 3  # control steps of each warm-up loop
+_WARMED: dict[tuple[object, ...], int] = {}  # warm-up loop -> id of the controller it warmed
+
+
+def warm_up(cases: Sequence[Case]) -> None:
+    """Make this process warm before it forks a pool: each distinct controller of `cases`
+    built into its cache (`_controller`) and a few steps of one closed loop run per
+    controller, plant, reference speed and friction knowledge, at the workers' thread count.
+    Every forked worker then inherits what its first cases would otherwise pay for again in
+    each worker of each sweep (issue 33: 2-3 s of a 12-case sweep): numba's kernels loaded
+    from their cache, the QPs and tubes of the speed band, the nominal models, lazy imports.
+    A later sweep from this process finds it done, as Ray's long-lived workers do. Metrics are
+    unaffected: `simulate` resets the controller's episode state, as between a worker's
+    cases, and the per-speed data are what the case would build (same thread count); a loop
+    that fails here is left to its case, whose row says why."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=configured_threads()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the metrics of a 3-step loop
+        for case in cases:
+            try:
+                options = controller_options(case)
+                ctrl = _controller(case, options)
+                scenario = task(case)
+                key = (_controller_key(case, options), case.plant_name, case.plant_params,
+                       scenario.v_x, case.mu_knowledge)
+                if _WARMED.get(key) == id(ctrl):
+                    continue
+                _WARMED[key] = id(ctrl)
+                params = json.loads(case.plant_params)
+                plant = make_plant(case.plant_name, VehicleParams().with_overrides(params)
+                                   if params else None)
+                simulate(ctrl, scenario, plant=plant,
+                         duration=WARM_STEPS * float(ctrl.sample_time),
+                         mu_knowledge=case.mu_knowledge)
+            except Exception as exc:  # the case itself will fail and say why
+                log.debug("warm-up of %s on %s: %s", case.controller, case.scenario, exc)
 
 
 def _ray(todo: Sequence[tuple[Case, str]], workers: int, address: str | None

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, replace
+from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -28,7 +29,11 @@ from tubempc.reference.paths import Path
 from tubempc.reference.preview import curvature_preview, tracking_errors
 from tubempc.sim.friction import MuEstimator, MuKnowledge, change_delay, check_knowledge
 from tubempc.sim.metrics import (
+    EpisodeMetrics,
+    FrictionMetrics,
+    StepRecord,
     compute_metrics,
+    log_frame,
     prediction_error,
     prediction_metrics,
     tube_metrics,
@@ -39,12 +44,6 @@ from tubempc.sim.scenarios import Scenario, scenario_duration
 if TYPE_CHECKING:
     from tubempc.control.tube import Tube
 
-LOG_COLUMNS = (
-    "t", "X", "Y", "psi", "s_cg", "e_y", "e_phi", "v_y", "r", "e_y_cg", "e_phi_cg", "rho",
-    "delta_cmd", "delta", "v_x", "mu", "mu_known", "mu_sigma", "a_y", "longitudinal_input",
-    "qp_status", "iterations", "n_active", "slack", "fallback", "tightening_floored",
-    "propagated", "actuator_limited", "step_time_ms", "solve_time_ms",
-)
 PREPARED_SPEED_BAND = 0.5  # [m/s] around the reference speed, built before the first step
 LOSS_OF_CONTROL_E_Y = 2.0  # [m] the run stops where |e_y| first exceeds this ...
 LOSS_OF_CONTROL_E_PHI = 0.6  # [rad] ... or |e_phi| this (the car has left the task)
@@ -52,15 +51,20 @@ LOSS_OF_CONTROL_E_PHI = 0.6  # [rad] ... or |e_phi| this (the car has left the t
 
 @dataclass(frozen=True)
 class SimResult:
-    """A finished episode: the per-step log and the CONTRACT metrics."""
+    """A finished episode: its steps and the CONTRACT metrics."""
 
     scenario: Scenario
     controller: str
-    log: pd.DataFrame  # one row per control step, columns LOG_COLUMNS
-    metrics: dict[str, Any]  # by name: numbers, flags and labels (JSON-serialisable)
+    steps: tuple[StepRecord, ...]  # one per control step
+    metrics: EpisodeMetrics
     plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (NaN: none)
     input_plans: np.ndarray  # (T, N_c) [rad] planned inputs of that prediction (NaN: none)
     tube_half_width: np.ndarray | None  # (T, N_p+1, 4) interval hull of X~_i (tube controllers)
+
+    @cached_property
+    def log(self) -> pd.DataFrame:
+        """The steps as a table, one row per step, columns LOG_COLUMNS."""
+        return log_frame(self.steps)
 
 
 def _loss_of_control(e_y: float, e_phi: float) -> str:
@@ -93,7 +97,8 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
                 raise InvalidInputError(f"{source}: measured on plant {measured!r}, not on "
                                         f"{plant.name!r} (measure it there: tubempc reproduce "
                                         f"--plant {plant.name})")
-    Ts, t_pre, N_p = controller.nominal.Ts, controller.nominal.t_pre, int(controller.horizon)
+    Ts, t_pre = float(controller.sample_time), float(controller.preview_time)
+    N_p = int(controller.horizon)
     path = scenario.path() if path is None else path
     duration = scenario_duration(scenario, path) if duration is None else duration
     n_steps = int(round(duration / Ts))
@@ -106,7 +111,8 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
     if isinstance(controller, Preparable):
         controller.prepare(v_ref - PREPARED_SPEED_BAND, v_ref + PREPARED_SPEED_BAND)
     controller.reset()
-    rows, plans, input_plans, diverged, s_hint, u_prev = [], [], [], "", 0.0, 0.0
+    rows: list[StepRecord] = []
+    plans, input_plans, diverged, s_hint, u_prev = [], [], "", 0.0, 0.0
     tubes: list[Tube] = []
     for k in range(n_steps):
         err = tracking_errors(rep.X, rep.Y, rep.psi, rep.v_x, path, t_pre, s_hint)
@@ -132,8 +138,7 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         cmd = controller.step(obs)
         step_time = time.perf_counter() - t0
         if isinstance(controller, HasTube):  # the tube this step planned with
-            tubes.append(controller.tube_for(obs) if hasattr(controller, "tube_for")
-                         else controller.tube_at(obs.v_x))
+            tubes.append(controller.tube_for(obs))
         if not math.isfinite(cmd.steering):  # never sent to the plant
             raise NumericalError(f"{controller.name}: non-finite steering command "
                                  f"{cmd.steering!r} at t = {k * Ts:.2f} s")
@@ -141,52 +146,54 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         d = cmd.diagnostics
         plans.append(d.x_pred)
         input_plans.append(d.u_plan)
-        rows.append((k * Ts, rep.X, rep.Y, rep.psi, err.s_cg, err.e_y, err.e_phi, x[2], x[3],
-                     err.e_y_cg, err.e_phi_cg, err.rho, cmd.steering, rep.delta, rep.v_x, mu,
-                     mu_known, mu_sigma, rep.a_y, nxt.longitudinal_input, int(d.status),
-                     d.iterations, d.n_active, d.slack, int(d.fallback), d.tightening_floored,
-                     d.propagated, nxt.actuator_limited, 1e3 * step_time, 1e3 * d.solve_time_s))
+        rows.append(StepRecord(
+            k * Ts, rep.X, rep.Y, rep.psi, err.s_cg, err.e_y, err.e_phi, float(x[2]),
+            float(x[3]), err.e_y_cg, err.e_phi_cg, err.rho, cmd.steering, rep.delta, rep.v_x,
+            mu, mu_known, mu_sigma, rep.a_y, nxt.longitudinal_input, int(d.status),
+            d.iterations, d.n_active, d.slack, int(d.fallback), d.tightening_floored,
+            d.propagated, nxt.actuator_limited, 1e3 * step_time, 1e3 * d.solve_time_s))
         rep, diverged, u_prev = nxt, nxt.diverged, cmd.steering
         if diverged:
             break
-    log = pd.DataFrame(rows, columns=list(LOG_COLUMNS))
+    steps = tuple(rows)
+    log = log_frame(steps)
     plan_array = _stack(plans, (N_p + 1, 4))
-    metrics = compute_metrics(log, controller.name, scenario, plant.name, constraints,
-                              diverged)
-    metrics.update(friction_metrics(log, scenario, mu_knowledge))
-    metrics.update(prediction_metrics(prediction_error(
-        log[["e_y", "e_phi", "v_y", "r"]].to_numpy(), plan_array)))
+    metrics = replace(
+        compute_metrics(log, controller.name, scenario, plant.name, constraints, diverged),
+        friction=friction_metrics(log, scenario, mu_knowledge),
+        prediction=prediction_metrics(prediction_error(
+            log[["e_y", "e_phi", "v_y", "r"]].to_numpy(), plan_array)))
     half_width = None
     if isinstance(controller, HasTube) and len(log):
         tubes = tubes[:len(log)]
         half_width = np.stack([t.half_width for t in tubes])
-        metrics.update(tube_metrics(log, plan_array, tubes, controller.tube_at(v_ref),
-                                    constraints, scenario.mu_design, v_ref,
-                                    controller.params.delta_max,
-                                    controller.params.delta_rate_max * Ts))
+        metrics = replace(metrics, tube=tube_metrics(
+            log, plan_array, tubes, controller.tube_at(v_ref), constraints,
+            scenario.mu_design, v_ref, controller.params.delta_max,
+            controller.params.delta_rate_max * Ts))
     width = max((len(u) for u in input_plans if u is not None), default=0)
-    return SimResult(scenario, controller.name, log, metrics, plan_array,
+    return SimResult(scenario, controller.name, steps, metrics, plan_array,
                      _stack(input_plans, (width,)), half_width)
 
 
 def friction_metrics(log: pd.DataFrame, scenario: Scenario, mu_knowledge: str
-                     ) -> dict[str, object]:
+                     ) -> FrictionMetrics:
     """The road's profile, what the controller knew, and how far and how long it was wrong:
     RMSE of the known mu against the true one, and the time until it found the new mu
     (`sim.friction.change_delay`; NaN without a profile or if it never did)."""
     f = scenario.friction
     error = (log["mu_known"] - log["mu"]).to_numpy()
-    return {
-        "mu_profile": "constant" if f is None else f.spec(),
-        "mu_design": float(scenario.mu_design),  # the mu the path is sized to (the lowest)
-        "mu_end": float(scenario.mu if f is None else f.mu),
-        "mu_knowledge": mu_knowledge,
-        "mu_known_rmse": float(np.sqrt(np.mean(error**2))) if len(log) else float("nan"),
-        "mu_known_max_error": float(np.abs(error).max()) if len(log) else float("nan"),
-        "mu_delay_s": (float("nan") if f is None else
-                       change_delay(log["t"].to_numpy(), log["mu"].to_numpy(),
-                                    log["mu_known"].to_numpy(), f.mu)),
-    }
+    return FrictionMetrics(
+        mu_profile="constant" if f is None else f.spec(),
+        mu_design=float(scenario.mu_design),
+        mu_end=float(scenario.mu if f is None else f.mu),
+        mu_knowledge=mu_knowledge,
+        mu_known_rmse=float(np.sqrt(np.mean(error**2))) if len(log) else float("nan"),
+        mu_known_max_error=float(np.abs(error).max()) if len(log) else float("nan"),
+        mu_delay_s=(float("nan") if f is None else
+                    change_delay(log["t"].to_numpy(), log["mu"].to_numpy(),
+                                 log["mu_known"].to_numpy(), f.mu)),
+    )
 
 
 def _stack(rows: list[np.ndarray | None], shape: tuple[int, ...]) -> np.ndarray:

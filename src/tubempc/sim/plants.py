@@ -10,7 +10,12 @@ parameters than the controller's.
 Writing your own: a class with `name`, `params`, `reset(X, Y, psi, v_x)` and
 `step(delta_cmd, dt, *, mu, v_target)`, both returning a `PlantReport`; register a factory
 `factory(params: VehicleParams | None, **options) -> Plant` with `register_plant` (see
-`tests/sim/test_plant_protocol.py` for a 40-line linear single-track plant).
+`tests/sim/stub_plant.py` for a 40-line linear single-track plant).
+
+The registry is `PLANTS` (`tubempc.registry.Registry`, the controllers' and scenarios' type):
+`register_plant` is its `register`, `plant_names` and `plant_summary` its `names` and
+`summary`, and `make_plant(name, params, **options)` its `make` with the default plant and
+`params` checked.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from typing import Protocol, cast
 import numpy as np
 
 from tubempc.errors import InvalidInputError, require
+from tubempc.registry import Registry
 from tubempc.vehicle.params import VehicleParams, check_mu, check_positive
 from tubempc.vehicle.plant import (
     PlantState,
@@ -142,62 +148,30 @@ class TwoTrackPlant:
                            divergence_reason(v_x, v_y, r, True))
 
 
-PlantFactory = Callable[..., Plant]
-PLANT_MEMBERS = ("name", "params", "reset", "step")  # `Plant`
-
-
-@dataclass(frozen=True)
-class PlantEntry:
-    """A registered plant: how to build it and one line about it."""
-
-    factory: PlantFactory
-    summary: str
-
-
-_REGISTRY: dict[str, PlantEntry] = {}
+PLANT_MEMBERS = ("name", "params", "reset", "step")  # `Plant`: what a module:factory returns
+PLANTS: Registry[Plant] = Registry("plant", PLANT_MEMBERS)
+"""The plants by name (`tubempc.registry.Registry`; `tubempc plants`)."""
 DEFAULT_PLANT = "two-track"
 
-
-def register_plant(name: str, factory: PlantFactory, summary: str = "") -> None:
-    """Make `make_plant(name, params, **options)` call `factory(params, **options)`."""
-    require(isinstance(name, str) and name != "", "plant", f"name must be a non-empty string, "
-            f"got {name!r}")
-    require(callable(factory), "factory", f"must be callable, got {factory!r}")
-    if name in _REGISTRY:
-        raise InvalidInputError(f"plant: {name!r} is already registered")
-    _REGISTRY[name] = PlantEntry(factory, summary)
+# The registry's methods under the names the package and its users call them by.
+register_plant = PLANTS.register
+plant_names = PLANTS.names
+plant_summary = PLANTS.summary
 
 
 def make_plant(name: str = DEFAULT_PLANT, params: VehicleParams | None = None,
                **options: object) -> Plant:
-    """A new plant registered as `name` (or made by the factory `module:function`), for the
-    vehicle `params` (None: the plant's default, Table I for the built-in ones)."""
-    if not isinstance(name, str):
-        raise InvalidInputError(f"plant: must be a name (str), got {name!r}")
+    """`PLANTS.make(name, params, **options)`: a new plant registered as `name` (or made by the
+    factory `module:function`) for the vehicle `params` (None: the plant's default, Table I for
+    the built-in ones)."""
     if params is not None and not isinstance(params, VehicleParams):
         raise InvalidInputError(f"plant params: must be VehicleParams or None, got "
                                 f"{type(params).__name__} (a mapping of overrides: "
                                 "VehicleParams().with_overrides(...))")
-    if ":" in name:
-        from tubempc.control.interface import call_factory  # the controllers load with it
-
-        return call_factory(name, "plant", PLANT_MEMBERS, params, **options)
-    if name not in _REGISTRY:
-        raise InvalidInputError(f"plant: unknown {name!r}; known: {', '.join(plant_names())}")
-    return _REGISTRY[name].factory(params, **options)
+    return PLANTS.make(name, params, **options)
 
 
-def plant_names() -> list[str]:
-    """Names of the registered plants."""
-    return sorted(_REGISTRY)
-
-
-def plant_summary(name: str) -> str:
-    """The one-line description of a registered plant."""
-    return _REGISTRY[name].summary
-
-
-def _optional(module: str, attribute: str, extra: str) -> PlantFactory:
+def _optional(module: str, attribute: str, extra: str) -> Callable[..., Plant]:
     """A factory that imports `module` (an optional extra) only when the plant is built."""
     def factory(params: VehicleParams | None = None, **options: object) -> Plant:
         try:

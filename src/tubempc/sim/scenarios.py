@@ -8,13 +8,22 @@ which is where graceful degradation is measured. A scenario with a friction prof
 (`sim.friction`) starts on its mu and changes to the profile's along the path; its geometry is
 scaled to the lower of the two, so that the task stays drivable on the whole road and what
 differs between runs is what the controller knows.
+
+The registry is `SCENARIOS` (`tubempc.registry.Registry`, the controllers' and plants' type):
+`register_scenario(scenario)` is its `register` under the scenario's id, and
+`get_scenario(id, **overrides)` its `make`, the registered scenario with
+`Scenario.with_overrides(**overrides)` applied; `scenarios(...)` lists them in registration
+order, filtered.
 """
 
 from __future__ import annotations
 
+import functools
+import json
 import math
 from dataclasses import dataclass, replace
-from typing import Literal, get_args
+from importlib import resources
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -26,24 +35,24 @@ from tubempc.reference.paths import (
     lane_change_length_for,
     s_curve,
 )
+from tubempc.registry import Registry
 from tubempc.sim.friction import FrictionProfile
 from tubempc.vehicle.params import GRAVITY, check_mu, check_positive
 
+
+def _measured(name: str) -> dict[str, Any]:
+    """A table measured by one of the repository's studies (`studies/`), from the package's
+    data directory."""
+    doc: dict[str, Any] = json.loads(resources.files("tubempc").joinpath("data", name)
+                                     .read_text(encoding="utf-8"))
+    return doc
+
+
 # Largest steady lateral acceleration of the default plant [m/s^2] per mu, from a 80 km/h
-# constant-speed ramp steer; produced by `python -m tubempc.vehicle.handling`.
-# A test re-measures two entries, so a plant change that moves them fails loudly.
-MAX_LATERAL_ACCELERATION = {
-    0.2: 1.9654,  # 1.002 mu g
-    0.3: 2.9421,  # 1.000 mu g
-    0.4: 3.9099,  # 0.996 mu g
-    0.5: 4.8566,  # 0.990 mu g
-    0.6: 5.7525,  # 0.977 mu g
-    0.7: 6.5888,  # 0.959 mu g
-    0.85: 7.5869,  # 0.910 mu g
-    1.0: 8.3462,  # 0.851 mu g
-    1.2: 9.0968,  # 0.773 mu g
-    1.5: 9.8699,  # 0.671 mu g
-}
+# constant-speed ramp steer, written by `python -m studies.handling --write` (in the
+# repository). A test re-measures two entries, so a plant change that moves them fails loudly.
+MAX_LATERAL_ACCELERATION = {float(mu): float(a) for mu, a in _measured(
+    "handling_limits.json")["max_lateral_acceleration_m_s2"].items()}
 LANE_OFFSET = 3.5  # [m] lateral offset of a lane change (centre to centre)
 SPEED_RANGE_KMH = (5.0, 500.0)  # [km/h] reference speeds accepted (slower: the car stops)
 SCENARIO_MU_MIN = 0.05  # [-] lowest scenario friction (polished ice)
@@ -181,62 +190,69 @@ class Scenario:
                        severity=self.severity if severity is None else severity)
 
 
-_REGISTRY: dict[str, Scenario] = {}
+SCENARIOS: Registry[Scenario] = Registry("scenario")
+"""The scenarios by id (`tubempc.registry.Registry`; `tubempc scenarios`)."""
+get_scenario = SCENARIOS.make  # the name the package and its users call it by
+_OVERRIDES = ("mu", "severity", "speed_kmh")  # what `get_scenario(id, **overrides)` takes
 
 
-def register(scenario: Scenario) -> Scenario:
-    """Add a scenario to the registry (ids are unique)."""
-    require(scenario.id not in _REGISTRY, "scenario", f"id {scenario.id!r} already registered")
-    _REGISTRY[scenario.id] = scenario
+def register_scenario(scenario: Scenario) -> Scenario:
+    """Register `scenario` under its id, its summary the registry's; returns it."""
+    if not isinstance(scenario, Scenario):
+        raise InvalidInputError(f"scenario: must be a Scenario, got {scenario!r:.60}")
+    SCENARIOS.register(scenario.id, functools.partial(_overridden, scenario), scenario.summary)
     return scenario
 
 
-def get_scenario(scenario_id: str) -> Scenario:
-    """The registered scenario `scenario_id`; unknown ids raise naming the known ones."""
-    if not isinstance(scenario_id, str) or scenario_id not in _REGISTRY:
-        raise InvalidInputError(f"scenario: unknown {scenario_id!r}; known: "
-                                f"{', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[scenario_id]
+def _overridden(scenario: Scenario, **overrides: float | None) -> Scenario:
+    """`scenario` itself, or with `overrides` (`Scenario.with_overrides`); other names are
+    refused by name."""
+    unknown = sorted(set(overrides) - set(_OVERRIDES))
+    if unknown:
+        raise InvalidInputError(f"{unknown[0]}: unknown option; known: {', '.join(_OVERRIDES)}")
+    return scenario.with_overrides(**overrides) if overrides else scenario
 
 
 def scenarios(tuning: bool | None = None, friction: bool | None = None) -> list[Scenario]:
-    """All registered scenarios (optionally only tuning or only evaluation ones, only those
-    with or only those without a friction profile)."""
-    return [s for s in _REGISTRY.values() if (tuning is None or s.tuning == tuning)
+    """The registered scenarios in registration order (optionally only tuning or only
+    evaluation ones, only those with or only those without a friction profile)."""
+    every = [get_scenario(sid) for sid in SCENARIOS]
+    return [s for s in every if (tuning is None or s.tuning == tuning)
             and (friction is None or (s.friction is not None) == friction)]
 
 
 EVALUATION_SCENARIOS = ("dlc-80-0.85", "dlc-100-0.3")
 
-register(Scenario("dlc-80-0.85", "dlc", 80.0, 0.85, 0.7, False,
-                  "paper's conventional condition (Table III)"))
-register(Scenario("dlc-100-0.3", "dlc", 100.0, 0.3, 0.8, False,
-                  "paper's extreme condition (Table IV)"))
+register_scenario(Scenario("dlc-80-0.85", "dlc", 80.0, 0.85, 0.7, False,
+                           "paper's conventional condition (Table III)"))
+register_scenario(Scenario("dlc-100-0.3", "dlc", 100.0, 0.3, 0.8, False,
+                           "paper's extreme condition (Table IV)"))
 # The paper's two conditions at the severity where our Std MPC's RMSE e_y equals the paper's
 # (9.70 cm, 33.15 cm): the paper's difficulty matched on the baseline alone, its geometry being
-# unknown. Derived by bisection (`python -m tubempc.experiments.difficulty`); a test checks
-# that the registered severities still give the paper's Std MPC error within 5 %.
+# unknown. Derived by bisection and written by `python -m studies.difficulty --write`; a test
+# checks that the registered severities still give the paper's Std MPC error within 5 %.
 MATCHED_SCENARIOS = ("paper-80-0.85", "paper-100-0.3")
-register(Scenario("paper-80-0.85", "dlc", 80.0, 0.85, 0.8068, False,
-                  "paper's conventional condition, difficulty matched (Std MPC 9.70 cm)"))
-register(Scenario("paper-100-0.3", "dlc", 100.0, 0.3, 1.1959, False,
-                  "paper's extreme condition, difficulty matched (Std MPC 33.15 cm)"))
+_MATCHED = _measured("matched_severities.json")["severity"]
+register_scenario(Scenario("paper-80-0.85", "dlc", 80.0, 0.85, _MATCHED["paper-80-0.85"], False,
+                           "paper's conventional condition, difficulty matched (Std MPC 9.70 cm)"))
+register_scenario(Scenario("paper-100-0.3", "dlc", 100.0, 0.3, _MATCHED["paper-100-0.3"], False,
+                           "paper's extreme condition, difficulty matched (Std MPC 33.15 cm)"))
 # Two conditions away from the collection envelope's centre (90 km/h, mu 0.6), for the ablation
 # (docs/method.md); fixed before any ablation result was seen. Held out of the data like the
 # paper's two.
 OFF_CENTRE_SCENARIOS = ("dlc-65-1.0", "dlc-115-0.2")
-register(Scenario("dlc-65-1.0", "dlc", 65.0, 1.0, 0.7, False,
-                  "off-centre: slow lane change on dry asphalt (ablation)"))
-register(Scenario("dlc-115-0.2", "dlc", 115.0, 0.2, 0.8, False,
-                  "off-centre: fast lane change on ice-like friction (ablation)"))
+register_scenario(Scenario("dlc-65-1.0", "dlc", 65.0, 1.0, 0.7, False,
+                           "off-centre: slow lane change on dry asphalt (ablation)"))
+register_scenario(Scenario("dlc-115-0.2", "dlc", 115.0, 0.2, 0.8, False,
+                           "off-centre: fast lane change on ice-like friction (ablation)"))
 # The paper's two conditions with a sudden drop to mu 0.3 in the middle of the maneuver (the
 # geometry scaled to 0.3: drivable after the drop), evaluation only; fixed before any run.
 DROP_SCENARIOS = ("dlc-80-0.85-drop-0.3", "dlc-100-0.85-drop-0.3")
 _MID_DROP = FrictionProfile("step", 0.3)
-register(Scenario("dlc-80-0.85-drop-0.3", "dlc", 80.0, 0.85, 0.7, False,
-                  "conventional condition, mu drops to 0.3 mid-maneuver", _MID_DROP))
-register(Scenario("dlc-100-0.85-drop-0.3", "dlc", 100.0, 0.85, 0.8, False,
-                  "extreme condition reached by a drop from 0.85 mid-maneuver", _MID_DROP))
+register_scenario(Scenario("dlc-80-0.85-drop-0.3", "dlc", 80.0, 0.85, 0.7, False,
+                           "conventional condition, mu drops to 0.3 mid-maneuver", _MID_DROP))
+register_scenario(Scenario("dlc-100-0.85-drop-0.3", "dlc", 100.0, 0.85, 0.8, False,
+                           "extreme condition reached by a drop from 0.85 mid-maneuver", _MID_DROP))
 _TUNING_ROWS: list[tuple[str, PathKind, float, float, float, str]] = [
     ("tune-dlc-60-0.5", "dlc", 60.0, 0.5, 0.7, "slow lane change, medium friction"),
     ("tune-dlc-90-0.6", "dlc", 90.0, 0.6, 0.75, "lane change between the evaluation speeds"),
@@ -247,7 +263,7 @@ _TUNING_ROWS: list[tuple[str, PathKind, float, float, float, str]] = [
     ("tune-scurve-70-1.0", "s-curve", 70.0, 1.0, 0.7, "S-bend on dry asphalt"),
 ]
 for _id, _kind, _v, _mu, _frac, _summary in _TUNING_ROWS:
-    register(Scenario(_id, _kind, _v, _mu, _frac, True, _summary))
+    register_scenario(Scenario(_id, _kind, _v, _mu, _frac, True, _summary))
 # Tuning twins of the friction scenarios: a drop, a patch and a ramp elsewhere in speed and mu.
 _TUNING_FRICTION_ROWS: list[tuple[str, PathKind, float, float, float, str, FrictionProfile]] = [
     ("tune-dlc-90-0.7-drop-0.25", "dlc", 90.0, 0.7, 0.75, "lane change, drop to snow",
@@ -258,7 +274,7 @@ _TUNING_FRICTION_ROWS: list[tuple[str, PathKind, float, float, float, str, Frict
      FrictionProfile("ramp", 0.4, None, 60.0)),
 ]
 for _id, _kind, _v, _mu, _frac, _summary, _profile in _TUNING_FRICTION_ROWS:
-    register(Scenario(_id, _kind, _v, _mu, _frac, True, _summary, _profile))
+    register_scenario(Scenario(_id, _kind, _v, _mu, _frac, True, _summary, _profile))
 
 
 def scenario_duration(scenario: Scenario, path: Path) -> float:

@@ -29,7 +29,7 @@ from tubempc.control import make_controller
 from tubempc.control.bound import DisturbanceBound, bound_from_samples, utilisation
 from tubempc.control.interface import Command, Controller, Observation, Preparable
 from tubempc.errors import InvalidInputError, require
-from tubempc.processes import process_pool, stop_pool
+from tubempc.processes import worker_pool
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.friction import PROFILE_KINDS, FrictionProfile, ProfileKind
 from tubempc.sim.plants import DEFAULT_PLANT, Plant, make_plant, plant_identity
@@ -186,7 +186,8 @@ class ExcitedController:
     def __init__(self, inner: Controller, amplitude: float, hold_s: tuple[float, float],
                  seed: int) -> None:
         self.inner, self.amplitude, self.hold_s, self.seed = inner, amplitude, hold_s, seed
-        self.name, self.nominal, self.horizon = inner.name, inner.nominal, inner.horizon
+        self.name, self.horizon = inner.name, inner.horizon
+        self.sample_time, self.preview_time = inner.sample_time, inner.preview_time
         self.reset()
 
     def prepare(self, v_lo: float, v_hi: float) -> None:
@@ -205,7 +206,7 @@ class ExcitedController:
         if self._left <= 0.0:
             self._level = float(self._rng.uniform(-self.amplitude, self.amplitude))
             self._left = float(self._rng.uniform(*self.hold_s))
-        self._left -= self.nominal.Ts
+        self._left -= self.sample_time
         cmd = self.inner.step(obs)
         return Command(cmd.steering + self._level, cmd.diagnostics)
 
@@ -251,10 +252,10 @@ def run_episode(spec: EpisodeSpec, hold_s: tuple[float, float] = (0.2, 1.0),
     inner = make_controller(controller, nominal=nominal, params=params, **(options or {}))
     excited = ExcitedController(inner, spec.excitation_rad, hold_s, spec.seed)
     result = simulate(excited, spec.scenario, plant=plant.make())
-    log_, lost = result.log, bool(result.metrics["diverged"])
+    log_, lost = result.log, bool(result.metrics.diverged)
     if lost:
         log.info("episode %d lost control at t = %.2f s (%s); record cut there", spec.index,
-                 len(log_) * nominal.Ts, result.metrics["diverged_reason"])
+                 len(log_) * nominal.Ts, result.metrics.diverged_reason)
     return EpisodeData(spec, log_[["e_y", "e_phi", "v_y", "r"]].to_numpy(),
                        log_["mu"].to_numpy(), log_["delta_cmd"].to_numpy(),
                        log_["delta"].to_numpy(),
@@ -302,15 +303,11 @@ def run_episodes(specs: Sequence[EpisodeSpec], workers: int = 1, *,
             for spec in todo:
                 finished(run_episode(spec, hold_s, nominal, params, controller, options, plant))
         else:
-            with process_pool(workers) as pool:
+            with worker_pool(workers) as pool:  # Ctrl-C, SIGTERM: stopped at once
                 futures = [pool.submit(run_episode, spec, hold_s, nominal, params, controller,
                                        options, plant) for spec in todo]
-                try:
-                    for f in concurrent.futures.as_completed(futures):
-                        finished(f.result())
-                except BaseException:  # Ctrl-C, SIGTERM: stop now, not after the queue
-                    stop_pool(pool)
-                    raise
+                for f in concurrent.futures.as_completed(futures):
+                    finished(f.result())
     finally:
         bar.close()
     return [done[spec.index] for spec in specs]

@@ -322,7 +322,21 @@ def feature_box(ds: Dataset) -> FeatureBox:
     return FeatureBox(lo, hi)
 
 
-def envelope_exceedance(log: pd.DataFrame, box: FeatureBox) -> dict[str, object]:
+@dataclass(frozen=True)
+class EnvelopeExceedance:
+    """How far a closed-loop log leaves the training box (`envelope_exceedance`)."""
+
+    share_outside: float  # [-] share of steps with any feature outside the box
+    excess: tuple[float, ...]  # [box widths] per feature (FEATURE_NAMES), largest distance
+    # outside (0: inside)
+
+    def record(self) -> dict[str, Any]:
+        """results.json's `envelope_exceedance` entry: `share_outside`, `excess` by name."""
+        return {"share_outside": self.share_outside,
+                "excess": dict(zip(FEATURE_NAMES, self.excess, strict=True))}
+
+
+def envelope_exceedance(log: pd.DataFrame, box: FeatureBox) -> EnvelopeExceedance:
     """How far a closed-loop log leaves the training box: the share of steps with any feature
     outside it, and per feature the largest distance outside, in box widths (0: inside)."""
     xi = np.column_stack([log["e_y"], log["e_phi"], log["v_y"], log["r"], log["delta_cmd"],
@@ -330,6 +344,6 @@ def envelope_exceedance(log: pd.DataFrame, box: FeatureBox) -> dict[str, object]
     width = np.maximum(box.hi - box.lo, 1e-12)
     below, above = (box.lo - xi) / width, (xi - box.hi) / width
     excess = np.nan_to_num(np.maximum(np.maximum(below, above), 0.0))
-    return {"share_outside": float((excess > 0).any(axis=1).mean()) if len(xi) else 0.0,
-            "excess": {n: float(excess[:, i].max(initial=0.0))
-                       for i, n in enumerate(FEATURE_NAMES)}}
+    return EnvelopeExceedance(
+        float((excess > 0).any(axis=1).mean()) if len(xi) else 0.0,
+        tuple(float(excess[:, i].max(initial=0.0)) for i in range(len(FEATURE_NAMES))))

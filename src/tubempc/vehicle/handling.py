@@ -2,15 +2,13 @@
 
 Measured by a constant-speed slow ramp steer (a quasi-steady sequence of circles of shrinking
 radius): the PID holds the speed while the road-wheel angle rises at `ramp_rate`; the limit is
-the largest lateral acceleration reached. Run `python -m tubempc.vehicle.handling` to print the
-table that `tubempc.sim.scenarios` keeps as constants.
+the largest lateral acceleration reached. `python -m studies.handling --write` (in the
+repository) writes the table `tubempc.sim.scenarios` reads.
 """
 
 from __future__ import annotations
 
-import numpy as np
-
-from tubempc.vehicle.params import GRAVITY, VehicleParams, check_mu, check_positive
+from tubempc.vehicle.params import VehicleParams, check_mu, check_positive
 from tubempc.vehicle.plant import Plant, PlantState, initial_plant_state
 from tubempc.vehicle.speed_pid import SpeedPID, SpeedPIDState, speed_pid_step
 
@@ -36,17 +34,3 @@ def max_steady_lateral_acceleration(mu: float, v_x: float = MEASURE_SPEED,
             break  # past the limit: the car slides
         delta += ramp_rate * Ts
     return best
-
-
-def main() -> None:
-    """Print the limit table as Python source for `tubempc.sim.scenarios`."""
-    rows = [(mu, max_steady_lateral_acceleration(mu)) for mu in MEASURE_MU]
-    print("MAX_LATERAL_ACCELERATION = {  # mu: [m/s^2], 80 km/h ramp steer")
-    for mu, a in rows:
-        print(f"    {mu}: {a:.4f},  # {a / (mu * GRAVITY):.3f} mu g")
-    print("}")
-    print("# fraction of mu g:", np.round([a / (mu * GRAVITY) for mu, a in rows], 3))
-
-
-if __name__ == "__main__":
-    main()

@@ -2,7 +2,7 @@
 fits"), from the store of the sweep of `examples/grids/tube-design.toml` (tuning conditions
 only).
 
-`python -m tubempc.experiments.tube_design DIR [ROUND]` prints, per tube controller and
+`python -m studies.tube_design DIR [ROUND]` prints, per tube controller and
 candidate of round ROUND (1, the default, 2: `examples/grids/tube-design-2.toml`, or 3, the
 learned plan: `examples/grids/learned-plan.toml`), the
 failed cases (diverged or with a violation step), the worst case of max(RMSE preview, RMSE CG)
@@ -129,7 +129,7 @@ def main(argv: Sequence[str]) -> int:
     """Print the rule's tables and choices for the sweep folder argv[0] (round argv[1])."""
     rounds = "|".join(str(r) for r in ROUNDS)
     if len(argv) not in (1, 2) or (len(argv) == 2 and argv[1] not in rounds.split("|")):
-        sys.stderr.write(f"usage: python -m tubempc.experiments.tube_design SWEEP_DIR "
+        sys.stderr.write(f"usage: python -m studies.tube_design SWEEP_DIR "
                          f"[{rounds}]\n")
         return 2
     table = load_store(argv[0])

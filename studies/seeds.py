@@ -1,7 +1,7 @@
 """The training-seed spread of the Tube-DNN-MPC on the evaluation scenarios: error bars for the
 headline (docs/method.md).
 
-`python -m tubempc.experiments.seeds DATA.npz W_PHYS.json [SEED ...]` trains the Table II
+`python -m studies.seeds DATA.npz W_PHYS.json [SEED ...]` trains the Table II
 network once per seed on the collected data (early stopping, `PATIENCE`), simulates the
 Tube-DNN-MPC and the Tube-MPC (W_PHYS) on both evaluation scenarios and prints RMSE e_y, CG
 RMSE and the reduction against the Tube-MPC per seed, with their mean and standard deviation.
@@ -65,10 +65,10 @@ def spread_table(rows: list[dict[str, Any]]) -> str:
         cells = []
         for sid in EVALUATION_SCENARIOS:
             m, t = row["metrics"][sid], tube[sid]
-            red = 100 * (1 - m["rmse_e_y_m"] / t["rmse_e_y_m"])
+            red = 100 * (1 - m.rmse_e_y_m / t.rmse_e_y_m)
             reductions[sid].append(red)
-            rmse[sid].append(100 * m["rmse_e_y_m"])
-            cells.append(f"{100 * m['rmse_e_y_m']:.2f} / {100 * m['rmse_e_y_cg_m']:.2f}, "
+            rmse[sid].append(100 * m.rmse_e_y_m)
+            cells.append(f"{100 * m.rmse_e_y_m:.2f} / {100 * m.rmse_e_y_cg_m:.2f}, "
                          f"{red:+.1f} %")
         lines.append(f"| {row['seed']} | {row['best_epoch']} | " + " | ".join(cells) + " |")
     lines.append("| mean +- sd | | " + " | ".join(
@@ -76,14 +76,14 @@ def spread_table(rows: list[dict[str, Any]]) -> str:
         f"{np.mean(reductions[s]):.1f} +- {np.std(reductions[s], ddof=1):.1f} %"
         for s in EVALUATION_SCENARIOS) + " |")
     lines.append("| Tube-MPC | | " + " | ".join(
-        f"{100 * tube[s]['rmse_e_y_m']:.2f} / {100 * tube[s]['rmse_e_y_cg_m']:.2f}"
+        f"{100 * tube[s].rmse_e_y_m:.2f} / {100 * tube[s].rmse_e_y_cg_m:.2f}"
         for s in EVALUATION_SCENARIOS) + " |")
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str]) -> int:
     if len(argv) < 3:
-        print("usage: python -m tubempc.experiments.seeds DATA.npz W_PHYS.json SEED SEED [...]",
+        print("usage: python -m studies.seeds DATA.npz W_PHYS.json SEED SEED [...]",
               file=sys.stderr)
         return 2
     try:

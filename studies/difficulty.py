@@ -1,21 +1,24 @@
 """The paper's difficulty, matched on the baseline alone.
 
-`python -m tubempc.experiments.difficulty` re-derives the registered severities.
+`python -m studies.difficulty` re-derives the registered severities; `--write` writes them to
+src/tubempc/data/matched_severities.json, which `tubempc.sim.scenarios` reads.
 
 The paper's lane-change geometry is unknown; its Std MPC error is known. For each of its two
 conditions this finds, by bisection on the severity (Std MPC, default settings, the two-track
-plant), where our Std MPC's preview-point RMSE e_y equals the paper's, and prints the severities
-that `sim/scenarios.py` registers as `paper-80-0.85` and `paper-100-0.3`.
+plant), where our Std MPC's preview-point RMSE e_y equals the paper's: the severities of
+`paper-80-0.85` and `paper-100-0.3`.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
-import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from tubempc.control import make_controller
-from tubempc.errors import InvalidInputError
+from tubempc.experiments.artifacts import json_writer, write_all_atomic
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.scenarios import SEVERITY_RANGE, get_scenario
 
@@ -25,6 +28,7 @@ log = logging.getLogger(__name__)
 PAPER_STD_RMSE = {"dlc-80-0.85": ("paper-80-0.85", 0.0970),
                   "dlc-100-0.3": ("paper-100-0.3", 0.3315)}
 TOLERANCE = 1e-3  # [-] severity bracket width at which the bisection stops
+SEVERITIES_FILE = Path(__file__).resolve().parents[1] / "src/tubempc/data/matched_severities.json"
 
 
 @dataclass(frozen=True)
@@ -41,7 +45,7 @@ class Match:
 def std_rmse(scenario: str, severity: float) -> float:
     """Preview-point RMSE e_y [m] of the default Std MPC on `scenario` at `severity`."""
     task = get_scenario(scenario).with_overrides(severity=severity)
-    return float(simulate(make_controller("std"), task).metrics["rmse_e_y_m"])
+    return float(simulate(make_controller("std"), task).metrics.rmse_e_y_m)
 
 
 def match_severity(scenario: str, target_m: float) -> Match:
@@ -65,18 +69,27 @@ def match_severity(scenario: str, target_m: float) -> Match:
     return Match(scenario, target_m, round(s, 4), target_m + f, True)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Print the matched severity of each paper condition."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """Print the matched severity of each paper condition; with --write, write the data
+    file."""
+    parser = argparse.ArgumentParser(prog="python -m studies.difficulty")
+    parser.add_argument("--write", action="store_true", help=f"write {SEVERITIES_FILE.name}")
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    if argv:
-        raise InvalidInputError("difficulty: takes no arguments")
+    severities: dict[str, float] = {}
     for base, (sid, target) in PAPER_STD_RMSE.items():
         m = match_severity(base, target)
+        severities[sid] = m.severity
         print(f"{sid}: severity {m.severity:.4f} gives Std MPC RMSE e_y "
               f"{100 * m.rmse_e_y_m:.2f} cm (paper {100 * target:.2f} cm)"
               + ("" if m.reached else " - not reached in the severity range; closest used"))
+    if args.write:
+        write_all_atomic({SEVERITIES_FILE: json_writer(
+            {"source": "python -m studies.difficulty --write", "plant": "two-track",
+             "severity": severities})})
+        print(f"wrote {SEVERITIES_FILE}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    raise SystemExit(main())

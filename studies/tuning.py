@@ -1,21 +1,21 @@
 """Design sweeps on the tuning scenarios only (never the evaluation ones).
 
-`python -m tubempc.experiments.tuning preview` prints the preview-time sweep of docs/method.md,
-`python -m tubempc.experiments.tuning tube` the sweep that chose the tube's statistic and LQR,
-`python -m tubempc.experiments.tuning peers [PEER ...]` the peers' gain grids and their choice
+`python -m studies.tuning preview` prints the preview-time sweep of docs/method.md,
+`python -m studies.tuning tube` the sweep that chose the tube's statistic and LQR,
+`python -m studies.tuning peers [PEER ...]` the peers' gain grids and their choice
 (every peer, or those named),
-`python -m tubempc.experiments.tuning features DATA.npz OUTDIR [PAPER_MODEL]` trains the
+`python -m studies.tuning features DATA.npz OUTDIR [PAPER_MODEL]` trains the
 `mismatch` feature set (and the paper's, unless its model is given) and applies the rule of
 docs/method.md ("Features that explain the mismatch"),
-`python -m tubempc.experiments.tuning joint DATA.npz OUTDIR PAPER_MODEL MISMATCH_MODEL` the joint
+`python -m studies.tuning joint DATA.npz OUTDIR PAPER_MODEL MISMATCH_MODEL` the joint
 choice of feature set, alpha and feedforward by the rule of the same section,
-`python -m tubempc.experiments.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
+`python -m studies.tuning datasize DATA.npz [EPOCHS]` the effect of the number of
 training episodes on the residual's held-out error and on W_err,
-`python -m tubempc.experiments.tuning friction` the tube controllers' margin on an estimated mu
+`python -m studies.tuning friction` the tube controllers' margin on an estimated mu
 (docs/method.md, "Friction that changes under the car"),
-`python -m tubempc.experiments.tuning nominal` the tube controllers' nominal state, re-initialised
+`python -m studies.tuning nominal` the tube controllers' nominal state, re-initialised
 or propagated (docs/method.md, "The tube and the Tube-MPC"),
-`python -m tubempc.experiments.tuning operating-point W_PHYS MODEL` the global box against the
+`python -m studies.tuning operating-point W_PHYS MODEL` the global box against the
 boxes by utilisation and by utilisation and friction, and the rule's choice for `tube-dnn`
 (same section).
 """
@@ -27,7 +27,7 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -44,6 +44,17 @@ LQR_R = (1.0, 10.0, 100.0, 1e3, 1e4)  # candidate LQR input weights (Q = LQRWeig
 SLACK_FREE_SHARE = 0.95  # the tube must plan within its tightened set this often
 
 
+T = TypeVar("T")
+
+
+def _part(part: T | None) -> T:
+    """A part of the metrics these runs have (the loop's friction, a tube controller's
+    tube)."""
+    if part is None:
+        raise ValueError("metrics: a part these runs have is missing")
+    return part
+
+
 def preview_time_sweep(t_pres: Sequence[float] = PREVIEW_TIMES) -> list[dict[str, float]]:
     """Std MPC over all tuning scenarios per t_pre [s]: mean RMSE (preview, CG), worst CG max."""
     rows = []
@@ -51,16 +62,16 @@ def preview_time_sweep(t_pres: Sequence[float] = PREVIEW_TIMES) -> list[dict[str
         m = [simulate(make_controller("std", nominal=NominalSettings(t_pre=t_pre)), sc).metrics
              for sc in scenarios(tuning=True, friction=False)]
         rows.append({"t_pre": t_pre,
-                     "rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),
-                     "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
-                     "worst_max_e_y_cg_m": float(np.max([r["max_e_y_cg_m"] for r in m]))})
+                     "rmse_e_y_m": float(np.mean([r.rmse_e_y_m for r in m])),
+                     "rmse_e_y_cg_m": float(np.mean([r.rmse_e_y_cg_m for r in m])),
+                     "worst_max_e_y_cg_m": float(np.max([r.max_e_y_cg_m for r in m]))})
     return rows
 
 
 def _tube_row(R: float, statistic: str) -> dict[str, float | str]:
     m = [simulate(make_controller("tube", lqr=LQRWeights(R=R), statistic=statistic), sc).metrics
          for sc in scenarios(tuning=True, friction=False)]
-    mean = {k: float(np.mean([r[k] for r in m]))
+    mean = {k: float(np.mean([r.record()[k] for r in m]))
             for k in ("rmse_e_y_m", "rmse_e_y_cg_m", "feasibility_rate", "tube_containment",
                       "corridor_tightening_iN_frac", "yaw_rate_tightening_iN_frac",
                       "steering_tightening_iN_frac", "rate_tightening_iN_frac",
@@ -130,13 +141,13 @@ PEER_GRIDS: dict[str, list[dict[str, object]]] = {
 def _peer_row(peer: str, options: dict[str, object]) -> dict[str, Any]:
     m = [simulate(make_controller(peer, **options), sc).metrics
          for sc in scenarios(tuning=True, friction=False)]
-    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]
+    worse = [max(float(r.rmse_e_y_m), float(r.rmse_e_y_cg_m)) for r in m]
     return {"peer": peer, "options": options,
-            "diverged": sum(bool(r["diverged"]) for r in m),
+            "diverged": sum(bool(r.diverged) for r in m),
             "mean_worse_rmse_m": float(np.mean(worse)),
-            "rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),
-            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
-            "violation_steps": int(sum(int(r["violation_steps"]) for r in m))}
+            "rmse_e_y_m": float(np.mean([r.rmse_e_y_m for r in m])),
+            "rmse_e_y_cg_m": float(np.mean([r.rmse_e_y_cg_m for r in m])),
+            "violation_steps": int(sum(int(r.violation_steps) for r in m))}
 
 
 def peer_sweep(peers: Sequence[str] = tuple(PEER_GRIDS), workers: int = 2
@@ -175,11 +186,11 @@ def _margin_row(controller: str, k: float) -> dict[str, Any]:
     m = [simulate(make_controller(controller, mu_margin_sigmas=k), sc,
                   mu_knowledge="estimated").metrics
          for sc in scenarios(tuning=True, friction=True)]
-    worse = [max(float(r["rmse_e_y_m"]), float(r["rmse_e_y_cg_m"])) for r in m]
-    return {"controller": controller, "k": k, "diverged": sum(bool(r["diverged"]) for r in m),
+    worse = [max(float(r.rmse_e_y_m), float(r.rmse_e_y_cg_m)) for r in m]
+    return {"controller": controller, "k": k, "diverged": sum(bool(r.diverged) for r in m),
             "mean_worse_rmse_m": float(np.mean(worse)),
-            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),
-            "mu_known_rmse": float(np.mean([r["mu_known_rmse"] for r in m]))}
+            "violation_steps": int(sum(int(r.violation_steps) for r in m)),
+            "mu_known_rmse": float(np.mean([_part(r.friction).mu_known_rmse for r in m]))}
 
 
 def margin_sweep(controllers: Sequence[str] = ("tube", "tube-dnn"),
@@ -218,17 +229,17 @@ TIE_M = 0.001  # [m] a score this close to a simpler candidate's goes to the sim
 def _box_row(controller: str, box: str, files: dict[str, str]) -> dict[str, Any]:
     rows = [(sc.mu, simulate(make_controller(controller, **BOXES[box], **files), sc).metrics)
             for sc in scenarios(tuning=True, friction=False)]
-    worse = [(mu, max(float(m["rmse_e_y_m"]), float(m["rmse_e_y_cg_m"]))) for mu, m in rows]
+    worse = [(mu, max(float(m.rmse_e_y_m), float(m.rmse_e_y_cg_m))) for mu, m in rows]
     return {"controller": controller, "box": box,
             "score_m": float(np.mean([np.mean([w for mu, w in worse if mu < LOW_FRICTION]),
                                       np.mean([w for mu, w in worse if mu >= LOW_FRICTION])])),
             "mean_worse_m": float(np.mean([w for _, w in worse])),
-            "diverged": sum(bool(m["diverged"]) for _, m in rows),
-            "violation_steps": int(sum(int(m["violation_steps"]) for _, m in rows)),
-            "rmse_e_y_m": float(np.mean([m["rmse_e_y_m"] for _, m in rows])),
-            "rmse_e_y_cg_m": float(np.mean([m["rmse_e_y_cg_m"] for _, m in rows])),
-            "slack_share": float(np.mean([m["slack_steps"] / m["steps"] for _, m in rows])),
-            "containment_i1": float(np.mean([m["tube_containment_i1"] for _, m in rows]))}
+            "diverged": sum(bool(m.diverged) for _, m in rows),
+            "violation_steps": int(sum(int(m.violation_steps) for _, m in rows)),
+            "rmse_e_y_m": float(np.mean([m.rmse_e_y_m for _, m in rows])),
+            "rmse_e_y_cg_m": float(np.mean([m.rmse_e_y_cg_m for _, m in rows])),
+            "slack_share": float(np.mean([m.slack_steps / m.steps for _, m in rows])),
+            "containment_i1": float(np.mean([_part(m.tube).containment_i1 for _, m in rows]))}
 
 
 def choose_box(rows: Sequence[dict[str, Any]]) -> str:
@@ -276,7 +287,7 @@ def _print_nominal() -> None:
         worse = mean(lambda r: max(r["rmse_e_y_m"], r["rmse_e_y_cg_m"]))
         print(f"| {c} | {state} | {100 * mean(lambda r: r['rmse_e_y_m']):.2f} "
               f"| {100 * mean(lambda r: r['rmse_e_y_cg_m']):.2f} | {100 * worse:.2f} "
-              f"| {sum(bool(r['diverged']) for r in m)} "
+              f"| {sum(bool(r.diverged) for r in m)} "
               f"| {100 * mean(lambda r: r['propagated_steps'] / r['steps']):.0f} % "
               f"| {mean(lambda r: r['tube_containment_i1']):.2f} |")
 
@@ -286,13 +297,13 @@ def _dnn_means(model_file: str, scenario_ids: Sequence[str], controller: str = "
     opts = {} if controller.startswith("std") else {"model_file": model_file}
     m = [simulate(make_controller(controller, **opts, **options), get_scenario(s)).metrics
          for s in scenario_ids]
-    return {"rmse_e_y_m": float(np.mean([r["rmse_e_y_m"] for r in m])),
-            "rmse_e_y_cg_m": float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
-            "diverged": sum(bool(r["diverged"]) for r in m),
-            "violation_steps": int(sum(int(r["violation_steps"]) for r in m)),
-            "per_scenario": {s: {"rmse_e_y_m": r["rmse_e_y_m"], "rmse_e_y_cg_m":
-                                 r["rmse_e_y_cg_m"], "violation_steps": r["violation_steps"],
-                                 "diverged": r["diverged"]}
+    return {"rmse_e_y_m": float(np.mean([r.rmse_e_y_m for r in m])),
+            "rmse_e_y_cg_m": float(np.mean([r.rmse_e_y_cg_m for r in m])),
+            "diverged": sum(bool(r.diverged) for r in m),
+            "violation_steps": int(sum(int(r.violation_steps) for r in m)),
+            "per_scenario": {s: {"rmse_e_y_m": r.rmse_e_y_m, "rmse_e_y_cg_m":
+                                 r.rmse_e_y_cg_m, "violation_steps": r.violation_steps,
+                                 "diverged": r.diverged}
                              for s, r in zip(scenario_ids, m, strict=True)}}
 
 
