@@ -1,4 +1,4 @@
-"""The pre-registered choice rules of `experiments.tuning`, on hand-made rows."""
+"""The pre-registered choice rules of `studies.tuning`, on hand-made rows."""
 
 from studies.tuning import BOXES, choose_box
 
