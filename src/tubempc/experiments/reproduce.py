@@ -62,7 +62,7 @@ from tubempc.experiments.stages import (
     versions,
 )
 from tubempc.sim.closed_loop import SimResult, simulate
-from tubempc.sim.metrics import EpisodeMetrics, steps_of
+from tubempc.sim.metrics import EpisodeMetrics
 from tubempc.sim.scenarios import get_scenario
 from tubempc.vehicle.calibration import Car, car_to_toml
 from tubempc.vehicle.nominal import NominalSettings
@@ -94,7 +94,7 @@ def _load_result(path: Path, controller: str, scenario: str) -> SimResult:
     with np.load(path, allow_pickle=False) as f:
         log_ = pd.DataFrame({k[4:]: f[k] for k in f.files if k.startswith("log.")})
         half = f["tube_half_width"] if "tube_half_width" in f.files else None
-        return SimResult(get_scenario(scenario), controller, steps_of(log_),
+        return SimResult(get_scenario(scenario), controller, log_,
                          EpisodeMetrics.from_record(json.loads(str(f["metrics"]))), f["plans"],
                          f["input_plans"], half)
 

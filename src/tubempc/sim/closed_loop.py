@@ -36,6 +36,7 @@ from tubempc.sim.metrics import (
     log_frame,
     prediction_error,
     prediction_metrics,
+    steps_of,
     tube_metrics,
 )
 from tubempc.sim.plants import Plant, make_plant
@@ -51,20 +52,20 @@ LOSS_OF_CONTROL_E_PHI = 0.6  # [rad] ... or |e_phi| this (the car has left the t
 
 @dataclass(frozen=True)
 class SimResult:
-    """A finished episode: its steps and the CONTRACT metrics."""
+    """A finished episode: its steps (as a table and as records) and the CONTRACT metrics."""
 
     scenario: Scenario
     controller: str
-    steps: tuple[StepRecord, ...]  # one per control step
+    log: pd.DataFrame  # one row per control step, columns LOG_COLUMNS (`log_frame`)
     metrics: EpisodeMetrics
     plans: np.ndarray  # (T, N_p+1, 4) nominal prediction used at each step (NaN: none)
     input_plans: np.ndarray  # (T, N_c) [rad] planned inputs of that prediction (NaN: none)
     tube_half_width: np.ndarray | None  # (T, N_p+1, 4) interval hull of X~_i (tube controllers)
 
     @cached_property
-    def log(self) -> pd.DataFrame:
-        """The steps as a table, one row per step, columns LOG_COLUMNS."""
-        return log_frame(self.steps)
+    def steps(self) -> tuple[StepRecord, ...]:
+        """The log's rows as typed records, one per control step."""
+        return steps_of(self.log)
 
 
 def _loss_of_control(e_y: float, e_phi: float) -> str:
@@ -155,8 +156,7 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
         rep, diverged, u_prev = nxt, nxt.diverged, cmd.steering
         if diverged:
             break
-    steps = tuple(rows)
-    log = log_frame(steps)
+    log = log_frame(rows)
     plan_array = _stack(plans, (N_p + 1, 4))
     metrics = replace(
         compute_metrics(log, controller.name, scenario, plant.name, constraints, diverged),
@@ -172,7 +172,7 @@ def simulate(controller: Controller, scenario: Scenario, *, plant: Plant | None 
             scenario.mu_design, v_ref, controller.params.delta_max,
             controller.params.delta_rate_max * Ts))
     width = max((len(u) for u in input_plans if u is not None), default=0)
-    return SimResult(scenario, controller.name, steps, metrics, plan_array,
+    return SimResult(scenario, controller.name, log, metrics, plan_array,
                      _stack(input_plans, (width,)), half_width)
 
 
