@@ -4,8 +4,9 @@ only).
 
 `python -m studies.tube_design DIR [ROUND]` prints, per tube controller and
 candidate of round ROUND (1, the default, 2: `examples/grids/tube-design-2.toml`, 3, the
-learned plan: `examples/grids/learned-plan.toml`, or 4, the horizon:
-`examples/grids/horizon.toml`), the
+learned plan: `examples/grids/learned-plan.toml`, 4, the horizon:
+`examples/grids/horizon.toml`, or 5, the kinematics with the horizon:
+`examples/grids/kinematics.toml`), the
 failed cases (diverged or with a violation step), the worst case of max(RMSE preview, RMSE CG)
 over the conditions where no candidate fails, and what is reported beside it (feasibility,
 containment at i = 1, floored and held steps), then the candidate the rule chooses.
@@ -34,6 +35,8 @@ ROUNDS: dict[int, dict[str, tuple[str, ...]]] = {  # per round and tube controll
     3: {"tube-dnn": ("tube-dnn", "tube-dnn+feedforward", "tube-dnn-ltv",  # the learned plan
                      "tube-dnn-ltv+feedforward", "tube-dnn-ltv+feedforward+cg")},
     4: {"std": ("std", "std+N20"), "tube": ("tube", "tube+N20")},  # the horizon
+    5: {"std": ("std", "std+rigid", "std+rigid+N20"),  # the kinematics with the horizon
+        "tube": ("tube", "tube+rigid", "tube+rigid+N20")},
 }
 TIE_M = 0.001  # [m] a candidate this close to a simpler one on the worst case goes to the simpler
 CONDITION = ("scenario", "speed_kmh", "mu", "severity")

@@ -6,7 +6,7 @@ residual sequence W = [w_0..w_{N_p-1}] and the previewed curvature Rho fixed bef
 Inputs U = Gamma dU + 1 u_prev; with N_c < N_p the last input is held. Stacked:
 X = [x_1..x_{N_p}] = Acal x0 + Bcal U + Bw W + Ecal Rho, outputs Y = Cy X (y = C_d x, Eq. 17).
 
-Cost (Eq. 14a): sum_i y_i' Q0 y_i + R_u u_j^2 + R_du du_j^2 = 1/2 dU' H dU + f' dU + const, with H
+Cost (Eq. 14a): sum_{i <= N_q} y_i' Q0 y_i + R_u u_j^2 + R_du du_j^2 = 1/2 dU' H dU + f' dU + const, with H
 of Eq. (19a) and f of Eq. (19b) affine in the step's dynamic parameters p = [x0, u_prev, W, Rho]:
 f = G p (`CondensedCost.gradient`).
 """
@@ -45,6 +45,8 @@ class MPCWeights:
     R_du: float = 20.0  # [-] on the increment du, R_Delta = R_du I_{N_c}
     N_p: int = 10  # [-] prediction horizon (steps)
     N_c: int = 10  # [-] control horizon (steps), N_c <= N_p; the last input is held after it
+    N_q: int | None = None  # [-] outputs weighed by Q0: y_1..y_{N_q} (None: N_p); the steps
+    # beyond only constrain (a constraint horizon longer than the cost's), N_q <= N_p
 
     def __post_init__(self) -> None:
         require(len(self.Q0) == N_Y, "Q0", f"must have {N_Y} entries, got {self.Q0!r}")
@@ -57,6 +59,15 @@ class MPCWeights:
                 "R_du", f"must be a finite positive number (keeps H positive definite), "
                 f"got {self.R_du!r}")
         _check_horizons(self.N_p, self.N_c)
+        if self.N_q is not None:
+            require(isinstance(self.N_q, int | np.integer) and not isinstance(self.N_q, bool)
+                    and 1 <= self.N_q <= self.N_p, "N_q",
+                    f"must be a positive integer not above N_p = {self.N_p}, got {self.N_q!r}")
+
+    @property
+    def cost_horizon(self) -> int:
+        """N_q [-]: the outputs y_1..y_{N_q} carry the tracking cost."""
+        return self.N_p if self.N_q is None else int(self.N_q)
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +144,8 @@ def condensed_cost(lifted: Lifted, weights: MPCWeights,
     (`steady_state_gains`) penalises u_j - g_u rho_j, e_phi,i+1 - g_ephi rho_i and
     v_y,i+1 - g_vy rho_i instead of u, e_phi and v_y (beyond the paper)."""
     N_p, N_c = lifted.N_p, lifted.N_c
-    Qy = np.kron(np.eye(N_p), np.diag(weights.Q0))  # Q_y = I (x) Q0
+    weighed = (np.arange(N_p) < min(weights.cost_horizon, N_p)).astype(np.float64)
+    Qy = np.kron(np.diag(weighed), np.diag(weights.Q0))  # Q_y = I (x) Q0 on y_1..y_{N_q}
     R = weights.R_u * np.eye(N_c)
     BQ = lifted.By.T @ Qy
     M = BQ @ lifted.By + R  # B_y' Q_y B_y + R

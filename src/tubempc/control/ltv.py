@@ -51,7 +51,8 @@ def solve_ltv(qp: CondensedQP, A_seq: np.ndarray, B_seq: np.ndarray, c_seq: np.n
     w = qp.weights
     H, f, A_z, upper, lower, response = _ltv_problem(
         A_seq, B_seq, c_seq, x0, float(u_prev), rho, np.asarray(w.Q0, dtype=np.float64),
-        float(w.R_u), float(w.R_du), N_c, np.asarray(qp.constrained_states, dtype=np.intp),
+        float(w.R_u), float(w.R_du), N_c, min(w.cost_horizon, N_p),
+        np.asarray(qp.constrained_states, dtype=np.intp),
         np.asarray(qp.state_scale, dtype=np.float64), qp.slack_linear, qp.slack_quadratic,
         np.asarray(qp.feedforward, dtype=np.float64), _OUTPUTS,
         np.ascontiguousarray(bounds.u_lo, dtype=np.float64),
@@ -97,7 +98,7 @@ def linearisation(A_d: np.ndarray, B_d: np.ndarray, X: np.ndarray, u: np.ndarray
 @njit(cache=True)
 def _ltv_problem(A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, u_prev: float,
                  rho: np.ndarray, Q0: np.ndarray, R_u: float, R_du: float, N_c: int,
-                 states: np.ndarray, scale: np.ndarray, slack_linear: float,
+                 N_q: int, states: np.ndarray, scale: np.ndarray, slack_linear: float,
                  slack_quadratic: float, gains: np.ndarray, outputs: np.ndarray,
                  u_lo: np.ndarray, u_hi: np.ndarray, y_lo: np.ndarray, y_hi: np.ndarray,
                  du_max: np.ndarray, big: float, cg_weight: float, L_pre: float
@@ -119,11 +120,11 @@ def _ltv_problem(A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, u_
         S[i + 1] = A[i] @ S[i]
         for j in range(min(i, N_c - 1) + 1):
             S[i + 1, :, j] += B[i]
-    # Cost: sum_i Q0 (y_{i+1} - y_ref,i)^2 + R_u (u_j - g_u rho_j)^2 + R_du du_j^2.
+    # Cost: sum_{i < N_q} Q0 (y_{i+1} - y_ref,i)^2 + R_u (u_j - g_u rho_j)^2 + R_du du_j^2.
     H = np.zeros((n_z, n_z))
     f = np.zeros(n_z)
     ref = np.zeros(N_X)
-    for i in range(N_p):
+    for i in range(N_q):
         ref[outputs[1]] = gains[1] * rho[i]
         ref[outputs[2]] = gains[2] * rho[i]
         for o in range(outputs.size):
