@@ -4,7 +4,8 @@
 src/tubempc/data/matched_severities.json, which `tubempc.sim.scenarios` reads.
 
 The paper's lane-change geometry is unknown; its Std MPC error is known. For each of its two
-conditions this finds, by bisection on the severity (Std MPC, default settings, the two-track
+conditions this finds, by bisection on the severity (the paper's Std MPC, `std-paper`: Table
+I's horizon and Eq. 2a as printed, the two-track
 plant), where our Std MPC's preview-point RMSE e_y equals the paper's: the severities of
 `paper-80-0.85` and `paper-100-0.3`.
 """
@@ -43,9 +44,9 @@ class Match:
 
 
 def std_rmse(scenario: str, severity: float) -> float:
-    """Preview-point RMSE e_y [m] of the default Std MPC on `scenario` at `severity`."""
+    """Preview-point RMSE e_y [m] of the paper's Std MPC on `scenario` at `severity`."""
     task = get_scenario(scenario).with_overrides(severity=severity)
-    return float(simulate(make_controller("std"), task).metrics.rmse_e_y_m)
+    return float(simulate(make_controller("std-paper"), task).metrics.rmse_e_y_m)
 
 
 def match_severity(scenario: str, target_m: float) -> Match:

@@ -7,6 +7,7 @@ import pytest
 
 from tubempc.control import Observation, make_controller
 from tubempc.control.bound import bound_from_samples
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.control.qp import DAQP_INF, DAQPWorkspace, QPStatus, solve_qp_stacked
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
 from tubempc.learning.config import TrainingConfig, TrainingHistory
@@ -22,6 +23,8 @@ from tubempc.learning.residual import (
 from tubempc.learning.standardiser import Standardiser
 from tubempc.vehicle import VehicleParams
 from tubempc.vehicle.nominal import NominalSettings
+
+N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
 
 ARRAY_FIELDS = ("u_lo", "u_hi", "y_lo", "y_hi", "du_max")  # of QPBounds
 
@@ -88,7 +91,7 @@ def test_absent_sides_at_daqp_infinity_are_absent():
 def test_cached_bounds_equal_the_plain_ones(name):
     ctrl = make_controller(name)
     for v, mu in ((16.7, 0.3), (22.2, 0.85), (33.3, 1.0), (27.8, 0.2)):
-        obs = Observation(np.zeros(4), v, mu, np.zeros(10), 0.0, 0.0)
+        obs = Observation(np.zeros(4), v, mu, np.zeros(N), 0.0, 0.0)
         point = ctrl.point_at(v)
         fast = ctrl.bounds(obs, point)
         if name == "tube":
@@ -104,7 +107,7 @@ def test_cached_bounds_keep_the_floor_and_the_exhausted_corridor():
     big = bound_from_samples("W_phys", np.tile([0.2, 0.0084, 0.55, 0.29], (5, 1)),
                              NominalSettings(), VehicleParams(), {"test": True})
     ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max", fit_share=None))  # uncut
-    obs = Observation(np.zeros(4), 22.2, 0.85, np.zeros(10), 0.0, 0.0)
+    obs = Observation(np.zeros(4), 22.2, 0.85, np.zeros(N), 0.0, 0.0)
     point = ctrl.point_at(22.2)
     fast, plain = ctrl.bounds(obs, point), ctrl.tightened_bounds(obs, point.tube)
     assert fast.floored and plain.floored and fast.y_hi[-1, 0] == 0.0

@@ -4,8 +4,12 @@ import numpy as np
 import pytest
 
 from tubempc.control import ConstraintSet, Fallback, MPCWeights, Observation, make_controller
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.control.qp import QPStatus
 from tubempc.errors import InvalidInputError
+from tubempc.vehicle.nominal import NominalSettings
+
+N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
 
 V = 80 / 3.6
 RHO = 0.8 * 0.85 * 9.81 / V**2  # a 0.8 mu g arc at 80 km/h, mu 0.85
@@ -14,11 +18,12 @@ RHO = 0.8 * 0.85 * 9.81 / V**2  # a 0.8 mu g arc at 80 km/h, mu 0.85
 def _steady_offset(R_u, feedforward=False):
     loose = ConstraintSet(corridor=5.0, yaw_rate_factor=5.0)  # no state constraint active
     ctrl = make_controller("std", weights=MPCWeights(R_u=R_u), constraints=loose,
-                           feedforward=feedforward)
+                           feedforward=feedforward,
+                           nominal=NominalSettings(preview_kinematics="paper"))  # Table I's
     model = ctrl.nominal.model(V, ctrl.params)
     x, u = np.zeros(4), 0.0
     for _ in range(400):
-        u = ctrl.step(Observation(x, V, 0.85, np.full(10, RHO), u, 0.0)).steering
+        u = ctrl.step(Observation(x, V, 0.85, np.full(ctrl.horizon, RHO), u, 0.0)).steering
         x = model.A_d @ x + model.B_d[:, 0] * u + model.E_d[:, 0] * RHO
     return x[0]
 
@@ -42,7 +47,7 @@ def test_unknown_option_is_refused_by_name():
 
 def test_solver_failure_falls_back_to_shifted_plan_then_hold(monkeypatch):
     ctrl = make_controller("std")
-    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.zeros(10), 0.0, 0.0)
+    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.zeros(N), 0.0, 0.0)
     first = ctrl.step(obs)
     assert first.diagnostics.fallback == Fallback.NONE
     plan = ctrl._plan.u.copy()

@@ -10,6 +10,7 @@ import pytest
 from tubempc.control import Fallback, Observation, make_controller
 from tubempc.control.bound import bound_from_samples, default_w_phys_path, load_bound
 from tubempc.control.condensed import CondensedQP
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.control.lqr import dlqr
 from tubempc.control.mpc import CONSTRAINED_STATES
 from tubempc.control.qp import QPStatus
@@ -19,6 +20,8 @@ from tubempc.control.zonotope import box_tube_support
 from tubempc.errors import InvalidInputError
 from tubempc.vehicle import VehicleParams, nominal_model
 from tubempc.vehicle.nominal import NominalSettings
+
+N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
 
 V = 80 / 3.6
 
@@ -138,7 +141,7 @@ def _bound(w_row, nominal=NominalSettings(), params=VehicleParams()):
 
 def test_tightened_bounds_subtract_the_margins():
     ctrl = make_controller("tube+uncut")  # the margins whole (the default cuts them to fit)
-    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0, 0.0)
+    obs = Observation(np.zeros(4), V, 0.85, np.zeros(N), 0.0, 0.0)
     tube = ctrl.tube_at(V)
     b = ctrl.tightened_bounds(obs, tube)
     u_lo, u_hi, y_lo, y_hi, du, floored = b.u_lo, b.u_hi, b.y_lo, b.y_hi, b.du_max, b.floored
@@ -154,7 +157,7 @@ def test_tightened_bounds_subtract_the_margins():
 def test_a_huge_bound_floors_the_input_authority_and_says_so():
     big = _bound([0.2, 0.0084, 0.55, 0.29])  # the scratch prototype's componentwise max
     ctrl = TubeMPC(TubeMPCConfig(bound=big, statistic="max", fit_share=None))  # uncut
-    obs = Observation(np.zeros(4), V, 0.85, np.zeros(10), 0.0, 0.0)
+    obs = Observation(np.zeros(4), V, 0.85, np.zeros(N), 0.0, 0.0)
     b = ctrl.tightened_bounds(obs, ctrl.tube_at(V))
     u_hi, y_hi, du, floored = b.u_hi, b.y_hi, b.du_max, b.floored
     assert floored and (u_hi >= 0.05 - 1e-12).all() and (du >= 0.003 - 1e-12).all()
@@ -165,7 +168,7 @@ def test_a_huge_bound_floors_the_input_authority_and_says_so():
 
 def test_solver_failure_falls_back_to_corrected_shifted_plan_then_feedback(monkeypatch):
     ctrl = make_controller("tube")
-    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.full(10, 0.002), 0.0, 0.0)
+    obs = Observation(np.array([0.2, 0.0, 0.0, 0.0]), V, 0.85, np.full(N, 0.002), 0.0, 0.0)
     assert ctrl.step(obs).diagnostics.fallback == Fallback.NONE
     plan = ctrl._plan
     real = CondensedQP.solve
@@ -174,15 +177,16 @@ def test_solver_failure_falls_back_to_corrected_shifted_plan_then_feedback(monke
         return replace(real(self, *args, **kwargs), status=QPStatus.FAILED)
 
     monkeypatch.setattr(CondensedQP, "solve", failing)
-    moved = Observation(np.array([0.25, 0.01, 0.1, 0.02]), V, 0.85, np.full(10, 0.002), 0.0, 0.0)
+    moved = Observation(np.array([0.25, 0.01, 0.1, 0.02]), V, 0.85, np.full(N, 0.002), 0.0, 0.0)
     cmds = [ctrl.step(moved) for _ in range(plan.u.size)]
     K = ctrl.tube_at(V).K[0]
     for age, cmd in enumerate(cmds[:-1], start=1):
         assert cmd.diagnostics.fallback == Fallback.SHIFTED_PLAN
         expected = plan.u[age] + K @ (moved.x - plan.x_pred[age])  # Chisci's candidate
         assert cmd.steering == pytest.approx(np.clip(expected, -0.5, 0.5), abs=1e-12)
-        np.testing.assert_array_equal(cmd.diagnostics.x_pred[:11 - age], plan.x_pred[age:])
-        assert np.isnan(cmd.diagnostics.x_pred[11 - age:]).all()
+        np.testing.assert_array_equal(cmd.diagnostics.x_pred[:N + 1 - age],
+                                      plan.x_pred[age:])
+        assert np.isnan(cmd.diagnostics.x_pred[N + 1 - age:]).all()
     assert cmds[-1].diagnostics.fallback == Fallback.FEEDBACK
     assert cmds[-1].steering == pytest.approx(K @ moved.x, abs=1e-12)
 
@@ -246,14 +250,14 @@ def test_tube_mpc_completes_the_evaluation_scenarios(scenario):
                   m.tube.containment_iN):
         assert 0.0 <= share <= 1.0
     assert 0 < m.tube.corridor_i1_frac < m.tube.corridor_iN_frac
-    assert res.tube_half_width.shape == (m.steps, 11, 4)
+    assert res.tube_half_width.shape == (m.steps, N + 1, 4)
 
 
 def test_propagated_nominal_state_applies_K_times_the_error_and_reinitialises_outside():
     """Independent check: the command equals the QP solved from the previous plan's x_bar_1
     (with its nominal input as u_prev) plus K (x - x_bar_1); an error outside the hull of X~_1
     gives the re-initialised controller's command."""
-    rho = np.full(10, 0.004)
+    rho = np.full(N, 0.004)
     first = Observation(np.array([0.05, 0.01, 0.1, 0.02]), 25.0, 0.85, rho, 0.0, 0.0)
     ctrl = make_controller("tube", nominal_state="propagated")
     plan = ctrl.step(first).diagnostics
@@ -319,14 +323,14 @@ def test_operating_point_boxes_round_trip_and_pick_the_bin(tmp_path):
     # the controller plans with the tube of the bin of max(|v r|, v^2 max|rho|) / (mu g)
     ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), operating_point=True,
                            fit_share=None)  # the margins uncut
-    obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, 0.5, np.full(10, 0.001), 0.0, 0.0)
+    obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, 0.5, np.full(N, 0.001), 0.0, 0.0)
     expected = op.bin_of(max(25.0 * 0.1, 25.0**2 * 0.001) / (0.5 * 9.81), 0.5)
     assert expected == 2
     model = nominal_model(25.0)
-    tube = build_tube(model.A_d, model.B_d, b.horizon("q90", 10, expected), LQRWeights(),
+    tube = build_tube(model.A_d, model.B_d, b.horizon("q90", N, expected), LQRWeights(),
                       ctrl.config.weights.N_c, CONSTRAINED_STATES)
     np.testing.assert_allclose(ctrl.tube_for(obs).state_margin, tube.state_margin, rtol=1e-12)
-    straight = replace(obs, x=np.zeros(4), rho=np.zeros(10))  # bin 0: far from the limit
+    straight = replace(obs, x=np.zeros(4), rho=np.zeros(N))  # bin 0: far from the limit
     assert ctrl.tube_for(straight).state_margin[-1, 0] < ctrl.tube_at(25.0).state_margin[-1, 0]
     save_bound(bound_from_samples("W_phys", w, NominalSettings(), VehicleParams(), {},
                                   "two-track"), tmp_path / "global.json")  # no utilisation
@@ -378,9 +382,9 @@ def test_boxes_by_utilisation_and_friction_are_each_cells_joint_box_and_the_cont
                            friction_bands=True, fit_share=None)
     model = nominal_model(25.0)
     for mu_known in (0.3, 0.85):
-        obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, mu_known, np.zeros(10), 0.0, 0.0)
+        obs = Observation(np.array([0.0, 0.0, 0.0, 0.1]), 25.0, mu_known, np.zeros(N), 0.0, 0.0)
         k = fb.bin_of(25.0 * 0.1 / (mu_known * 9.81), mu_known)
-        tube = build_tube(model.A_d, model.B_d, b.horizon("q90", 10, k, by_friction=True),
+        tube = build_tube(model.A_d, model.B_d, b.horizon("q90", N, k, by_friction=True),
                           LQRWeights(), ctrl.config.weights.N_c, CONSTRAINED_STATES)
         np.testing.assert_allclose(ctrl.tube_for(obs).state_margin, tube.state_margin,
                                    rtol=1e-12)

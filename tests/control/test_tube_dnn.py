@@ -5,16 +5,19 @@ import pytest
 
 from tubempc.control import Fallback, Observation, make_controller
 from tubempc.control.bound import w_err_of
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.errors import InvalidInputError
 from tubempc.learning.residual import filter_horizon, horizon_features
 from tubempc.vehicle import NominalSettings, VehicleParams
 from tubempc.vehicle.speed_grid import grid_speed
 
+N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
+
 V = 90 / 3.6
 
 
 def _obs(x, u_prev=0.0):
-    return Observation(np.asarray(x, dtype=float), V, 0.6, np.full(10, 0.003), u_prev, 0.0)
+    return Observation(np.asarray(x, dtype=float), V, 0.6, np.full(N, 0.003), u_prev, 0.0)
 
 
 def test_residual_sequence_is_the_filtered_network_along_the_shifted_plan(small_model_file):
@@ -23,13 +26,13 @@ def test_residual_sequence_is_the_filtered_network_along_the_shifted_plan(small_
     path, model, _ = small_model_file
     ctrl = make_controller("tube-dnn", model_file=path)
     first = _obs([0.1, 0.01, 0.0, 0.0])
-    xi0 = horizon_features(first.x, None, None, 1, 0.0, V, 0.6, 10)
+    xi0 = horizon_features(first.x, None, None, 1, 0.0, V, 0.6, N)
     W = filter_horizon(None, model.predict32(xi0), 0.9)
     cmd = ctrl.step(first)
     np.testing.assert_allclose(ctrl._w_f, W, atol=1e-12)
     plan = ctrl._plan
     second = _obs([0.12, 0.008, 0.05, 0.01], cmd.steering)
-    xi1 = horizon_features(second.x, plan.x_pred, plan.u, 1, cmd.steering, V, 0.6, 10)
+    xi1 = horizon_features(second.x, plan.x_pred, plan.u, 1, cmd.steering, V, 0.6, N)
     W = filter_horizon(W, model.predict32(xi1), 0.9)
     ctrl.step(second)
     np.testing.assert_allclose(ctrl._w_f, W, atol=1e-12)
@@ -41,7 +44,7 @@ def test_residual_sequence_is_the_filtered_network_along_the_shifted_plan(small_
 def test_tube_uses_w_err_per_horizon_step(small_model_file):
     path, model, _ = small_model_file
     ctrl = make_controller("tube-dnn", model_file=path)
-    w_err = w_err_of(model, "m").horizon("q90", 10)
+    w_err = w_err_of(model, "m").horizon("q90", N)
     np.testing.assert_array_equal(ctrl._w_bar, w_err)
     tube = ctrl.tube_at(V)
     # X~_1 is the box W_err[0]; X~_2 adds A_K W_err[0] to the box W_err[1].
@@ -80,8 +83,8 @@ def test_solver_failure_falls_back(small_model_file, monkeypatch):
     real = CondensedQP.solve
     monkeypatch.setattr(CondensedQP, "solve", lambda self, *a, **k: replace(
         real(self, *a, **k), status=QPStatus.FAILED))
-    kinds = [ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).diagnostics.fallback for _ in range(10)]
-    assert kinds == [Fallback.SHIFTED_PLAN] * 9 + [Fallback.FEEDBACK]
+    kinds = [ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).diagnostics.fallback for _ in range(N)]
+    assert kinds == [Fallback.SHIFTED_PLAN] * (N - 1) + [Fallback.FEEDBACK]
 
 
 @pytest.mark.parametrize("scenario", ["dlc-80-0.85", "dlc-100-0.3"])
@@ -105,7 +108,7 @@ def test_packaged_model_matches_the_current_model_settings():
 
     model = load_model(default_model_path(), NominalSettings(), VehicleParams())
     assert model.info.config.hidden == (256, 256, 256) and model.info.config.epochs == 1000
-    assert w_err_of(model, "packaged").rows == 10
+    assert w_err_of(model, "packaged").rows == N
     assert {"dataset", "rmse", "coverage_test"} <= set(model.info.provenance)
     ctrl = make_controller("tube-dnn")
     assert np.isfinite(ctrl.step(_obs([0.1, 0.0, 0.0, 0.0])).steering)
@@ -168,7 +171,7 @@ def test_iteration_reaches_a_fixed_point(small_model_file):
     second = _obs([0.12, 0.008, 0.05, 0.01], ctrl._plan.u[0])
     ctrl.step(second)
     plan = ctrl._plan
-    xi = horizon_features(second.x, plan.x_pred, plan.u, 0, second.u_prev, V, 0.6, 10)
+    xi = horizon_features(second.x, plan.x_pred, plan.u, 0, second.u_prev, V, 0.6, N)
     w = filter_horizon(previous, model.predict32(xi), ctrl.config.alpha)
     point = ctrl.point_at(V)
     again = point.qp.solve(second.x, second.u_prev, w, second.rho, ctrl.bounds(second, point))
@@ -200,12 +203,12 @@ def test_learned_plan_follows_the_rollout_linearised_by_finite_differences(small
     m = ctrl.nominal.model(grid_speed(V, ctrl.config.speed_grid), ctrl.params)
     u_roll = np.append(prev_plan.u[1:], prev_plan.u[-1])
     x_roll = [second.x.copy()]
-    for i in range(10):
+    for i in range(N):
         z = np.concatenate((x_roll[i], [u_roll[i], V, 0.6]))
         x_roll.append(m.A_d @ x_roll[i] + m.B_d[:, 0] * u_roll[i] + m.E_d[:, 0] * second.rho[i]
                       + model.predict(z))
     x = second.x.copy()
-    for i in range(10):
+    for i in range(N):
         z = np.concatenate((x_roll[i], [u_roll[i], V, 0.6]))
         d = np.concatenate((x - x_roll[i], [plan.u[i] - u_roll[i]], [0.0, 0.0]))
         h = 1e-6
@@ -250,12 +253,12 @@ def test_non_finite_observation_is_refused_before_the_filter_moves(small_model_f
     ctrl.step(_obs([0.1, 0.0, 0.0, 0.0]))
     w_f = ctrl._w_f.copy()
     for bad in (_obs([np.nan, 0.0, 0.0, 0.0]), Observation(np.zeros(4), V, np.nan,
-                                                            np.zeros(10), 0.0, 0.0)):
+                                                            np.zeros(N), 0.0, 0.0)):
         with pytest.raises(InvalidInputError):
             ctrl.step(bad)
         np.testing.assert_array_equal(ctrl._w_f, w_f)
     with pytest.raises(InvalidInputError, match="v_x"):
-        make_controller("std").step(Observation(np.zeros(4), np.nan, 0.6, np.zeros(10), 0.0, 0.0))
+        make_controller("std").step(Observation(np.zeros(4), np.nan, 0.6, np.zeros(N), 0.0, 0.0))
     with pytest.raises(InvalidInputError, match="solver"):
         make_controller("tube-dnn-ltv", model_file=small_model_file[0], solver="quadprog")
     with pytest.raises(InvalidInputError, match="feedforward"):
@@ -269,7 +272,7 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
     dnn = make_controller("tube-dnn", model_file=path, operating_point=False,
                           feedforward=False)
     assert paper.name == "tube-dnn-paper"
-    obs = Observation(np.array([0.1, 0.01, 0.05, 0.02]), 22.0, 0.85, np.full(10, 0.002), 0.0, 0.0)
+    obs = Observation(np.array([0.1, 0.01, 0.05, 0.02]), 22.0, 0.85, np.full(N, 0.002), 0.0, 0.0)
     for _ in range(3):  # the same commands and plans, step after step
         a, b = paper.step(obs), dnn.step(obs)
         assert a.steering == b.steering
@@ -282,12 +285,10 @@ def test_paper_controller_by_name_is_the_default_step_and_refuses_the_extensions
     cfg = paper.config
     assert (cfg.iterations, cfg.feedforward, cfg.operating_point) == (1, False, False)
     assert type(paper).step is type(dnn).step  # the affine residual, not the LTV plan
-    assert cfg.nominal.preview_kinematics == "paper"
-    with pytest.raises(InvalidInputError, match="paper's preview kinematics"):
+    assert cfg.nominal.preview_kinematics == "rigid-body"  # its model file's (round 5)
+    with pytest.raises(InvalidInputError, match="preview_kinematics"):  # not the model's
         make_controller("tube-dnn-paper", model_file=path,
-                        nominal=NominalSettings(preview_kinematics="rigid-body"))
-    assert make_controller("tube-dnn-paper", model_file=path,
-                           nominal=NominalSettings()).name == "tube-dnn-paper"
+                        nominal=NominalSettings(preview_kinematics="paper"))
 
 
 def test_tube_dnn_plans_with_the_operating_point_tube_as_an_option():
@@ -313,7 +314,7 @@ def test_tube_dnn_plans_with_the_operating_point_tube_as_an_option():
     margins = []
     for utilisation in (0.1, 0.9):  # far from and near the limit
         obs = Observation(np.array([0.0, 0.0, 0.0, utilisation * mu * 9.81 / v_x]), v_x, mu,
-                          np.zeros(10), 0.0, 0.0)
+                          np.zeros(N), 0.0, 0.0)
         b = cfg.bound.operating_point.bin_of(utilisation, mu)
         margins.append(dnn.tube_for(obs).state_margin)
         np.testing.assert_allclose(margins[-1], margin(

@@ -180,11 +180,11 @@ def test_plant_jacobian_finds_the_term_eq_2a_omits():
 
     params = VehicleParams()
     xi = np.array([0.0, 0.0, 0.0, 0.01, 0.005, 25.0, 1.0])  # gentle, linear tyre range
-    J = plant_residual_jacobian(xi)
+    J = plant_residual_jacobian(xi, NominalSettings(preview_kinematics="paper"))  # Eq. 2a's
     # Independent closed form: the rigid-body kinematics' A_d minus the paper's, whose e_y row
     # carries L_pre r (and L_pre v_y Ts-scaled) terms; the plant shows the same slopes.
     diff = (NominalSettings(preview_kinematics="rigid-body").model(25.0, params).A_d
-            - NominalSettings().model(25.0, params).A_d)
+            - NominalSettings(preview_kinematics="paper").model(25.0, params).A_d)
     np.testing.assert_allclose(J[0, 2:4], diff[0, 2:4], rtol=0.1)
     # A shift along e_y changes nothing on a straight road: no residual slope at all.
     np.testing.assert_allclose(J[:, 0], 0.0, atol=1e-8)

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from tubempc.control import PEERS
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.cli import main
 from tubempc.experiments.config import (
@@ -46,7 +47,7 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
         by = doc["scenarios"][sid]
         assert red == pytest.approx(100 * (1 - by["tube-dnn"]["rmse_e_y_m"]
                                            / by["tube"]["rmse_e_y_m"]))
-    assert len(doc["w_phys"]) == 4 and len(doc["w_err"]) == 10
+    assert len(doc["w_phys"]) == 4 and len(doc["w_err"]) == PLAN_WEIGHTS.N_p  # one per step
     # the severity curves (CONTRACT keys) and the difficulty-matched tables
     curve_keys = {"severity", "rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m",
                   "rmse_e_phi_rad", "violation_steps", "diverged"}
@@ -94,12 +95,13 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
     section = report.split("## Friction that changes under the car")[1].split("\n## ")[0]
     assert "| tube-dnn |" in section and ("found in" in section or "never found" in section)
     assert load_config(quick_run / "config.toml") == quick_config()
-    # calibration: on the built-in plant the paper's car is used, and the rule ran and says why
+    # calibration: on the built-in plant the paper's car is used (with the default kinematics,
+    # rigid-body since round 5), and the rule ran and says why
     cal = doc["calibration"]
-    assert cal["used"] == "table1" and cal["preview_kinematics"] == "paper"
+    assert cal["used"] == "table1" and cal["preview_kinematics"] == "rigid-body"
     assert cal["identified"]["C_f"]["value"] == pytest.approx(-5.0e4, rel=0.1)
     assert cal["plant_true"]["C_f"] == -5.0e4
-    assert cal["choice"]["preview_kinematics"] == "paper" and cal["choice"]["reason"]
+    assert cal["choice"]["preview_kinematics"] == "rigid-body" and cal["choice"]["reason"]
     assert "## Calibration" in report and (quick_run / "calibration.png").stat().st_size > 0
 
 

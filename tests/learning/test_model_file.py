@@ -73,7 +73,8 @@ def test_file_is_safetensors_with_json_header(saved):
     n = int.from_bytes(raw[:8], "little")  # safetensors layout: u64 header length, JSON header
     header = json.loads(raw[8:8 + n])
     meta = json.loads(header["__metadata__"][METADATA_KEY])
-    assert meta["nominal_settings"] == {"Ts": 0.05, "t_pre": 0.2, "preview_kinematics": "paper"}
+    assert meta["nominal_settings"] == {"Ts": 0.05, "t_pre": 0.2,
+                                        "preview_kinematics": "rigid-body"}
     assert meta["params_hash"] == PARAMS.fingerprint()
     assert meta["hyperparameters"]["hidden"] == [32, 32]
     assert header["layers.0.weight"] == {"dtype": "F64", "shape": [32, 7],
@@ -98,7 +99,7 @@ def test_truncated_file(saved):
 
 @pytest.mark.parametrize(("settings", "name"), [
     (NominalSettings(t_pre=0.3), "t_pre"), (NominalSettings(Ts=0.02), "Ts"),
-    (NominalSettings(preview_kinematics="rigid-body"), "preview_kinematics"),
+    (NominalSettings(preview_kinematics="paper"), "preview_kinematics"),
 ])
 def test_other_nominal_settings(saved, settings, name):
     _refused(saved, f"{name}: model trained for {name}=", settings=settings)

@@ -7,6 +7,7 @@ import pytest
 
 import tubempc
 from tubempc.control import make_controller
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.control.nmpc import axle_lateral_force
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.cli import main
@@ -22,6 +23,8 @@ from tubempc.vehicle import VehicleParams
 from tubempc.vehicle.params import GRAVITY
 
 from .stub_plant import LinearSingleTrack
+
+N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
 
 
 @pytest.mark.parametrize("spec", ["step:0.3@mid", "step:0.25@120", "patch:0.4@mid+30",
@@ -168,7 +171,7 @@ def test_the_yaw_rate_bound_of_an_uncertain_mu_is_taken_k_sigmas_lower():
 
     from tubempc.control.interface import Observation
 
-    obs = Observation(np.zeros(4), 25.0, 0.8, np.zeros(10), 0.0, 0.0, 0.1)
+    obs = Observation(np.zeros(4), 25.0, 0.8, np.zeros(N), 0.0, 0.0, 0.1)
     assert make_controller("tube").config.mu_margin_sigmas == 0.0
     for name, k in (("tube", 2.0), ("std", 0.0), ("tube-dnn", 1.0)):
         ctrl = make_controller(name, mu_margin_sigmas=k)

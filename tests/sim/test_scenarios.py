@@ -91,13 +91,13 @@ def test_limit_interpolation_hits_table_entries():
 
 @pytest.mark.parametrize("sid, paper_m", [("paper-80-0.85", 0.0970), ("paper-100-0.3", 0.3315)])
 def test_difficulty_matched_scenarios_still_give_the_papers_std_error(sid, paper_m):
-    """The registered severity (bisection, `python -m studies.difficulty`) still
-    gives the paper's Std MPC RMSE e_y within 5 %: a change to the plant, the path or the Std
-    MPC that moves it fails here (re-derive and re-register)."""
+    """The registered severity (bisection, `python -m studies.difficulty`) still gives the
+    paper's Std MPC (`std-paper`) RMSE e_y within 5 %: a change to the plant, the path or that
+    Std MPC that moves it fails here (re-derive and re-register)."""
     from tubempc.control import make_controller
     from tubempc.sim.closed_loop import simulate
 
-    m = simulate(make_controller("std"), get_scenario(sid)).metrics
+    m = simulate(make_controller("std-paper"), get_scenario(sid)).metrics
     assert m.rmse_e_y_m == pytest.approx(paper_m, rel=0.05)
     assert m.severity == get_scenario(sid).severity
 

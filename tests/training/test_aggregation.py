@@ -7,6 +7,7 @@ import pytest
 
 from tests.conftest import small_envelope
 from tubempc.control.bound import w_err_of
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.errors import InvalidInputError
 from tubempc.sim.scenarios import (
     EVALUATION_SCENARIOS,
@@ -85,7 +86,7 @@ def test_aggregation_rounds_keep_the_evaluation_tasks_out():
 
 def test_merging_refuses_other_kinematics(small_dataset):
     rb = collect_dataset(CONSTANT_MU, n_episodes=3, seed=2, progress=False,
-                         nominal=NominalSettings(preview_kinematics="rigid-body"))
+                         nominal=NominalSettings(preview_kinematics="paper"))
     with pytest.raises(InvalidInputError, match="nominal"):
         merge_datasets(small_dataset, rb)
 
@@ -99,7 +100,8 @@ def test_relabelling_for_another_alpha_keeps_the_weights_and_matches_the_estimat
     bound = w_err_of(relabelled, "relabelled")
     assert bound.provenance["alpha"] == 0.5
     # Independent: the estimator applied by hand to the validation errors at alpha 0.5.
-    errors = residual_errors(model, small_dataset, small_dataset.rows("val"), 0.5, 10)
+    errors = residual_errors(model, small_dataset, small_dataset.rows("val"), 0.5,
+                             PLAN_WEIGHTS.N_p)
     by_hand = estimate_w_err(errors, NominalSettings(), VehicleParams(), {}, "two-track")
     np.testing.assert_allclose(bound.w_bar["q90"], by_hand.w_bar["q90"], rtol=1e-12)
     np.testing.assert_allclose(relabelled.info.w_err, by_hand.w_bar["q90"], rtol=1e-12)

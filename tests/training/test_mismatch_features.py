@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tubempc.control import make_controller
+from tubempc.control.lifting import PLAN_WEIGHTS
 from tubempc.errors import InvalidInputError
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.features import FEATURE_SETS, Feature
@@ -73,7 +74,7 @@ def test_training_records_the_feature_set_and_the_file_round_trips(mismatch_mode
     np.testing.assert_array_equal(back.predict(xi), model.predict(xi))
     with pytest.raises(InvalidInputError, match="xi"):
         model.predict(np.zeros((1, 7)))  # the paper's width is not this model's
-    assert report.w_err.w_bar["q90"].shape == (10, 4)
+    assert report.w_err.w_bar["q90"].shape == (PLAN_WEIGHTS.N_p, 4)
     assert set(report.rmse["test"]) == {"zero", "least_squares", "network"}
 
 
@@ -110,12 +111,13 @@ def test_tube_dnn_runs_with_the_mismatch_model_on_both_paths(mismatch_model):
     previous, plan = None, None
     for k in range(0, len(log), 5):
         row = log.iloc[k]
-        rho = np.linspace(row["rho"], 0.8 * row["rho"], 10)
+        rho = np.linspace(row["rho"], 0.8 * row["rho"], ctrl.horizon)
         obs = Observation(row[["e_y", "e_phi", "v_y", "r"]].to_numpy(float), row["v_x"], 0.85,
                           rho, row["delta_cmd"], row["delta"])
         xi = horizon_features(obs.x, None if plan is None else plan.x_pred,
                               None if plan is None else plan.u, ctrl._plan_age + 1,
-                              obs.u_prev, obs.v_x, obs.mu, 10, ctrl.actuator_preview(obs))
+                              obs.u_prev, obs.v_x, obs.mu, ctrl.horizon,
+                              ctrl.actuator_preview(obs))
         want = filter_horizon(previous, model.predict32(xi), ctrl.config.alpha)
         got = ctrl.residual_sequence(obs)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-10)

@@ -75,7 +75,7 @@ def test_bad_files_are_refused_by_name(tmp_path, text, named):
 
 def test_a_minimal_file_keeps_table1_elsewhere(tmp_path):
     car = load_car(_write(tmp_path, MINIMAL))
-    assert car.params == VehicleParams() and car.choices.preview_kinematics == "paper"
+    assert car.params == VehicleParams() and car.choices.preview_kinematics == "rigid-body"
 
 
 def test_the_std_mpc_predicts_with_the_files_stiffness(tmp_path):
@@ -101,10 +101,9 @@ def test_every_peer_predicts_with_the_car(name, tmp_path):
     """The peers take the car as their params (pure pursuit's K_us is the file's: ~0 for a
     neutral-steer car); tube-dnn refuses the packaged model, trained with Table I, by name."""
     options = controller_options(CAR)
-    if name == "tube-dnn":  # (with the rigid-body choice the kinematics are refused first)
-        paper = controller_options(CAR.with_choices(StructuralChoices()))
+    if name == "tube-dnn":
         with pytest.raises(InvalidInputError, match="other vehicle parameters: table1"):
-            make_controller(name, **paper)
+            make_controller(name, **options)
         return
     pytest.importorskip("casadi") if name == "nmpc" else None
     ctrl = make_controller(name, **options)

@@ -9,7 +9,7 @@ from tubempc import VehicleParams, nominal_model
 def test_matrices_match_hand_values_at_22_2():
     # Hand computation at v_x = 22.2 m/s with Table I (independent of the code's formulas):
     # (Cf+Cr)/(m v) = -1e5/33966 ; (Cf lf - Cr lr)/(m v) = 29000/33966 ; etc.
-    M = nominal_model(22.2)
+    M = nominal_model(22.2, preview_kinematics="paper")  # Eq. 2a as printed
     A_hand = np.array([
         [0.0, 22.2, 1.0, 0.0],
         [0.0, 0.0, 0.0, 1.0],
@@ -53,7 +53,7 @@ def test_cache_ignores_rounding_error_and_arrays_are_read_only():
 
 
 def test_rigid_body_kinematics_adds_preview_term_only():
-    paper = nominal_model(25.0, t_pre=0.3)
+    paper = nominal_model(25.0, t_pre=0.3, preview_kinematics="paper")
     rigid = nominal_model(25.0, t_pre=0.3, preview_kinematics="rigid-body")
     diff = rigid.A_c - paper.A_c
     expected = np.zeros((4, 4))

@@ -39,6 +39,7 @@ from tubempc.control.tube_dnn import (
     make_tube_dnn_paper,
 )
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig, make_tube_mpc
+from tubempc.vehicle.nominal import NominalSettings
 
 register_controller("std", make_std_mpc, "Std MPC: the nominal condensed QP (Table III-IV, "
                     "first column)")
@@ -48,6 +49,9 @@ register_controller("tube-dnn", make_tube_dnn, "Tube-DNN-MPC: learned residual i
                     "prediction, tube of W_err (--model; packaged: the two-track plant's)")
 register_controller("tube-dnn-paper", make_tube_dnn_paper, "the paper's Tube-DNN-MPC, pinned "
                     "(refuses the options beyond the paper)")
+register_preset("std-paper", "std", "the paper's Std MPC: Table I's 10-step horizon, Eq. 2a "
+                "as printed (the default before round 5; it sets the paper's difficulty)",
+                weights=MPCWeights(), nominal=NominalSettings(preview_kinematics="paper"))
 # The ablation's options-only variants (docs/method.md, "Beyond the paper") as presets.
 register_preset("std+feedforward", "std", "Std MPC with steady-state feedforward",
                 feedforward=True)

@@ -6,9 +6,10 @@ residual sequence W = [w_0..w_{N_p-1}] and the previewed curvature Rho fixed bef
 Inputs U = Gamma dU + 1 u_prev; with N_c < N_p the last input is held. Stacked:
 X = [x_1..x_{N_p}] = Acal x0 + Bcal U + Bw W + Ecal Rho, outputs Y = Cy X (y = C_d x, Eq. 17).
 
-Cost (Eq. 14a): sum_{i <= N_q} y_i' Q0 y_i + R_u u_j^2 + R_du du_j^2 = 1/2 dU' H dU + f' dU + const, with H
-of Eq. (19a) and f of Eq. (19b) affine in the step's dynamic parameters p = [x0, u_prev, W, Rho]:
-f = G p (`CondensedCost.gradient`).
+Cost (Eq. 14a): sum_{i <= N_q} y_i' Q0 y_i + R_u u_j^2 + R_du du_j^2 = 1/2 dU' H dU + f' dU
++ const, with H of Eq. (19a) and f of Eq. (19b) affine in the step's dynamic parameters
+p = [x0, u_prev, W, Rho]: f = G p (`CondensedCost.gradient`); N_q = N_p unless the weights
+say otherwise (`MPCWeights.N_q`).
 """
 
 from __future__ import annotations
@@ -68,6 +69,11 @@ class MPCWeights:
     def cost_horizon(self) -> int:
         """N_q [-]: the outputs y_1..y_{N_q} carry the tracking cost."""
         return self.N_p if self.N_q is None else int(self.N_q)
+
+
+PLAN_WEIGHTS = MPCWeights(N_p=20, N_c=20)  # the Std MPC's, Tube-MPC's and Tube-DNN-MPC's
+# default: Table I's weights over a 1-s horizon, chosen by round 5 of the design rule
+# (docs/method.md, "Round 5, the preview kinematics with the horizon"); the peers keep Table I's
 
 
 @dataclass(frozen=True, eq=False)

@@ -343,15 +343,13 @@ class PaperTubeDNNMPC(TubeDNNMPC):
 def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | None = None,
                         **options: object) -> PaperTubeDNNMPC:
     """`make_tube_dnn` with the paper's structure pinned: one solve with the residual fixed,
-    no feedforward, the paper's preview kinematics; the options of
-    `BEYOND_THE_PAPER`, other kinematics and a model of other features are refused by
-    name."""
+    no feedforward, the global box uncut; the options of `BEYOND_THE_PAPER` and a model of
+    other features are refused by name. It predicts with the nominal model and horizon its
+    model file was trained for (the package's: rigid-body kinematics over 20 steps since
+    round 5; a model trained on Eq. 2a as printed, with `nominal`, gives the paper's)."""
     for name in BEYOND_THE_PAPER:
         require(name not in options, name, "is not an option of the paper's Tube-DNN-MPC "
                 "(use 'tube-dnn')")
-    nominal = options.get("nominal", NominalSettings())
-    require(isinstance(nominal, NominalSettings) and nominal.preview_kinematics == "paper",
-            "nominal", "the paper's Tube-DNN-MPC uses the paper's preview kinematics")
     config = _config(model_file, alpha, {**options, "iterations": 1, "feedforward": False,
                                          "operating_point": False, "fit_share": None})
     require(config.model.info.config.features == "paper", "model_file",

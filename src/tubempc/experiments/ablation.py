@@ -138,9 +138,12 @@ class Score:
     def of(metrics: Iterable[dict[str, object]]) -> Score:
         """The score of a variant's metrics on the tuning scenarios."""
         m = list(metrics)
-        return Score(float(np.mean([r["rmse_e_y_m"] for r in m])),
-                     float(np.mean([r["rmse_e_y_cg_m"] for r in m])),
-                     float(np.median([r["step_time_p99_ms"] for r in m])))
+
+        def values(key: str) -> np.ndarray:
+            return np.array([r[key] for r in m], dtype=np.float64)
+
+        return Score(float(values("rmse_e_y_m").mean()), float(values("rmse_e_y_cg_m").mean()),
+                     float(np.median(values("step_time_p99_ms"))))
 
 
 def admissible(score: Score, tube_cg_m: float) -> bool:

@@ -38,7 +38,7 @@ def prediction_doc(results: Mapping[str, Mapping[str, SimResult]]) -> dict[str, 
 
 def prediction_markdown(doc: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> list[str]:
     """The report's section: e_y's prediction RMSE at i = 1, N/2 and N per controller and
-    scenario."""
+    scenario, N the longest horizon among them ("-" beyond a shorter one's)."""
     lines = ["## Prediction: what each plan expects against what the plant then did", "",
              "RMSE of e_y [cm] of the plan made at step k for step k + i against the measured "
              "e_y there, over the steps of each run (`pred_rmse_*` in the metrics; every state's "
@@ -46,13 +46,13 @@ def prediction_markdown(doc: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> l
     for sid, by in doc.items():
         if not by:
             continue
-        n = len(next(iter(by.values()))["curve"]["e_y"])
+        n = max(len(entry["curve"]["e_y"]) for entry in by.values())
         half = max(n // 2, 1)
         lines += [f"### `{sid}`", "", f"| controller | i = 1 | i = {half} | i = {n} |",
                   "|---|---:|---:|---:|"]
         for name, entry in by.items():
             e_y = entry["curve"]["e_y"]
-            cells = ["-" if e_y[i - 1] is None else f"{100 * e_y[i - 1]:.2f}"
+            cells = ["-" if i > len(e_y) or e_y[i - 1] is None else f"{100 * e_y[i - 1]:.2f}"
                      for i in (1, half, n)]
             lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
         lines.append("")

@@ -8,12 +8,13 @@ errors. Tables:
     format = "tubempc-vehicle/1"
     [vehicle]   VehicleParams fields (at least m, l_f, l_r, I_z, C_f, C_r; C negative, N/rad);
                 fields left out keep Table I's value
-    [choices]   preview_kinematics = "paper" | "rigid-body" (default "paper")
+    [choices]   preview_kinematics = "paper" | "rigid-body" (default "rigid-body")
     [source]    plant, plant_params (inline table), seed, speeds_kmh, mu (the data's envelope)
     [limits]    mu = [...], a_y_max_mps2 = [...]: measured steady lateral limit per mu
     [fit]       standard errors (`se_<field>`) and R^2 of the identification (a record)
 
-`table1` names the paper's car (Table I, paper kinematics) whatever the plant.
+`table1` names the paper's car (Table I's parameters, the default kinematics `rigid-body`)
+whatever the plant.
 """
 
 from __future__ import annotations
@@ -27,7 +28,12 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any, cast
 
 from tubempc.errors import InvalidInputError, check_path, require
-from tubempc.vehicle.nominal import PREVIEW_KINEMATICS, NominalSettings, PreviewKinematics
+from tubempc.vehicle.nominal import (
+    DEFAULT_KINEMATICS,
+    PREVIEW_KINEMATICS,
+    NominalSettings,
+    PreviewKinematics,
+)
 from tubempc.vehicle.params import VehicleParams, check_mu
 
 FORMAT = "tubempc-vehicle/1"  # the `format` key of a calibration file
@@ -41,7 +47,8 @@ class StructuralChoices:
     """Structural options of the nominal model chosen for a car (docs/method.md,
     "Calibration")."""
 
-    preview_kinematics: PreviewKinematics = "paper"  # "rigid-body": e_y' gains L_pre r
+    preview_kinematics: PreviewKinematics = DEFAULT_KINEMATICS  # "rigid-body": e_y' gains
+    # L_pre r; "paper": Eq. 2a as printed
 
     def __post_init__(self) -> None:
         require(self.preview_kinematics in PREVIEW_KINEMATICS, "preview_kinematics",

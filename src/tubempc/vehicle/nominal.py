@@ -20,6 +20,9 @@ from tubempc.vehicle.params import VehicleParams, check_positive
 
 PreviewKinematics = Literal["paper", "rigid-body"]
 PREVIEW_KINEMATICS: tuple[PreviewKinematics, ...] = ("paper", "rigid-body")
+DEFAULT_KINEMATICS: PreviewKinematics = "rigid-body"  # the default since round 5 of the design
+# rule (docs/method.md): "paper" (Eq. 2a as printed) misses the L_pre r term of the measured
+# preview error, which over the 1-s horizon is larger than the corridor
 SPEED_KEY_DECIMALS = 6  # speeds equal to 1e-6 m/s share one cached model
 
 
@@ -82,7 +85,7 @@ def zoh(A: np.ndarray, B: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray
 
 
 def nominal_model(v_x: float, params: VehicleParams = VehicleParams(), Ts: float = 0.05, *,
-                  t_pre: float = 0.2, preview_kinematics: PreviewKinematics = "paper"
+                  t_pre: float = 0.2, preview_kinematics: PreviewKinematics = DEFAULT_KINEMATICS
                   ) -> NominalModel:
     """The nominal model at speed `v_x` [m/s], cached per speed rounded to 1e-6 m/s."""
     check_positive(v_x, "v_x")
@@ -111,7 +114,7 @@ class NominalSettings:
 
     Ts: float = 0.05  # [s] control interval, Table I
     t_pre: float = 0.2  # [s] preview time L_pre = t_pre v_x, chosen on tuning scenarios
-    preview_kinematics: PreviewKinematics = "paper"
+    preview_kinematics: PreviewKinematics = DEFAULT_KINEMATICS
 
     def __post_init__(self) -> None:
         check_positive(self.Ts, "Ts")
