@@ -12,6 +12,7 @@ import ctypes
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ ca = pytest.importorskip("casadi")
 from tubempc.control import acados_nmpc, make_controller  # noqa: E402
 from tubempc.control.acados_nmpc import N_P, N_S, AcadosNMPCConfig, build_key  # noqa: E402
 from tubempc.control.interface import Fallback, Observation  # noqa: E402
-from tubempc.control.lifting import MPCWeights  # noqa: E402
+from tubempc.control.lifting import TABLE_I, MPCWeights  # noqa: E402
 from tubempc.control.nmpc import SUBSTEPS, rk4_step  # noqa: E402
 from tubempc.control.qp import QPStatus  # noqa: E402
 from tubempc.errors import InvalidInputError  # noqa: E402
@@ -152,7 +153,7 @@ def test_second_construction_reuses_the_build(controller, cache_dir):
     well under a second; the run-time parameters (weights, r_scale, iterations) share it."""
     assert controller.build.directory.parent == cache_dir / "tubempc" / "acados"
     t0 = time.perf_counter()
-    again = make_controller("acados-nmpc", r_scale=0.1, weights=MPCWeights(Q0=(10, 10, 1)),
+    again = make_controller("acados-nmpc", r_scale=0.1, weights=replace(TABLE_I, Q0=(10, 10, 1)),
                             rti_iterations=2)
     assert time.perf_counter() - t0 < 1.0
     assert not again.build.generated and again.build.directory == controller.build.directory

@@ -9,7 +9,7 @@ import pytest
 
 from tubempc.control.condensed import build_condensed_qp
 from tubempc.control.constraint_rows import QPBounds
-from tubempc.control.lifting import MPCWeights, lifted_matrices
+from tubempc.control.lifting import TABLE_I, MPCWeights, lifted_matrices
 from tubempc.control.qp import QPStatus
 from tubempc.errors import InvalidInputError
 from tubempc.vehicle.nominal import NominalModel, TrackingState, nominal_model
@@ -120,7 +120,7 @@ def test_unconstrained_solution_equals_closed_form_and_brute_force(model: Nomina
 
 def test_predicted_states_equal_simulation_of_the_inputs(model: NominalModel) -> None:
     """Independent check: x_pred against simulating the returned inputs; atol 1e-10."""
-    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, MPCWeights(N_c=6))
+    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, MPCWeights(N_p=10, N_c=6))
     step = random_step(np.random.default_rng(5), 10)
     sol = qp.solve(**step, bounds=QPBounds(du_max=0.01, u_lo=np.full(6, -0.03),
                                            u_hi=np.full(6, 0.03), y_lo=np.full((10, 2), -INF),
@@ -182,7 +182,7 @@ def test_state_scale_normalises_the_slack(model: NominalModel) -> None:
 def test_daqp_agrees_with_quadprog_on_random_constrained_steps(model: NominalModel) -> None:
     """Independent check: quadprog on 40 seeded random steps with active bounds; atol 1e-6."""
     rng = np.random.default_rng(6)
-    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, MPCWeights(N_c=8))
+    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, MPCWeights(N_p=10, N_c=8))
     n_active = 0
     for _ in range(40):
         step = random_step(rng, 10)
@@ -405,7 +405,7 @@ def test_ltv_cg_weight_equals_least_squares_on_the_simulated_cost(model: Nominal
     from tubempc.control.ltv import solve_ltv
 
     rng = np.random.default_rng(21)
-    weights, cg, L = MPCWeights(), 30.0, 4.4
+    weights, cg, L = TABLE_I, 30.0, 4.4
     qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, weights)
     A = model.A_d + 0.02 * rng.normal(size=(10, 4, 4))
     B = model.B_d[:, 0] + 0.05 * rng.normal(size=(10, 4))
@@ -427,3 +427,46 @@ def test_ltv_cg_weight_equals_least_squares_on_the_simulated_cost(model: Nominal
     r0 = residual(np.zeros(10))
     J = np.column_stack([residual(e) - r0 for e in np.eye(10)])
     np.testing.assert_allclose(sol.du, np.linalg.lstsq(J, -r0, rcond=None)[0], atol=1e-8)
+
+
+@pytest.mark.parametrize("N_q", [1, 6, 12])
+def test_cost_horizon_weighs_the_first_N_q_outputs_only(model: NominalModel, N_q: int) -> None:
+    """`MPCWeights.N_q`: with loose bounds, the LTI QP's and the LTV QP's (constant matrices)
+    increments equal the least-squares minimiser of the simulated cost whose output terms stop
+    at y_{N_q} (the input terms run over all N_c); N_q = N_p is the full cost."""
+    from tubempc.control.ltv import solve_ltv
+
+    weights = MPCWeights(N_p=12, N_c=8, N_q=N_q)
+    qp = build_condensed_qp(model.A_d, model.B_d, model.E_d, weights)
+    step = random_step(np.random.default_rng(30 + N_q), weights.N_p)
+    bounds = QPBounds(**loose_bounds(weights.N_p, weights.N_c))
+    lti = qp.solve(**step, bounds=bounds)
+    ltv = solve_ltv(qp, np.repeat(model.A_d[None], 12, 0),
+                    np.repeat(model.B_d[:, 0][None], 12, 0),
+                    step["w"] + step["rho"][:, None] * model.E_d[:, 0], step["x0"],
+                    step["u_prev"], bounds, step["rho"])
+    assert lti.status is ltv.status is QPStatus.SOLVED
+
+    def residual(du):
+        u = held_inputs(step["u_prev"], du, weights.N_p)
+        x = simulate(model, step["x0"], u, step["w"], step["rho"])
+        y = x[1:N_q + 1, [E_Y, E_PHI, V_Y]] * np.sqrt(weights.Q0)
+        return np.concatenate((y.ravel(), np.sqrt(weights.R_u) * u[:weights.N_c],
+                               np.sqrt(weights.R_du) * du))
+
+    r0 = residual(np.zeros(weights.N_c))
+    J = np.column_stack([residual(e) - r0 for e in np.eye(weights.N_c)])
+    expected = np.linalg.lstsq(J, -r0, rcond=None)[0]
+    np.testing.assert_allclose(lti.du, expected, atol=1e-8)
+    np.testing.assert_allclose(ltv.du, expected, atol=1e-8)
+    full = build_condensed_qp(model.A_d, model.B_d, model.E_d, MPCWeights(N_p=12, N_c=8))
+    if N_q == 12:  # N_q = N_p: the full cost
+        np.testing.assert_allclose(full.solve(**step, bounds=bounds).du, lti.du, atol=1e-12)
+    else:
+        assert not np.allclose(full.solve(**step, bounds=bounds).du, lti.du, atol=1e-6)
+
+
+@pytest.mark.parametrize("N_q", [0, 13, 2.0, True])
+def test_a_cost_horizon_beyond_the_prediction_is_refused(N_q: object) -> None:
+    with pytest.raises(InvalidInputError, match="^N_q:"):
+        MPCWeights(N_p=12, N_c=8, N_q=N_q)  # type: ignore[arg-type]

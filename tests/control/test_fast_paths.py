@@ -7,7 +7,7 @@ import pytest
 
 from tubempc.control import Observation, make_controller
 from tubempc.control.bound import bound_from_samples
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.control.qp import DAQP_INF, DAQPWorkspace, QPStatus, solve_qp_stacked
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
 from tubempc.learning.config import TrainingConfig, TrainingHistory
@@ -24,7 +24,7 @@ from tubempc.learning.standardiser import Standardiser
 from tubempc.vehicle import VehicleParams
 from tubempc.vehicle.nominal import NominalSettings
 
-N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
+N = MPCWeights().N_p  # [-] the controllers' horizon: previews are N long
 
 ARRAY_FIELDS = ("u_lo", "u_hi", "y_lo", "y_hi", "du_max")  # of QPBounds
 

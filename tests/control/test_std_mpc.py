@@ -1,15 +1,17 @@
 """Std MPC against the linear model as plant: the steady-arc offset the paper's cost leaves."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from tubempc.control import ConstraintSet, Fallback, MPCWeights, Observation, make_controller
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import TABLE_I
 from tubempc.control.qp import QPStatus
 from tubempc.errors import InvalidInputError
 from tubempc.vehicle.nominal import NominalSettings
 
-N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
+N = MPCWeights().N_p  # [-] the controllers' horizon: previews are N long
 
 V = 80 / 3.6
 RHO = 0.8 * 0.85 * 9.81 / V**2  # a 0.8 mu g arc at 80 km/h, mu 0.85
@@ -17,7 +19,7 @@ RHO = 0.8 * 0.85 * 9.81 / V**2  # a 0.8 mu g arc at 80 km/h, mu 0.85
 
 def _steady_offset(R_u, feedforward=False):
     loose = ConstraintSet(corridor=5.0, yaw_rate_factor=5.0)  # no state constraint active
-    ctrl = make_controller("std", weights=MPCWeights(R_u=R_u), constraints=loose,
+    ctrl = make_controller("std", weights=replace(TABLE_I, R_u=R_u), constraints=loose,
                            feedforward=feedforward,
                            nominal=NominalSettings(preview_kinematics="paper"))  # Table I's
     model = ctrl.nominal.model(V, ctrl.params)

@@ -10,7 +10,7 @@ import pytest
 from tubempc.control import Fallback, Observation, make_controller
 from tubempc.control.bound import bound_from_samples, default_w_phys_path, load_bound
 from tubempc.control.condensed import CondensedQP
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.control.lqr import dlqr
 from tubempc.control.mpc import CONSTRAINED_STATES
 from tubempc.control.qp import QPStatus
@@ -21,7 +21,7 @@ from tubempc.errors import InvalidInputError
 from tubempc.vehicle import VehicleParams, nominal_model
 from tubempc.vehicle.nominal import NominalSettings
 
-N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
+N = MPCWeights().N_p  # [-] the controllers' horizon: previews are N long
 
 V = 80 / 3.6
 

@@ -5,13 +5,13 @@ import pytest
 
 from tubempc.control import Fallback, Observation, make_controller
 from tubempc.control.bound import w_err_of
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.errors import InvalidInputError
 from tubempc.learning.residual import filter_horizon, horizon_features
 from tubempc.vehicle import NominalSettings, VehicleParams
 from tubempc.vehicle.speed_grid import grid_speed
 
-N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
+N = MPCWeights().N_p  # [-] the controllers' horizon: previews are N long
 
 V = 90 / 3.6
 

@@ -8,7 +8,7 @@ from scipy.optimize import linprog
 
 from tubempc.control import Observation, make_controller
 from tubempc.control.bound import default_w_phys_path, load_bound
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.control.mpc import CONSTRAINED_STATES
 from tubempc.control.tube import LQRWeights, TubeMaps, build_tube, cut_to_fit, tube_of
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
@@ -169,7 +169,7 @@ def test_closed_loop_with_the_fitted_tube_needs_no_slack_and_counts_what_it_hold
                  duration=6.0).metrics
     assert m.feasibility_rate == 1.0 and m.floored_steps == 0 and not m.diverged
     assert m.tube is not None and m.tube.held_steps > 0
-    assert len(m.tube.corridor) == PLAN_WEIGHTS.N_p and max(m.tube.corridor) <= 0.5 + 1e-12
+    assert len(m.tube.corridor) == MPCWeights().N_p and max(m.tube.corridor) <= 0.5 + 1e-12
 
 
 @pytest.mark.parametrize("name", ["tube", "tube-dnn"])

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from tubempc.control import PEERS
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.cli import main
 from tubempc.experiments.config import (
@@ -47,7 +47,7 @@ def test_quick_run_writes_every_file_with_the_contract_keys(quick_run):
         by = doc["scenarios"][sid]
         assert red == pytest.approx(100 * (1 - by["tube-dnn"]["rmse_e_y_m"]
                                            / by["tube"]["rmse_e_y_m"]))
-    assert len(doc["w_phys"]) == 4 and len(doc["w_err"]) == PLAN_WEIGHTS.N_p  # one per step
+    assert len(doc["w_phys"]) == 4 and len(doc["w_err"]) == MPCWeights().N_p  # one per step
     # the severity curves (CONTRACT keys) and the difficulty-matched tables
     curve_keys = {"severity", "rmse_e_y_m", "max_e_y_m", "rmse_e_y_cg_m", "max_e_y_cg_m",
                   "rmse_e_phi_rad", "violation_steps", "diverged"}

@@ -7,7 +7,7 @@ import pytest
 
 import tubempc
 from tubempc.control import make_controller
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.control.nmpc import axle_lateral_force
 from tubempc.errors import InvalidInputError
 from tubempc.experiments.cli import main
@@ -24,7 +24,7 @@ from tubempc.vehicle.params import GRAVITY
 
 from .stub_plant import LinearSingleTrack
 
-N = PLAN_WEIGHTS.N_p  # [-] the controllers' horizon: previews are N long
+N = MPCWeights().N_p  # [-] the controllers' horizon: previews are N long
 
 
 @pytest.mark.parametrize("spec", ["step:0.3@mid", "step:0.25@120", "patch:0.4@mid+30",

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tubempc.control import make_controller
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.sim.closed_loop import simulate
 from tubempc.sim.metrics import (
     LOG_COLUMNS,
@@ -52,7 +52,7 @@ def test_the_record_is_flat_contract_json_and_reads_back(tube_run):
     assert record["pred_rmse_e_y_iN_m"] == m.prediction.e_y_iN_m
     assert record["mu_profile"] == m.friction.mu_profile == "constant"
     n_p = len(m.tube.corridor)
-    assert n_p == PLAN_WEIGHTS.N_p
+    assert n_p == MPCWeights().N_p
     assert record[f"tightening_corridor_i{n_p}_frac"] == m.tube.corridor[-1]
     assert record["tightening_steering_j0_frac"] == m.tube.steering[0]
     text = json.dumps(record)  # NaN (no severity, no friction change) written as NaN

@@ -7,7 +7,7 @@ import pytest
 
 from tests.conftest import small_envelope
 from tubempc.control.bound import w_err_of
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.errors import InvalidInputError
 from tubempc.sim.scenarios import (
     EVALUATION_SCENARIOS,
@@ -101,7 +101,7 @@ def test_relabelling_for_another_alpha_keeps_the_weights_and_matches_the_estimat
     assert bound.provenance["alpha"] == 0.5
     # Independent: the estimator applied by hand to the validation errors at alpha 0.5.
     errors = residual_errors(model, small_dataset, small_dataset.rows("val"), 0.5,
-                             PLAN_WEIGHTS.N_p)
+                             MPCWeights().N_p)
     by_hand = estimate_w_err(errors, NominalSettings(), VehicleParams(), {}, "two-track")
     np.testing.assert_allclose(bound.w_bar["q90"], by_hand.w_bar["q90"], rtol=1e-12)
     np.testing.assert_allclose(relabelled.info.w_err, by_hand.w_bar["q90"], rtol=1e-12)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tubempc.control import make_controller
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.errors import InvalidInputError
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.features import FEATURE_SETS, Feature
@@ -74,7 +74,7 @@ def test_training_records_the_feature_set_and_the_file_round_trips(mismatch_mode
     np.testing.assert_array_equal(back.predict(xi), model.predict(xi))
     with pytest.raises(InvalidInputError, match="xi"):
         model.predict(np.zeros((1, 7)))  # the paper's width is not this model's
-    assert report.w_err.w_bar["q90"].shape == (PLAN_WEIGHTS.N_p, 4)
+    assert report.w_err.w_bar["q90"].shape == (MPCWeights().N_p, 4)
     assert set(report.rmse["test"]) == {"zero", "least_squares", "network"}
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from tubempc.control.bound import w_err_of
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.errors import InvalidInputError
 from tubempc.learning.features import Feature
 from tubempc.learning.residual import filter_horizon, horizon_features
@@ -12,7 +12,7 @@ from tubempc.training.dataset import collect_dataset, load_dataset, save_dataset
 from tubempc.training.w_err import residual_errors
 from tubempc.vehicle import NominalSettings, VehicleParams
 
-N_P = PLAN_WEIGHTS.N_p  # [-] the collection's plans and W_err's horizon
+N_P = MPCWeights().N_p  # [-] the collection's plans and W_err's horizon
 
 NOMINAL, PARAMS = NominalSettings(), VehicleParams()
 

@@ -24,7 +24,7 @@ from tubempc.control.interface import (
     register_controller,
     register_preset,
 )
-from tubempc.control.lifting import MPCWeights
+from tubempc.control.lifting import TABLE_I, MPCWeights
 from tubempc.control.mpc import ConstraintSet, MPCConfig
 from tubempc.control.nmpc import NMPC, make_nmpc
 from tubempc.control.preview_lqr import PreviewLQR, make_preview_lqr
@@ -51,7 +51,7 @@ register_controller("tube-dnn-paper", make_tube_dnn_paper, "the paper's Tube-DNN
                     "(refuses the options beyond the paper)")
 register_preset("std-paper", "std", "the paper's Std MPC: Table I's 10-step horizon, Eq. 2a "
                 "as printed (the default before round 5; it sets the paper's difficulty)",
-                weights=MPCWeights(), nominal=NominalSettings(preview_kinematics="paper"))
+                weights=TABLE_I, nominal=NominalSettings(preview_kinematics="paper"))
 # The ablation's options-only variants (docs/method.md, "Beyond the paper") as presets.
 register_preset("std+feedforward", "std", "Std MPC with steady-state feedforward",
                 feedforward=True)

@@ -66,7 +66,7 @@ from tubempc.control.interface import (
     NominalTimes,
     Observation,
 )
-from tubempc.control.lifting import MPCWeights
+from tubempc.control.lifting import TABLE_I, MPCWeights
 from tubempc.control.mpc import YAW_RATE_SCALE, ConstraintSet
 from tubempc.control.nmpc import N_Z, SUBSTEPS, rk4_step
 from tubempc.control.qp import QPStatus
@@ -90,7 +90,7 @@ class AcadosNMPCConfig(FromOptions):
 
     nominal: NominalSettings = field(default_factory=NominalSettings)
     params: VehicleParams = field(default_factory=VehicleParams)
-    weights: MPCWeights = field(default_factory=MPCWeights)
+    weights: MPCWeights = TABLE_I  # Table I's horizon: the gains were decided at it
     constraints: ConstraintSet = field(default_factory=ConstraintSet)
     r_scale: float = 0.01  # [-] on R_u and R_du (`nmpc`'s tuned value; docs/peers-tuning.md)
     slack_linear: float = 1e4  # the QP's exact-penalty weights (`MPCConfig`)

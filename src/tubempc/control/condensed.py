@@ -24,6 +24,7 @@ from tubempc.control.constraint_rows import (
 from tubempc.control.fused import FusedLayout, dynamic_parameters, fused_matrices, pack_step
 from tubempc.control.lifting import (
     NO_FEEDFORWARD,
+    TABLE_I,
     Lifted,
     MPCWeights,
     condensed_cost,
@@ -34,8 +35,6 @@ from tubempc.control.lifting import (
 from tubempc.control.qp import SOLVERS, DAQPWorkspace, QPResult, QPStatus, Solver, solve_qp_stacked
 from tubempc.errors import InvalidInputError
 from tubempc.vehicle.nominal import N_X, TrackingState
-
-_TABLE_I = MPCWeights()  # the default weights of `build_condensed_qp`
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,7 +120,7 @@ class CondensedQP:
 
 
 def build_condensed_qp(A_d: np.ndarray, B_d: np.ndarray, E_d: np.ndarray,
-                       weights: MPCWeights = _TABLE_I,
+                       weights: MPCWeights = TABLE_I,
                        constrained_states: Sequence[int] = (TrackingState.E_Y, TrackingState.R),
                        slack_linear: float = 1e4, slack_quadratic: float = 1e2,
                        state_scale: Sequence[float] | None = None,

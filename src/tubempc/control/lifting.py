@@ -39,13 +39,15 @@ def _check_horizons(N_p: int, N_c: int) -> None:
 
 @dataclass(frozen=True)
 class MPCWeights:
-    """Cost weights and horizons of Eq. (14a), Table I."""
+    """Cost weights of Eq. (14a) (Table I's) and the horizons: 20 steps, the Std MPC's, the
+    Tube-MPC's and the Tube-DNN-MPC's since round 5 of the design rule (docs/method.md,
+    "Round 5, the preview kinematics with the horizon"); Table I's 10 steps are `TABLE_I`."""
 
     Q0: tuple[float, ...] = (50.0, 50.0, 1.0)  # [-] on y = [e_y, e_phi, v_y], Q_y = I (x) Q0
     R_u: float = 1200.0  # [-] on the steering angle u, R = R_u I_{N_c}
     R_du: float = 20.0  # [-] on the increment du, R_Delta = R_du I_{N_c}
-    N_p: int = 10  # [-] prediction horizon (steps)
-    N_c: int = 10  # [-] control horizon (steps), N_c <= N_p; the last input is held after it
+    N_p: int = 20  # [-] prediction horizon (steps); Table I: 10
+    N_c: int = 20  # [-] control horizon (steps), N_c <= N_p; the last input is held after it
     N_q: int | None = None  # [-] outputs weighed by Q0: y_1..y_{N_q} (None: N_p); the steps
     # beyond only constrain (a constraint horizon longer than the cost's), N_q <= N_p
 
@@ -71,9 +73,8 @@ class MPCWeights:
         return self.N_p if self.N_q is None else int(self.N_q)
 
 
-PLAN_WEIGHTS = MPCWeights(N_p=20, N_c=20)  # the Std MPC's, Tube-MPC's and Tube-DNN-MPC's
-# default: Table I's weights over a 1-s horizon, chosen by round 5 of the design rule
-# (docs/method.md, "Round 5, the preview kinematics with the horizon"); the peers keep Table I's
+TABLE_I = MPCWeights(N_p=10, N_c=10)  # Table I's horizon too: the peers' default (their gains
+# were decided at it), `std-paper`'s and `build_condensed_qp`'s
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,7 +19,7 @@ from tubempc.control.interface import (
     NominalTimes,
     Observation,
 )
-from tubempc.control.lifting import PLAN_WEIGHTS, MPCWeights
+from tubempc.control.lifting import MPCWeights
 from tubempc.control.qp import SOLVERS, QPStatus
 from tubempc.errors import InvalidInputError, require
 from tubempc.vehicle.nominal import N_X, NominalSettings, TrackingState
@@ -54,7 +54,7 @@ class ConstraintSet:
 class MPCConfig(FromOptions):
     """Everything a condensed-QP controller is built from; defaults are Table I and ours."""
 
-    weights: MPCWeights = PLAN_WEIGHTS  # Table I's weights over 20 steps (round 5)
+    weights: MPCWeights = field(default_factory=MPCWeights)
     constraints: ConstraintSet = field(default_factory=ConstraintSet)
     nominal: NominalSettings = field(default_factory=NominalSettings)
     params: VehicleParams = field(default_factory=VehicleParams)

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.linalg
 
 from tubempc.control.interface import Command, FromOptions, NominalTimes, Observation
-from tubempc.control.lifting import MPCWeights
+from tubempc.control.lifting import TABLE_I, MPCWeights
 from tubempc.errors import InvalidInputError, NumericalError, require
 from tubempc.vehicle.nominal import N_X, NominalSettings
 from tubempc.vehicle.params import VehicleParams, check_positive
@@ -36,7 +36,7 @@ class PreviewLQRConfig(FromOptions):
 
     nominal: NominalSettings = field(default_factory=NominalSettings)
     params: VehicleParams = field(default_factory=VehicleParams)
-    weights: MPCWeights = field(default_factory=MPCWeights)
+    weights: MPCWeights = TABLE_I  # Table I's horizon: the gains were decided at it
     r_scale: float = 0.1  # [-] on R_u and R_du (chosen on the tuning scenarios)
     horizon: int = 10  # [-] previewed curvature samples (the MPC's N_p)
     speed_grid: float = SPEED_GRID  # [m/s] designs are cached at speeds rounded to this

@@ -18,7 +18,7 @@ from tubempc.control.bound import (
     bound_to_doc,
     utilisation,
 )
-from tubempc.control.lifting import PLAN_WEIGHTS
+from tubempc.control.lifting import MPCWeights
 from tubempc.control.tube_mpc import DEFAULT_STATISTIC
 from tubempc.learning.config import TrainingConfig
 from tubempc.learning.features import Feature
@@ -64,7 +64,7 @@ def _rmse(e: np.ndarray) -> list[float]:
 def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
                 nominal: NominalSettings = NominalSettings(),
                 params: VehicleParams = VehicleParams(), *, alpha: float = DEFAULT_ALPHA,
-                statistic: str = DEFAULT_STATISTIC, N_p: int = PLAN_WEIGHTS.N_p,
+                statistic: str = DEFAULT_STATISTIC, N_p: int = MPCWeights().N_p,
                 progress: bool = True, checkpoint: Checkpointing | None = None
                 ) -> tuple[ResidualModel, TrainingReport]:
     """Train on the training episodes, keep the best-validation epoch, then `assess_model`;
@@ -85,7 +85,7 @@ def train_model(ds: Dataset, config: TrainingConfig = TrainingConfig(),
 
 def assess_model(model: ResidualModel, ds: Dataset, nominal: NominalSettings = NominalSettings(),
                  params: VehicleParams = VehicleParams(), *, alpha: float = DEFAULT_ALPHA,
-                 statistic: str = DEFAULT_STATISTIC, N_p: int = PLAN_WEIGHTS.N_p
+                 statistic: str = DEFAULT_STATISTIC, N_p: int = MPCWeights().N_p
                  ) -> tuple[ResidualModel, TrainingReport]:
     """Estimate W_err per horizon step from the validation episodes of `ds` with the closed
     loop's filtering (alpha), measure the test episodes, and return the model labelled with
@@ -170,6 +170,6 @@ def dagger_learned_plan(model_file: str | os.PathLike[str], n_episodes: int, see
                          options={**(options or {}), "model_file": str(model_file)},
                          progress=progress, plant=plant)
     bound = rollout_bound(model, ds, np.ones(len(ds.episode), dtype=bool), nominal, params,
-                          PLAN_WEIGHTS.N_p, f"{n_episodes} episodes (seed {seed}) with the "
+                          MPCWeights().N_p, f"{n_episodes} episodes (seed {seed}) with the "
                           "learned plan in the loop (a DAgger round)")
     return with_learned_plan_bound(model, bound)
