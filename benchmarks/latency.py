@@ -34,14 +34,21 @@ Episodes = list[list[Observation]]
 _XI_ARG = 11  # position of the feature buffer among residual_sequence_kernel's arguments
 
 
+_TUBE_ATTRIBUTES = ("tube_for", "tube_at")  # what `HasTube` asks of a controller
+
+
 class _Recorder:
-    """A controller that keeps the observations it is given (everything else delegated)."""
+    """A controller that keeps the observations it is given (everything else delegated but
+    its tube: the loop then skips the tube's metrics, whose exact containment test of a tube
+    that follows the plan costs more than the recording)."""
 
     def __init__(self, inner: Controller) -> None:
         self.inner = inner
         self.observations: list[Observation] = []
 
     def __getattr__(self, name: str) -> object:
+        if name in _TUBE_ATTRIBUTES:
+            raise AttributeError(name)
         return getattr(self.inner, name)
 
     def step(self, obs: Observation) -> Command:
