@@ -27,7 +27,9 @@ def _positive(value: object) -> bool:
 
 def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "benchmarks", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=900)  # the quick run
+    # took 250-330 s on 2 shared cores beside the suite since the 20-step tubes (their exact
+    # containment metric, docs/benchmarks.md); a hang still fails
 
 
 def test_quick_benchmark_checks_pass_and_json_is_complete(tmp_path):
