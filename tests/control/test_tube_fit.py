@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from tubempc.control import Observation, make_controller
+from tubempc.control import MPCWeights, Observation, make_controller
 from tubempc.control.bound import default_w_phys_path, load_bound
-from tubempc.control.lifting import TABLE_I
 from tubempc.control.mpc import CONSTRAINED_STATES
 from tubempc.control.tube import LQRWeights, TubeMaps, build_tube, cut_to_fit, tube_of
 from tubempc.control.tube_mpc import TubeMPC, TubeMPCConfig
@@ -165,13 +164,11 @@ def test_closed_loop_with_the_fitted_tube_needs_no_slack_and_counts_what_it_hold
     """A tuning lane change near the limit on mu 0.25 (70 km/h, severity 0.8): the Tube-MPC
     whose boxes follow the plan, cut to fit, solves every step without slack or floor, holds
     a bound on some steps and says so; its per-step corridor share stays within the fit."""
-    # Table I's 10 steps: the exact containment test of 20-step tubes that change every step
-    # (facets of 80-generator zonotopes) would take a minute here
-    m = simulate(make_controller("tube+plan-fit", weights=TABLE_I),
-                 get_scenario("tune-dlc-70-0.25"), duration=6.0).metrics
+    m = simulate(make_controller("tube+plan-fit"), get_scenario("tune-dlc-70-0.25"),
+                 duration=6.0).metrics
     assert m.feasibility_rate == 1.0 and m.floored_steps == 0 and not m.diverged
     assert m.tube is not None and m.tube.held_steps > 0
-    assert len(m.tube.corridor) == TABLE_I.N_p and max(m.tube.corridor) <= 0.5 + 1e-12
+    assert len(m.tube.corridor) == MPCWeights().N_p and max(m.tube.corridor) <= 0.5 + 1e-12
 
 
 @pytest.mark.parametrize("name", ["tube", "tube-dnn"])

@@ -1,6 +1,7 @@
 """Zonotopes against vertex enumeration, sampling and LPs; LQR against Riccati iteration."""
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from tubempc.control.lqr import dlqr
-from tubempc.control.zonotope import Zonotope, box_tube_support
+from tubempc.control.zonotope import DIRECT_FACET_SUBSETS, Zonotope, _det, box_tube_support
 from tubempc.vehicle import nominal_model
 
 finite = st.floats(-3.0, 3.0, allow_nan=False)
@@ -94,6 +95,45 @@ def test_facet_membership_equals_an_lp_gauge(n, m):
     np.testing.assert_array_equal(z.contains(pts)[clear], gauges[clear] <= 1.0)
     np.testing.assert_array_equal(z.contains_by_lp(pts[:40])[clear[:40]],
                                   gauges[:40][clear[:40]] <= 1.0)
+
+
+@pytest.mark.parametrize("n, m", [(4, 24), (4, 80), (3, 70)])
+def test_sandwich_membership_equals_an_lp_gauge(n, m):
+    """With too many generators for the direct facet test, `contains` (hull, enclosing and
+    enclosed zonotopes, LPs for the rest) classifies points as the gauge LP does, on points
+    spread across the boundary; the facet test of the whole zonotope agrees as well."""
+    rng = np.random.default_rng(n * 1000 + m)
+    G = rng.normal(size=(n, m)) * 0.9 ** np.arange(m)  # decaying, as A_K^j W
+    z = Zonotope(rng.normal(size=n), G)
+    assert math.comb(m, n - 1) > DIRECT_FACET_SUBSETS
+    d = rng.normal(size=(300, n))  # directions, scaled to gauges 0.5 .. 1.5
+    gauges = rng.uniform(0.5, 1.5, size=300)
+    pts = z.c + d * (gauges / np.array([_gauge(z, z.c + v) for v in d]))[:, None]
+    clear = np.abs(gauges - 1.0) > 1e-6
+    got = z.contains(pts)
+    np.testing.assert_array_equal(got[clear], gauges[clear] <= 1.0)
+    V, h = z.facets
+    np.testing.assert_array_equal(got[clear], (np.abs((pts - z.c) @ V.T) <= h).all(axis=1)[clear])
+
+
+@settings(max_examples=30, deadline=None)
+@given(zonotopes(3), st.sampled_from([1.0, 1.5, 2.0]))
+def test_inner_is_enclosed_and_reduce_encloses(z, order):
+    """`inner` lies inside (support never larger, its vertices pass the LP) and `reduce`
+    outside (support never smaller)."""
+    inner, outer = z.inner(order), z.reduce(order)
+    assert inner.G.shape[1] <= max(int(np.floor(order * 3)), 1)
+    for a in np.random.default_rng(0).normal(size=(30, 3)):
+        assert inner.support(a) <= z.support(a) + 1e-9 <= outer.support(a) + 2e-9
+    if inner.G.shape[1] <= 6:
+        assert z.contains_by_lp(_vertices(inner), tol=1e-7).all()
+
+
+def test_closed_form_determinants_equal_numpy():
+    M = np.random.default_rng(3).normal(size=(50, 3, 3))
+    for d in (1, 2, 3):
+        np.testing.assert_allclose(_det(M[:, :d, :d]), np.linalg.det(M[:, :d, :d]),
+                                   rtol=1e-12, atol=1e-12)
 
 
 def test_degenerate_zonotopes_fall_back_to_the_lp():

@@ -202,7 +202,7 @@ class TubeMPC(CondensedMPC):
         if st is None or st.obs is not obs:
             st = self._fitted(obs, point)
         if st.w_bar is not None:  # the sets of that bin sequence (cached: exact membership
-            key = (grid_key(obs.v_x, self.config.speed_grid), st.bins)  # caches facets)
+            key = (grid_key(obs.v_x, self.config.speed_grid), st.bins)  # caches its sandwich)
             cached = self._sets.get(key)
             if cached is None:
                 cached = self._sets[key] = tube_of(tube.K, tube.A_K, st.w_bar,
