@@ -397,3 +397,42 @@ def test_boxes_by_utilisation_and_friction_are_each_cells_joint_box_and_the_cont
                        match="friction_bands.*no boxes by operating point and friction"):
         make_controller("tube", w_phys_file=str(tmp_path / "no_mu.json"), operating_point=True,
                         friction_bands=True)
+
+
+def test_the_jointly_calibrated_global_box_holds_its_level_and_the_controller_takes_it(
+        tmp_path):
+    """Every bound holds its statistics jointly calibrated as well (counted here directly:
+    the joint q90 box holds >= 90 % of the samples in all four components at once, where the
+    componentwise one holds fewer); it survives the file; `joint_box` plans with it, a file
+    without it is refused by name, and the boxes by operating point take no `joint_box`."""
+    import json
+
+    from tubempc.control.bound import save_bound
+
+    rng = np.random.default_rng(4)
+    w = rng.standard_t(4, size=(4000, 4)) * [0.003, 0.001, 0.1, 0.02]
+    b = bound_from_samples("W_phys", w, NominalSettings(), VehicleParams(), {}, "two-track")
+    comp, joint = b.w_bar["q90"][0], b.joint["q90"][0]
+    assert np.mean((np.abs(w) <= comp).all(axis=1)) < 0.75  # about 0.9^4
+    assert 0.9 <= np.mean((np.abs(w) <= joint).all(axis=1)) < 0.91
+    assert (joint > comp).all()
+    save_bound(b, tmp_path / "w.json")
+    again = load_bound(tmp_path / "w.json")
+    for s in b.joint:
+        np.testing.assert_array_equal(again.joint[s], b.joint[s])
+    ctrl = make_controller("tube", w_phys_file=str(tmp_path / "w.json"), joint_box=True)
+    np.testing.assert_array_equal(ctrl.config.w_bar(), np.repeat(b.joint["q90"], N, axis=0))
+    plain = make_controller("tube", w_phys_file=str(tmp_path / "w.json"))
+    np.testing.assert_array_equal(plain.config.w_bar(), np.repeat(b.w_bar["q90"], N, axis=0))
+    assert (ctrl.tube_at(25.0).state_margin > plain.tube_at(25.0).state_margin).all()
+    doc = json.loads((tmp_path / "w.json").read_text())
+    del doc["w_bar_joint"]
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    make_controller("tube", w_phys_file=str(tmp_path / "old.json"))  # the default needs none
+    with pytest.raises(InvalidInputError, match="joint_box: .*old.json.* no jointly"):
+        make_controller("tube", w_phys_file=str(tmp_path / "old.json"), joint_box=True)
+    with pytest.raises(InvalidInputError, match="joint_box: .*operating_point = false"):
+        make_controller("tube", w_phys_file=str(tmp_path / "w.json"), joint_box=True,
+                        operating_point=True)
+    with pytest.raises(InvalidInputError, match="joint_box"):
+        make_controller("tube-dnn-paper", joint_box=True)

@@ -5,6 +5,11 @@ quantile of |w|), so the statistic is a controller option applied identically to
 raw plant-model mismatch, Tube-MPC) and to the learned W_err (Tube-DNN-MPC). A bound has one
 row (the same box at every horizon step) or one row per horizon step i = 0..N_p-1.
 
+A bound also holds every statistic *jointly* over the four components (`joint`, by
+`joint_statistic`): the box a quantile qP there holds P % of the samples in all four components
+at once, where the componentwise box holds each component P % of the time and all four only
+about P^4 of it. A controller with `joint_box` takes it (docs/method.md, round 6).
+
 Beyond the paper, a bound may also hold boxes by operating point (`OperatingPointBins`): per
 bin of the friction utilisation |v_x r| / (mu g) of the sample, each calibrated *jointly*: a
 quantile statistic qP is the box of per-component quantiles at the lowest common level p >= P
@@ -137,22 +142,13 @@ class DisturbanceBound:
     plant: str = LEGACY_PLANT  # the plant the samples came from (`sim.plants` registry name)
     operating_point: OperatingPointBins | None = None  # boxes by utilisation (module doc)
     by_friction: OperatingPointBins | None = None  # boxes by utilisation and friction
+    joint: dict[str, np.ndarray] | None = None  # statistic -> (n_rows, 4), jointly calibrated
+    # over the four components (module doc); None in files measured before it existed
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "w_bar", dict(self.w_bar))  # never alter the caller's dict
-        require(set(self.w_bar) == set(STATISTICS), "w_bar",
-                f"must hold every statistic {STATISTICS}")
-        rows = {np.shape(v)[0] if np.ndim(v) == 2 else -1 for v in self.w_bar.values()}
-        for key, value in self.w_bar.items():
-            a = np.array(value, dtype=np.float64)
-            require(a.ndim == 2 and a.shape[1] == N_X and len(rows) == 1, f"w_bar[{key}]",
-                    f"must be (n_rows, {N_X}) like the others, got shape {a.shape}")
-            require(bool(np.isfinite(a).all() and (a >= 0).all()), f"w_bar[{key}]",
-                    "must be finite and non-negative")
-            require(bool((a <= W_BAR_MAX).all()), f"w_bar[{key}]", f"exceeds {W_BAR_MAX:g} "
-                    "state units in one step: not a plausible mismatch (file altered?)")
-            a.setflags(write=False)
-            self.w_bar[key] = a
+        object.__setattr__(self, "w_bar", _boxes(self.w_bar, "w_bar", None))
+        if self.joint is not None:
+            object.__setattr__(self, "joint", _boxes(self.joint, "joint", self.rows))
         for op in (self.operating_point, self.by_friction):
             require(op is None or (isinstance(op, OperatingPointBins)
                                    and all(v.shape == (self.rows, N_X) for b in op.w_bar
@@ -174,14 +170,23 @@ class DisturbanceBound:
         assert bins is not None  # required just above
         return bins
 
+    def joint_boxes(self) -> dict[str, np.ndarray]:
+        """`joint`; a bound measured before it existed is refused, naming its source."""
+        require(self.joint is not None, "joint_box", f"{self.source} holds no jointly "
+                "calibrated global box (measured before it existed: measure it again, "
+                "tubempc bound / train)")
+        assert self.joint is not None  # required just above
+        return self.joint
+
     def horizon(self, statistic: str, N_p: int, op_bin: int | None = None,
-                by_friction: bool = False) -> np.ndarray:
+                by_friction: bool = False, joint: bool = False) -> np.ndarray:
         """w_bar of `statistic` for the horizon steps i = 0..N_p-1, (N_p, 4): the global box
-        or, with `op_bin`, that bin's of `bins(by_friction)`."""
+        (componentwise, or with `joint` jointly calibrated) or, with `op_bin`, that bin's of
+        `bins(by_friction)` (always jointly calibrated)."""
         require(statistic in STATISTICS, "statistic",
                 f"must be one of {', '.join(STATISTICS)}, got {statistic!r}")
         if op_bin is None:
-            w = self.w_bar[statistic]
+            w = (self.joint_boxes() if joint else self.w_bar)[statistic]
         else:
             w = self.bins(by_friction).w_bar[op_bin][statistic]
         if w.shape[0] == 1:
@@ -204,6 +209,27 @@ class DisturbanceBound:
                                     "(measure it with 'tubempc bound --vehicle')")
 
 
+def _boxes(boxes: dict[str, np.ndarray], name: str, rows: int | None
+           ) -> dict[str, np.ndarray]:
+    """A read-only copy of `boxes` (statistic -> (n_rows, 4)), checked: every statistic, one
+    row count (`rows` when given), finite, non-negative and plausible."""
+    out = dict(boxes)  # never alter the caller's dict
+    require(set(out) == set(STATISTICS), name, f"must hold every statistic {STATISTICS}")
+    counts = {np.shape(v)[0] if np.ndim(v) == 2 else -1 for v in out.values()}
+    for key, value in out.items():
+        a = np.array(value, dtype=np.float64)
+        require(a.ndim == 2 and a.shape[1] == N_X and len(counts) == 1
+                and rows in (None, a.shape[0]), f"{name}[{key}]",
+                f"must be (n_rows, {N_X}) like the others, got shape {a.shape}")
+        require(bool(np.isfinite(a).all() and (a >= 0).all()), f"{name}[{key}]",
+                "must be finite and non-negative")
+        require(bool((a <= W_BAR_MAX).all()), f"{name}[{key}]", f"exceeds {W_BAR_MAX:g} "
+                "state units in one step: not a plausible mismatch (file altered?)")
+        a.setflags(write=False)
+        out[key] = a
+    return out
+
+
 def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
                        params: VehicleParams, provenance: dict[str, object],
                        plant: str = LEGACY_PLANT, utilisation: np.ndarray | None = None,
@@ -218,18 +244,18 @@ def bound_from_samples(name: str, w: np.ndarray, nominal: NominalSettings,
         a = a[:, None, :]
     require(a.ndim == 3 and a.shape[2] == N_X, "w", f"must be (n, 4) or (n, rows, 4), "
             f"got {np.shape(w)}")
-    stats = {s: (joint_statistic(a, s) if joint else bound_statistic(a, s)) for s in STATISTICS}
+    everything = {s: joint_statistic(a, s) for s in STATISTICS}
+    stats = everything if joint else {s: bound_statistic(a, s) for s in STATISTICS}
     bins = by_friction = None
     if utilisation is not None:
         u = _per_sample(utilisation, "utilisation", a.shape[0])
-        everything = {s: joint_statistic(a, s) for s in STATISTICS}
         bins = _bins(a, u, np.ones_like(u), (), everything)
         if mu is not None:
             by_friction = _bins(a, u, _per_sample(mu, "mu", a.shape[0]), FRICTION_EDGES,
                                 everything)
     return DisturbanceBound(name, stats, int(a.shape[0]), nominal, params.fingerprint(),
                             dict(provenance), plant=plant, operating_point=bins,
-                            by_friction=by_friction)
+                            by_friction=by_friction, joint=everything)
 
 
 def _per_sample(values: np.ndarray, name: str, n: int) -> np.ndarray:
@@ -265,6 +291,8 @@ def bound_to_doc(bound: DisturbanceBound) -> dict[str, object]:
         "params_fingerprint": bound.params_fingerprint,
         "plant": bound.plant,
         "w_bar": {k: v.tolist() for k, v in bound.w_bar.items()},
+        **({"w_bar_joint": {k: v.tolist() for k, v in bound.joint.items()}}
+           if bound.joint is not None else {}),
         "provenance": bound.provenance,
         **{key: _bins_doc(bins) for key, bins in (("operating_point", bound.operating_point),
                                                    ("by_friction", bound.by_friction))
@@ -297,12 +325,15 @@ def bound_from_doc(doc: object, source: str) -> DisturbanceBound:
         settings = NominalSettings(**doc["nominal"])
         w_bar = {k: np.asarray(v, dtype=np.float64) for k, v in doc["w_bar"].items()}
         plant = doc.get("plant", LEGACY_PLANT)
+        joint = doc.get("w_bar_joint")
         if not isinstance(plant, str) or not plant:
             raise InvalidInputError(f"{source}: plant must be a non-empty string, got {plant!r}")
         return DisturbanceBound(str(doc["name"]), w_bar, int(doc["samples"]), settings,
                                 str(doc["params_fingerprint"]), dict(doc["provenance"]),
                                 source, plant, _bins_from_doc(doc.get("operating_point")),
-                                _bins_from_doc(doc.get("by_friction")))
+                                _bins_from_doc(doc.get("by_friction")),
+                                None if joint is None else
+                                {k: np.asarray(v, dtype=np.float64) for k, v in joint.items()})
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise InvalidInputError(f"{source}: malformed ({type(exc).__name__}: {exc})") from None
 

@@ -331,7 +331,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
 
 BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward", "nominal_state",
                     "mu_margin_sigmas", "operating_point", "friction_bands", "follow_plan",
-                    "fit_share", "plan", "cg_weight")
+                    "fit_share", "plan", "cg_weight", "joint_box")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):

@@ -97,6 +97,8 @@ class TubeMPCConfig(MPCConfig):
     fit_share: float | None = FIT_SHARE
     fit_path_room: bool = False  # with fit_share: the yaw-rate room is the bound less the
     # path's steady yaw rate v_x |rho_i| (True) or the whole bound (False)
+    joint_box: bool = False  # the global box calibrated jointly over the four components
+    # (`DisturbanceBound.joint`: its level holds for all four at once), not per component
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -120,6 +122,11 @@ class TubeMPCConfig(MPCConfig):
                 f"must be true or false, got {self.follow_plan!r}")
         require(isinstance(self.fit_path_room, bool), "fit_path_room",
                 f"must be true or false, got {self.fit_path_room!r}")
+        require(isinstance(self.joint_box, bool), "joint_box",
+                f"must be true or false, got {self.joint_box!r}")
+        require(not (self.joint_box and self.operating_point), "joint_box",
+                "is the global box's calibration (the boxes by operating point are always "
+                "jointly calibrated): set operating_point = false")
         require(self.nominal_state == "measured" or not self.follows_plan, "follow_plan",
                 "plans from the measurement only (nominal_state = 'measured')")
         require(self.fit_share is None or (isinstance(self.fit_share, int | float)
@@ -128,6 +135,8 @@ class TubeMPCConfig(MPCConfig):
                 f"{self.fit_share!r}")
         if self.operating_point:
             self.bound.bins(self.friction_bands)  # refuses a bound that holds none
+        if self.joint_box:
+            self.bound.joint_boxes()  # refuses a bound that holds none
         self.bound.check_settings(self.nominal, self.params)
 
     @property
@@ -138,7 +147,7 @@ class TubeMPCConfig(MPCConfig):
 
     def w_bar(self) -> np.ndarray:
         """The boxes of the horizon steps i = 0..N_p-1, (N_p, 4)."""
-        return self.bound.horizon(self.statistic, self.weights.N_p)
+        return self.bound.horizon(self.statistic, self.weights.N_p, joint=self.joint_box)
 
 
 class StepTube(NamedTuple):
