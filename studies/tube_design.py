@@ -5,8 +5,9 @@ only).
 `python -m studies.tube_design DIR [ROUND]` prints, per tube controller and
 candidate of round ROUND (1, the default, 2: `examples/grids/tube-design-2.toml`, 3, the
 learned plan: `examples/grids/learned-plan.toml`, 4, the horizon:
-`examples/grids/horizon.toml`, or 5, the kinematics with the horizon:
-`examples/grids/kinematics.toml`), the
+`examples/grids/horizon.toml`, 5, the kinematics with the horizon:
+`examples/grids/kinematics.toml`, or 6, the jointly calibrated global box:
+`examples/grids/joint.toml`), the
 failed cases (diverged or with a violation step), the worst case of max(RMSE preview, RMSE CG)
 over the conditions where no candidate fails, and what is reported beside it (feasibility,
 containment at i = 1, floored and held steps), then the candidate the rule chooses.
@@ -37,6 +38,9 @@ ROUNDS: dict[int, dict[str, tuple[str, ...]]] = {  # per round and tube controll
     4: {"std": ("std", "std+N20"), "tube": ("tube", "tube+N20")},  # the horizon
     5: {"std": ("std", "std+rigid", "std+rigid+N20"),  # the kinematics with the horizon
         "tube": ("tube", "tube+rigid", "tube+rigid+N20")},
+    6: {"tube": ("tube+joint", "tube"),  # the jointly calibrated global box, first: the
+        "tube-dnn": ("tube-dnn+joint", "tube-dnn")},  # issue's specification (the grid's
+    # labels; `tube` and `tube-dnn` there are the componentwise boxes, the defaults before)
 }
 TIE_M = 0.001  # [m] a candidate this close to a simpler one on the worst case goes to the simpler
 CONDITION = ("scenario", "speed_kmh", "mu", "severity")

@@ -431,8 +431,21 @@ def test_the_jointly_calibrated_global_box_holds_its_level_and_the_controller_ta
     make_controller("tube", w_phys_file=str(tmp_path / "old.json"))  # the default needs none
     with pytest.raises(InvalidInputError, match="joint_box: .*old.json.* no jointly"):
         make_controller("tube", w_phys_file=str(tmp_path / "old.json"), joint_box=True)
-    with pytest.raises(InvalidInputError, match="joint_box: .*operating_point = false"):
-        make_controller("tube", w_phys_file=str(tmp_path / "w.json"), joint_box=True,
-                        operating_point=True)
     with pytest.raises(InvalidInputError, match="joint_box"):
         make_controller("tube-dnn-paper", joint_box=True)
+
+
+def test_the_tube_dnn_sizes_its_global_box_jointly_by_default_and_the_paper_s_per_component():
+    """Round 6's adoption: `tube-dnn` plans with the joint boxes of its model's W_err,
+    `tube-dnn+componentwise` and `tube-dnn-paper` with the componentwise ones; `tube` keeps
+    the componentwise W_phys box."""
+    from tubempc.control.bound import w_err_of
+
+    ctrl = make_controller("tube-dnn")
+    w_err = w_err_of(ctrl.config.model, "the package's model")
+    np.testing.assert_array_equal(ctrl.config.w_bar(), w_err.joint["q90"][:N])
+    for name in ("tube-dnn+componentwise", "tube-dnn-paper"):
+        np.testing.assert_array_equal(make_controller(name).config.w_bar(),
+                                      w_err.w_bar["q90"][:N])
+    assert (w_err.joint["q90"][:N] > w_err.w_bar["q90"][:N]).all()
+    assert not make_controller("tube").config.joint_box

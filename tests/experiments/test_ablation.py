@@ -27,7 +27,7 @@ PAPER = Variant("tube-dnn")
 GAIN = {"iterations": 0.4, "linearise": 2.0, "dagger": -1.0, "rigid-body": 3.0,
         "feedforward": 2.5, "alpha": 0.2, "operating-point": -0.5,
         "operating-point-friction": -0.2, "propagated": 0.3,
-        "fit": -0.1}  # synthetic RMSE reductions [cm]
+        "fit": -0.1, "joint": -0.05}  # synthetic RMSE reductions [cm]
 
 
 def _on(v: Variant) -> set[str]:
@@ -40,7 +40,7 @@ def _has(v: Variant, ingredient: str) -> bool:
             "alpha": v.alpha is not None,
             "operating-point": v.operating_point and not v.friction_bands,
             "operating-point-friction": v.friction_bands, "propagated": v.propagated,
-            "fit": v.fit}[ingredient]
+            "fit": v.fit, "joint": v.joint}[ingredient]
 
 
 def _score(v: Variant) -> Score:
@@ -75,8 +75,9 @@ def test_greedy_takes_the_best_admissible_ingredient_until_none_helps():
         return _score(variant(s)).rmse_e_y_m
 
     # Greedy: rigid-body (3.0) first, then feedforward (0.5 net), iterations (0.4, before the
-    # propagated state's 0.3, which it then excludes), alpha; dagger, the operating point and
-    # the fit hurt and linearise is too slow, so they stay out; here greedy finds the optimum.
+    # propagated state's 0.3, which it then excludes), alpha; dagger, the operating point, the
+    # fit and the joint box hurt and linearise is too slow, so they stay out; here greedy finds
+    # the optimum.
     assert _on(best) == {"rigid-body", "feedforward", "iterations", "alpha"}
     assert _score(best).rmse_e_y_m == pytest.approx(min(rmse(s) for s in subsets))
     assert [p["variant"] for p in path] == ["tube-dnn-paper", "tube-dnn+rigid-body",
@@ -151,10 +152,11 @@ def test_quick_ablation_end_to_end(quick_reproduction_copy, capsys):
         for sid, m in table[row].items():
             assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
     # The main run's Tube-DNN-MPC and Tube-MPC are the paper's plus their defaults beyond the
-    # paper (the tube cut to fit; for tube-dnn the feedforward too): same files, same options,
+    # paper (the tube cut to fit; for tube-dnn the feedforward and the joint box too): same files, same options,
     # same metrics as those rows.
     for sid in table["tube-dnn-paper"]:
-        for row, main_name in (("tube-dnn+feedforward+fit", "tube-dnn"), ("tube+fit", "tube")):
+        for row, main_name in (("tube-dnn+feedforward+fit+joint", "tube-dnn"),
+                               ("tube+fit", "tube")):
             assert table[row][sid]["rmse_e_y_m"] == doc["scenarios"][sid][main_name]["rmse_e_y_m"]
     assert notes["greedy_path"][0]["variant"] == "tube-dnn-paper"
     de = notes["dagger_errors"]

@@ -119,12 +119,13 @@ register_preset("tube-dnn+plan-friction-fit", "tube-dnn", "Tube-DNN-MPC, box per
                 "by utilisation and friction, cut to fit", operating_point=True,
                 follow_plan=True, friction_bands=True, fit_share=0.5,
                 fit_path_room=True)
-# Round 6 (docs/method.md, "Round 6, the jointly calibrated global box"): the default's global
-# box calibrated jointly over the four components
+# Round 6 (docs/method.md, "Round 6, the jointly calibrated global box"): the global box
+# calibrated jointly over the four components, `tube-dnn`'s default since; "+componentwise" the
+# Tube-DNN-MPC's box before
 register_preset("tube+joint", "tube", "Tube-MPC, the global box calibrated jointly over the "
                 "four components", joint_box=True)
-register_preset("tube-dnn+joint", "tube-dnn", "Tube-DNN-MPC, the global box of W_err "
-                "calibrated jointly over the four components", joint_box=True)
+register_preset("tube-dnn+componentwise", "tube-dnn", "Tube-DNN-MPC, the global box of W_err "
+                "calibrated per component (the default before round 6)", joint_box=False)
 register_preset("tube+fit-bound", "tube", "Tube-MPC, global box, cut to fit half of each whole "
                 "bound", operating_point=False, fit_share=0.5, fit_path_room=False)
 register_preset("tube+plan-fit-bound", "tube", "Tube-MPC, box per horizon step, cut to fit "

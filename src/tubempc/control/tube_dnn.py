@@ -60,6 +60,9 @@ class TubeDNNConfig(TubeMPCConfig):
     # the rule of docs/method.md ("A tube that follows the plan and fits", round 2) chose it
     # over the boxes by utilisation (`operating_point = True`, the default before).
     operating_point: bool = False
+    # The global box of W_err calibrated jointly over the four components: the default since
+    # round 6 of the design rule (docs/method.md, "Round 6, the jointly calibrated global box")
+    joint_box: bool = True
     # Beyond the paper (off by default; docs/method.md): re-evaluate the network along each new
     # plan and re-solve, up to `iterations` solves per step, until the planned inputs move less
     # than `tolerance` [rad]. (Planning with the network's Jacobian is `plan = "learned"`.)
@@ -343,15 +346,16 @@ class PaperTubeDNNMPC(TubeDNNMPC):
 def make_tube_dnn_paper(model_file: str | Path | None = None, alpha: float | None = None,
                         **options: object) -> PaperTubeDNNMPC:
     """`make_tube_dnn` with the paper's structure pinned: one solve with the residual fixed,
-    no feedforward, the global box uncut; the options of `BEYOND_THE_PAPER` and a model of
-    other features are refused by name. It predicts with the nominal model and horizon its
-    model file was trained for (the package's: rigid-body kinematics over 20 steps since
-    round 5; a model trained on Eq. 2a as printed, with `nominal`, gives the paper's)."""
+    no feedforward, the global box per component and uncut; the options of `BEYOND_THE_PAPER`
+    and a model of other features are refused by name. It predicts with the nominal model and
+    horizon its model file was trained for (the package's: rigid-body kinematics over 20 steps
+    since round 5; a model trained on Eq. 2a as printed, with `nominal`, gives the paper's)."""
     for name in BEYOND_THE_PAPER:
         require(name not in options, name, "is not an option of the paper's Tube-DNN-MPC "
                 "(use 'tube-dnn')")
     config = _config(model_file, alpha, {**options, "iterations": 1, "feedforward": False,
-                                         "operating_point": False, "fit_share": None})
+                                         "operating_point": False, "fit_share": None,
+                                         "joint_box": False})
     require(config.model.info.config.features == "paper", "model_file",
             "the paper's Tube-DNN-MPC takes a model of the paper's features (Eq. 7)")
     return PaperTubeDNNMPC(config)

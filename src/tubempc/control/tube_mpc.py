@@ -98,7 +98,8 @@ class TubeMPCConfig(MPCConfig):
     fit_path_room: bool = False  # with fit_share: the yaw-rate room is the bound less the
     # path's steady yaw rate v_x |rho_i| (True) or the whole bound (False)
     joint_box: bool = False  # the global box calibrated jointly over the four components
-    # (`DisturbanceBound.joint`: its level holds for all four at once), not per component
+    # (`DisturbanceBound.joint`: its level holds for all four at once), not per component (the
+    # boxes by operating point are jointly calibrated either way); `tube-dnn`'s default is True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -124,9 +125,6 @@ class TubeMPCConfig(MPCConfig):
                 f"must be true or false, got {self.fit_path_room!r}")
         require(isinstance(self.joint_box, bool), "joint_box",
                 f"must be true or false, got {self.joint_box!r}")
-        require(not (self.joint_box and self.operating_point), "joint_box",
-                "is the global box's calibration (the boxes by operating point are always "
-                "jointly calibrated): set operating_point = false")
         require(self.nominal_state == "measured" or not self.follows_plan, "follow_plan",
                 "plans from the measurement only (nominal_state = 'measured')")
         require(self.fit_share is None or (isinstance(self.fit_share, int | float)

@@ -6,8 +6,9 @@ rounds of collection with the Tube-DNN-MPC in the loop, retrained on the union),
 preview kinematics (`rigid-body`: data, model and W_err of that nominal model), the steady-state
 feedforward (`feedforward`), the filter coefficient (`alpha`, W_err re-estimated), the tube of
 the operating point (`operating-point`: W_phys / W_err boxes by utilisation bin;
-`operating-point-friction`: by utilisation bin and friction band) and the propagated nominal
-state (`propagated`; not with `iterations` or `linearise`). Every
+`operating-point-friction`: by utilisation bin and friction band), the propagated nominal
+state (`propagated`; not with `iterations` or `linearise`), the tube cut to fit (`fit`) and the
+global box calibrated jointly over the four components (`joint`). Every
 choice is made on the tuning scenarios with rules fixed in this file before any result was seen:
 the alpha ingredient takes the alpha with the best tuning score, and the best combination grows
 greedily from the paper's controller. The table is then run on the two evaluation scenarios and
@@ -59,7 +60,7 @@ log = logging.getLogger(__name__)
 
 TABLE_SCENARIOS = (*EVALUATION_SCENARIOS, *MATCHED_SCENARIOS, *OFF_CENTRE_SCENARIOS)
 INGREDIENTS = ("iterations", "linearise", "dagger", "rigid-body", "feedforward", "alpha",
-               "operating-point", "operating-point-friction", "propagated", "fit")
+               "operating-point", "operating-point-friction", "propagated", "fit", "joint")
 STEP_P99_LIMIT_MS = 2.0  # the issue's real-time bar
 BASELINES = ("std", "tube")
 
@@ -80,6 +81,8 @@ class Variant:
     propagated: bool = False
     fit: bool = False  # the tube cut to fit half of each whole bound (both tube controllers'
     # default, `control.tube_mpc.FIT_SHARE`); without it the tube is uncut (the paper's)
+    joint: bool = False  # the global box calibrated jointly over the four components
+    # (`joint_box`, the Tube-DNN-MPC's default since round 6); without it per component
 
     @property
     def compatible(self) -> bool:
@@ -99,7 +102,8 @@ class Variant:
                                  ("operating-point", self.operating_point
                                   and not self.friction_bands),
                                  ("operating-point-friction", self.friction_bands),
-                                 ("propagated", self.propagated), ("fit", self.fit)) if on]
+                                 ("propagated", self.propagated), ("fit", self.fit),
+                                 ("joint", self.joint)) if on]
         if self.alpha is not None:
             parts.append(f"alpha={self.alpha:g}")
         if not parts:
@@ -119,11 +123,13 @@ class Variant:
                 "operating-point-friction": lambda: replace(self, operating_point=True,
                                                             friction_bands=True),
                 "propagated": lambda: replace(self, propagated=True),
-                "fit": lambda: replace(self, fit=True)}[ingredient]()
+                "fit": lambda: replace(self, fit=True),
+                "joint": lambda: replace(self, joint=True)}[ingredient]()
 
 
-DEFAULT_TUBE_DNN = Variant("tube-dnn", feedforward=True, fit=True)  # the package's `tube-dnn`
-# (its tube cut to fit: issue 30's rule; the feedforward: round 3 of the design rule)
+DEFAULT_TUBE_DNN = Variant("tube-dnn", feedforward=True, fit=True, joint=True)  # the package's
+# `tube-dnn` (its tube cut to fit: issue 30's rule; the feedforward: round 3 of the design rule;
+# the joint box: round 6)
 
 
 @dataclass(frozen=True)
@@ -409,7 +415,8 @@ def controller_for(inputs: Inputs, v: Variant) -> Controller:
     options = {**_tube_options(inputs), "nominal": nominal, "feedforward": v.feedforward,
                "operating_point": v.operating_point, "friction_bands": v.friction_bands,
                "nominal_state": "propagated" if v.propagated else "measured",
-               "fit_share": FIT_SHARE if v.fit else None, "fit_path_room": False}
+               "fit_share": FIT_SHARE if v.fit else None, "fit_path_room": False,
+               "joint_box": v.joint}
     if v.controller == "tube":
         return make_controller("tube", w_phys_file=w_phys_file(inputs, v.rigid_body), **options)
     alpha = inputs.config.controllers.alpha if v.alpha is None else v.alpha
