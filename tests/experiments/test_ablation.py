@@ -152,8 +152,8 @@ def test_quick_ablation_end_to_end(quick_reproduction_copy, capsys):
         for sid, m in table[row].items():
             assert m["scenario"] == sid and m["variant"] == row and m["steps"] > 0
     # The main run's Tube-DNN-MPC and Tube-MPC are the paper's plus their defaults beyond the
-    # paper (the tube cut to fit; for tube-dnn the feedforward and the joint box too): same files, same options,
-    # same metrics as those rows.
+    # paper (the tube cut to fit; for tube-dnn the feedforward and the joint box too): same
+    # files, same options, same metrics as those rows.
     for sid in table["tube-dnn-paper"]:
         for row, main_name in (("tube-dnn+feedforward+fit+joint", "tube-dnn"),
                                ("tube+fit", "tube")):
