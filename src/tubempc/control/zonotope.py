@@ -153,8 +153,9 @@ class Zonotope:
 
     def reduce(self, order: float) -> Zonotope:
         """An enclosing zonotope with at most `order * n` generators (Girard 2005): keep the
-        largest generators (by ||g||_1 - ||g||_inf) and box the rest. For plotting and storage;
-        the tightening never uses it (it is more conservative)."""
+        largest generators (by ||g||_1 - ||g||_inf) and box the rest. For plotting, storage and
+        the quick reject of `contains`; the tightening never uses it (it is more
+        conservative)."""
         n, m = self.G.shape
         keep = int(np.floor(order * n)) - n
         require(keep >= 0, "order", f"must be >= 1, got {order}")
@@ -184,6 +185,7 @@ class Zonotope:
         sign[sign == 0] = 1.0
         np.add.at(kept.T, best, (rest * sign).T)
         return Zonotope(self.c, kept)
+
 
 def box_tube_support(A_K_powers: Sequence[np.ndarray], w_bar: np.ndarray, a: np.ndarray
                      ) -> float:
