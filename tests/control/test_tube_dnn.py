@@ -44,7 +44,7 @@ def test_residual_sequence_is_the_filtered_network_along_the_shifted_plan(small_
 def test_tube_uses_w_err_per_horizon_step(small_model_file):
     path, model, _ = small_model_file
     ctrl = make_controller("tube-dnn", model_file=path)
-    w_err = w_err_of(model, "m").horizon("q90", N)
+    w_err = w_err_of(model, "m").horizon("q90", N, joint=True)  # the default since round 6
     np.testing.assert_array_equal(ctrl._w_bar, w_err)
     tube = ctrl.tube_at(V)
     # X~_1 is the box W_err[0]; X~_2 adds A_K W_err[0] to the box W_err[1].
@@ -319,6 +319,6 @@ def test_tube_dnn_plans_with_the_operating_point_tube_as_an_option():
         margins.append(dnn.tube_for(obs).state_margin)
         np.testing.assert_allclose(margins[-1], margin(
             cfg.bound.horizon(cfg.statistic, cfg.weights.N_p, b)), rtol=1e-12)
-        np.testing.assert_allclose(paper.tube_for(obs).state_margin, margin(cfg.w_bar()),
-                                   rtol=1e-12)
+        np.testing.assert_allclose(paper.tube_for(obs).state_margin,
+                                   margin(cfg.bound.horizon(cfg.statistic, N)), rtol=1e-12)
     assert not np.allclose(margins[0], margins[1])  # the bins' boxes differ

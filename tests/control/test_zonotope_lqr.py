@@ -129,6 +129,17 @@ def test_inner_is_enclosed_and_reduce_encloses(z, order):
         assert z.contains_by_lp(_vertices(inner), tol=1e-7).all()
 
 
+def test_vertices_of_a_zonotope_with_duplicate_generators_are_inside():
+    """Hypothesis found it: HiGHS' presolve (merging the two equal generators) called two of
+    these vertices infeasible; every vertex c + G xi, xi in {-1, 1}^m, is inside."""
+    G = np.array([[0.0, 0.0, 0.0, -2.0, -2.0], [-2.0, -2.0, -2.0, 1.5, -2.0],
+                  [0.0, -2.0, -2.0, -2.0, -2.0]])
+    z = Zonotope(np.zeros(3), G)
+    assert z.contains_by_lp(_vertices(z), tol=1e-9).all()
+    assert z.contains(_vertices(z)).all()
+    assert not z.contains_by_lp(1.01 * _vertices(z)[[0, -1]]).any()  # beyond the extreme ones
+
+
 def test_closed_form_determinants_equal_numpy():
     M = np.random.default_rng(3).normal(size=(50, 3, 3))
     for d in (1, 2, 3):

@@ -147,7 +147,9 @@ class Zonotope:
         out = np.empty(len(pts), dtype=bool)
         for i, p in enumerate(pts):
             res = linprog(np.zeros(m), A_eq=self.G, b_eq=p - self.c,
-                          bounds=[(-1 - tol, 1 + tol)] * m, method="highs")
+                          bounds=[(-1 - tol, 1 + tol)] * m, method="highs",
+                          options={"presolve": False})  # presolve, merging duplicate
+            # generators, declares vertices of such zonotopes infeasible (HiGHS of scipy 1.17)
             out[i] = res.status == 0
         return out
 
