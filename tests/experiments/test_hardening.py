@@ -81,13 +81,24 @@ def _children(pid: int) -> list[int]:
     return [int(p) for p in out.split()]
 
 
+def _as_from_a_terminal() -> None:
+    """SIGINT and SIGTERM at their defaults and unblocked in the child, as a shell in a
+    terminal starts a command: a child inherits an ignored or blocked signal across exec, and
+    the test runner's process sometimes has SIGINT so (the CLI then ran all 400 episodes,
+    exit 0; reproduced by starting it with SIGINT ignored or blocked)."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs for two workers")
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_during_collect_stops_the_workers_at_once(tmp_path, sig):
     """Ctrl-C (or SIGTERM) used to leave the workers running every queued episode (8-19 s)."""
     proc = subprocess.Popen([sys.executable, "-m", "tubempc.experiments.cli", "collect",
                              "--out", str(tmp_path / "d.npz"), "--episodes", "400",
-                             "--workers", "2"], stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+                             "--workers", "2"], stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            preexec_fn=_as_from_a_terminal)
     try:
         deadline = time.monotonic() + 60
         while len(workers := _children(proc.pid)) < 2 and time.monotonic() < deadline:
