@@ -6,8 +6,9 @@ only).
 candidate of round ROUND (1, the default, 2: `examples/grids/tube-design-2.toml`, 3, the
 learned plan: `examples/grids/learned-plan.toml`, 4, the horizon:
 `examples/grids/horizon.toml`, 5, the kinematics with the horizon:
-`examples/grids/kinematics.toml`, or 6, the jointly calibrated global box:
-`examples/grids/joint.toml`), the
+`examples/grids/kinematics.toml`, 6, the jointly calibrated global box:
+`examples/grids/joint.toml`, or 7, a first step that does not fit:
+`examples/grids/cap-first.toml`), the
 failed cases (diverged or with a violation step), the worst case of max(RMSE preview, RMSE CG)
 over the conditions where no candidate fails, and what is reported beside it (feasibility,
 containment at i = 1, floored and held steps), then the candidate the rule chooses.
@@ -41,6 +42,8 @@ ROUNDS: dict[int, dict[str, tuple[str, ...]]] = {  # per round and tube controll
     6: {"tube": ("tube+joint", "tube"),  # the jointly calibrated global box, first: the
         "tube-dnn": ("tube-dnn+joint", "tube-dnn")},  # issue's specification (the grid's
     # labels; `tube` and `tube-dnn` there are the componentwise boxes, the defaults before)
+    7: {"tube": ("tube+joint+cap-first", "tube", "tube+cap-first"),  # a first step that does
+        "tube-dnn": ("tube-dnn", "tube-dnn+cap-first")},  # not fit, held at the share
 }
 TIE_M = 0.001  # [m] a candidate this close to a simpler one on the worst case goes to the simpler
 CONDITION = ("scenario", "speed_kmh", "mu", "severity")

@@ -126,6 +126,14 @@ register_preset("tube+joint", "tube", "Tube-MPC, the global box calibrated joint
                 "four components", joint_box=True)
 register_preset("tube-dnn+componentwise", "tube-dnn", "Tube-DNN-MPC, the global box of W_err "
                 "calibrated per component (the default before round 6)", joint_box=False)
+# Round 7 (docs/method.md, "Round 7, a first step that does not fit"): a bound whose first
+# step already exceeds the share is held at the share, not left untightened
+register_preset("tube+cap-first", "tube", "Tube-MPC, a bound whose first step does not fit "
+                "held at the share of its room", fit_cap_first=True)
+register_preset("tube+joint+cap-first", "tube", "Tube-MPC, the joint global box, a bound whose "
+                "first step does not fit held at the share", joint_box=True, fit_cap_first=True)
+register_preset("tube-dnn+cap-first", "tube-dnn", "Tube-DNN-MPC, a bound whose first step "
+                "does not fit held at the share of its room", fit_cap_first=True)
 register_preset("tube+fit-bound", "tube", "Tube-MPC, global box, cut to fit half of each whole "
                 "bound", operating_point=False, fit_share=0.5, fit_path_room=False)
 register_preset("tube+plan-fit-bound", "tube", "Tube-MPC, box per horizon step, cut to fit "

@@ -25,7 +25,7 @@ boxes change at every control step (`follow_plan` in `control.tube_mpc`) costs o
 `cut_to_fit` is the design rule that keeps a tube inside its bounds: a bound's tightening is
 held, from the first horizon step where it would exceed a share of the room the reference
 leaves in the bound, at the margin of the step before (docs/method.md, "A tube that follows the
-plan and fits").
+plan and fits"; a first step that does not fit is held at 0, or capped at the share).
 
 The Tube-MPC that applies these margins is `control.tube_mpc`.
 """
@@ -169,21 +169,24 @@ class TubeMaps:
                 self.rate @ w)
 
 
-def cut_to_fit(margin: np.ndarray, room: np.ndarray, share: float
+def cut_to_fit(margin: np.ndarray, room: np.ndarray, share: float, cap_first: bool = False
                ) -> tuple[np.ndarray, np.ndarray]:
     """The tightening that fits: `margin` (n, b) along the horizon steps for b bounds whose
     `room` (b,) or (n, b) [their units] is what the reference leaves of each bound (the
     bound less the path's own demand on it); in each column, from the first step whose margin
-    exceeds `share` of the room on, the margin of the step before (0 if it is the first) is
-    held: the tightened set of the last step that fits is the terminal condition of the rest.
+    exceeds `share` of the room on, the margin of the step before is held: the tightened set
+    of the last step that fits is the terminal condition of the rest. When the first step
+    itself does not fit, the bound is held at 0 (no tightening; rounds 2-6) or, with
+    `cap_first`, at `share` of the first step's room (round 7's candidate).
     Returns the cut margins (n, b) and per bound the step it is held from (n: none held)."""
     m = np.array(margin, dtype=np.float64)
-    over = m > share * np.asarray(room, dtype=np.float64)
+    cap = share * np.broadcast_to(np.asarray(room, dtype=np.float64), m.shape)
+    over = m > cap
     n = m.shape[0]
     if not over.any():
         return m, np.full(m.shape[1], n)
     first = np.where(over.any(axis=0), over.argmax(axis=0), n)
     for c, i in enumerate(first.tolist()):
         if i < n:
-            m[i:, c] = m[i - 1, c] if i > 0 else 0.0
+            m[i:, c] = m[i - 1, c] if i > 0 else (cap[0, c] if cap_first else 0.0)
     return m, first

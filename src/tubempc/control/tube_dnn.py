@@ -334,7 +334,7 @@ def _config(model_file: str | Path | None, alpha: float | None,
 
 BEYOND_THE_PAPER = ("iterations", "tolerance", "feedforward", "nominal_state",
                     "mu_margin_sigmas", "operating_point", "friction_bands", "follow_plan",
-                    "fit_share", "plan", "cg_weight", "joint_box")
+                    "fit_share", "fit_cap_first", "plan", "cg_weight", "joint_box")
 
 
 class PaperTubeDNNMPC(TubeDNNMPC):

@@ -32,7 +32,8 @@ would take more than s of the room the path leaves in the bound (the corridor wh
 yaw-rate bound less v_x |rho_i|, or whole with `fit_path_room = False`, the steering and
 increment bounds whole), at the margin of the
 step before (`control.tube.cut_to_fit`: the tightened set of the last step that fits is the
-terminal condition of the rest), so no bound is exhausted or floored; the steps that hold one
+terminal condition of the rest; a first step that does not fit is held at 0, or with
+`fit_cap_first` at s of its room), so no bound is exhausted or floored; the steps that hold one
 are counted (`tube_held_steps`).
 """
 
@@ -97,6 +98,8 @@ class TubeMPCConfig(MPCConfig):
     fit_share: float | None = FIT_SHARE
     fit_path_room: bool = False  # with fit_share: the yaw-rate room is the bound less the
     # path's steady yaw rate v_x |rho_i| (True) or the whole bound (False)
+    fit_cap_first: bool = False  # with fit_share: a bound whose first step already exceeds
+    # the share is held at the share of its room (True) instead of 0, no tightening (False)
     joint_box: bool = False  # the global box calibrated jointly over the four components
     # (`DisturbanceBound.joint`: its level holds for all four at once), not per component (the
     # boxes by operating point are jointly calibrated either way); `tube-dnn`'s default is True
@@ -125,6 +128,8 @@ class TubeMPCConfig(MPCConfig):
                 f"must be true or false, got {self.fit_path_room!r}")
         require(isinstance(self.joint_box, bool), "joint_box",
                 f"must be true or false, got {self.joint_box!r}")
+        require(isinstance(self.fit_cap_first, bool), "fit_cap_first",
+                f"must be true or false, got {self.fit_cap_first!r}")
         require(self.nominal_state == "measured" or not self.follows_plan, "follow_plan",
                 "plans from the measurement only (nominal_state = 'measured')")
         require(self.fit_share is None or (isinstance(self.fit_share, int | float)
@@ -270,7 +275,7 @@ class TubeMPC(CondensedMPC):
             room[:] = (corridor, yaw, u_max, du_max)
             if c.fit_path_room:  # the room the path leaves: its steady yaw rate v_x |rho_i|
                 room[:, 1] = np.maximum(yaw - obs.v_x * np.abs(obs.rho), 0.0)
-            m, first = cut_to_fit(m, room, c.fit_share)
+            m, first = cut_to_fit(m, room, c.fit_share, c.fit_cap_first)
             s_m, u_m, r_m = m[:, :2], m[:N_c, 2], m[:N_c, 3]
             held = (int(first[0]), int(first[1]), min(int(first[2]), N_c),
                     min(int(first[3]), N_c))
@@ -371,7 +376,8 @@ class TubeMPC(CondensedMPC):
                             (r_m, np.full(r_m.size, p.delta_rate_max * self.nominal.Ts))):
                 for i in range(m.size):  # views: the cut is written into s_m, u_m, r_m
                     if m[i] > c.fit_share * room[i]:
-                        m[i:] = m[i - 1] if i else 0.0
+                        first = c.fit_share * room[0] if c.fit_cap_first else 0.0
+                        m[i:] = m[i - 1] if i else first
                         break
         y_hi = np.maximum(nominal.y_hi - s_m, 0.0)
         u_t, du_t, floored = self._input_tightening(replace(tube, input_margin=u_m,
