@@ -85,6 +85,40 @@ def test_cut_to_fit_holds_from_the_first_step_that_does_not_fit():
     assert held.tolist() == [3] and cut[:, 0].tolist() == [0.1] * 3
 
 
+def test_cut_to_fit_caps_a_first_step_that_does_not_fit_at_the_share():
+    """Exact: with `cap_first` a bound whose first step already exceeds the share is held at
+    the share of its first step's room (0.25 of 0.5; 0.1 of a room of 0.2 that later grows),
+    the other bounds are cut as without it, and the held step is still reported as 0."""
+    margin = np.column_stack((np.full(4, 0.3), 0.1 * np.arange(1, 5), np.full(4, 0.3)))
+    room = np.column_stack((np.full(4, 0.5), np.full(4, 0.5), [0.2, 0.2, 0.9, 0.9]))
+    cut, held = cut_to_fit(margin, room, 0.5, cap_first=True)
+    np.testing.assert_array_equal(cut[:, 0], [0.25] * 4)
+    np.testing.assert_array_equal(cut[:, 1], [0.1, 0.2, 0.2, 0.2])
+    np.testing.assert_array_equal(cut[:, 2], [0.1] * 4)
+    assert held.tolist() == [0, 2, 0]
+    dropped, held_too = cut_to_fit(margin, room, 0.5)
+    np.testing.assert_array_equal(dropped[:, [0, 2]], 0.0)
+    np.testing.assert_array_equal(dropped[:, 1], cut[:, 1])
+    assert held_too.tolist() == held.tolist()
+
+
+@pytest.mark.parametrize("cap", [False, True])
+def test_a_first_step_that_does_not_fit_on_the_joint_box(cap):
+    """At 115 km/h on mu 0.2 the joint W_phys box takes more than half the yaw-rate bound at
+    i = 1: uncapped the bound is not tightened at all, capped it is tightened by half of mu g
+    / v_x at every step; the cached bounds equal the plain computation either way."""
+    ctrl = make_controller("tube+joint+cap-first" if cap else "tube+joint")
+    v, mu = 115 / 3.6, 0.2
+    obs = Observation(np.zeros(4), v, mu, np.zeros(ctrl.horizon), 0.0, 0.0)
+    point = ctrl.point_for(obs)
+    yaw = ctrl.config.constraints.yaw_rate_bound(mu, v)
+    assert point.tube.state_margin[0, 1] > 0.5 * yaw  # the premise: step 1 does not fit
+    fast, plain = ctrl.bounds(obs, point), ctrl.tightened_bounds(obs, point.tube)
+    np.testing.assert_array_equal(fast.y_hi, plain.y_hi)
+    np.testing.assert_allclose(fast.y_hi[:, 1], 0.5 * yaw if cap else yaw, rtol=1e-12)
+    assert ctrl.tube_for(obs).held_from[1] == 0
+
+
 def _follow(**options):
     return TubeMPC(TubeMPCConfig.from_options(bound=load_bound(default_w_phys_path()),
                                               operating_point=True, follow_plan=True,
@@ -158,6 +192,10 @@ def test_options_are_refused_by_name():
         _follow(nominal_state="propagated")
     with pytest.raises(InvalidInputError, match="fit_share"):
         make_controller("tube-dnn-paper", fit_share=0.5)
+    with pytest.raises(InvalidInputError, match="fit_cap_first"):
+        make_controller("tube-dnn-paper", fit_cap_first=True)
+    with pytest.raises(InvalidInputError, match="fit_cap_first"):
+        make_controller("tube", fit_cap_first="yes")
 
 
 def test_closed_loop_with_the_fitted_tube_needs_no_slack_and_counts_what_it_holds():
