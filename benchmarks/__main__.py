@@ -33,11 +33,13 @@ def _settings(quick: bool) -> dict[str, object]:
                 "collect_episodes": 2, "train_rows": 2048, "train_epochs": 1,
                 "sweep_cases": 4, "load_grid": {**load.QUICK_GRID, "controllers": ["std"],
                                                 "scenarios": ["dlc-80-0.85"],
-                                                "severity": [0.8]}, "load_warm": False}
+                                                "severity": [0.8]}, "load_warm": False,
+                "load_repeats": 1}
     return {"min_steps": 2000, "max_steps_per_episode": None, "paced_steps": 400,
             "pace_s": 0.005, "plant_s": 200.0, "closed_loop_repeats": 3,
             "collect_episodes": 16, "train_rows": 60_961, "train_epochs": 3,
-            "sweep_cases": 360, "load_grid": load.QUICK_GRID, "load_warm": True}
+            "sweep_cases": 360, "load_grid": load.QUICK_GRID, "load_warm": True,
+            "load_repeats": 3}
 
 
 def run(quick: bool) -> dict[str, object]:
@@ -57,7 +59,8 @@ def run(quick: bool) -> dict[str, object]:
     loaded = {"step.tube-dnn": load.step(warm=bool(cfg["load_warm"])),
               "training": load.training(episodes, cfg["train_rows"],  # type: ignore[arg-type]
                                         cfg["train_epochs"]),  # type: ignore[arg-type]
-              "quick_sweep": load.quick_sweep(grid=cfg["load_grid"])}  # type: ignore[arg-type]
+              "quick_sweep": load.quick_sweep(
+                  grid=cfg["load_grid"], repeats=cfg["load_repeats"])}  # type: ignore[arg-type]
     out.update(plant=plant, collect=collect, training=training, sweep=sweep, load=loaded)
     out["settings"] = {**cfg, "quick": quick, "wall_s": time.perf_counter() - t0,
                        "machine": f"{platform.processor() or platform.machine()}, "

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 CONTRACT_KEYS = {
     "step": {"std": ("p50_us", "p99_us", "max_us"), "tube": ("p50_us", "p99_us", "max_us"),
@@ -32,6 +34,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
     # containment metric, docs/benchmarks.md); a hang still fails
 
 
+@pytest.mark.slow
 def test_quick_benchmark_checks_pass_and_json_is_complete(tmp_path):
     out = tmp_path / "bench.json"
     proc = _run("--quick", "--json", str(out))

@@ -20,6 +20,8 @@ import multiprocessing.connection
 import os
 import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator
 
 from tubempc.errors import require
@@ -133,18 +135,27 @@ def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
     full); the pool's thread, reading it, would wait for the rest for ever, and this process's
     exit would wait for that thread (issue 33: `collect` did not exit after Ctrl-C, one run in
     six under load). Once the workers are dead this process holds the pipe's last write end:
-    closing it ends the read (end of file), the pool counts as broken, its thread finishes."""
+    closing it ends the read (end of file), the pool counts as broken, its thread finishes.
+    That thread is then waited for: finishing, it closes its wake-up pipe, which Python's exit
+    would otherwise write to while the thread closes it (CPython 3.11's concurrent.futures
+    race: "OSError: [Errno 9] Bad file descriptor" printed after "tubempc: interrupted")."""
     processes = list((pool._processes or {}).values())  # no public handle
     results = pool._result_queue  # shutdown() drops the pool's references
+    # (to these three; typeshed calls this thread a _ThreadWakeup)
+    thread: threading.Thread | None = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         process.kill()
-    sentinels = [p.sentinel for p in processes]
-    gone = set(multiprocessing.connection.wait(sentinels, timeout=STOP_TIMEOUT)
-               if sentinels else ())
+    left = [p.sentinel for p in processes]
+    deadline = time.monotonic() + STOP_TIMEOUT
+    while left and (remaining := deadline - time.monotonic()) > 0:  # `wait` returns when any
+        ready = multiprocessing.connection.wait(left, timeout=remaining)  # is ready, not all
+        left = [s for s in left if s not in ready]
     writer = getattr(results, "_writer", None)  # no public handle either
-    if writer is not None and gone == set(sentinels):
+    if writer is not None and not left:
         writer.close()
+    if thread is not None:
+        thread.join(timeout=STOP_TIMEOUT)
 
 
 def _init_worker(parent_pid: int, threads: int) -> None:

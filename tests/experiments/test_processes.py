@@ -341,3 +341,25 @@ def test_a_docstring_or_comment_change_leaves_every_key_unchanged(tmp_path):
     commonroad.write_text(commonroad.read_text() + "\nCHANGED = 1\n")
     after = [code_fingerprint(*e, root=copy) for e in entries]
     assert all(a != b for a, b in zip(after, before, strict=True))
+
+
+def test_stop_pool_waits_for_every_worker_then_ends_the_pools_thread(monkeypatch):
+    """`multiprocessing.connection.wait` returns as soon as one sentinel is ready: reported
+    one worker at a time (as it may be under load), `stop_pool` still waits for both, closes
+    the result pipe's write end and leaves the pool's thread finished (before, the pipe stayed
+    open and `collect` could hang at exit after Ctrl-C, its thread reading a half message)."""
+    import concurrent.futures
+    import multiprocessing
+    import multiprocessing.connection
+
+    from tubempc.processes import stop_pool
+
+    pool = concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context(
+        "fork"))
+    assert list(pool.map(abs, [-1, -2, -3, -4])) == [1, 2, 3, 4]  # both workers started
+    real_wait = multiprocessing.connection.wait
+    monkeypatch.setattr(multiprocessing.connection, "wait",
+                        lambda objects, timeout=None: real_wait(objects, timeout)[:1])
+    writer, thread = pool._result_queue._writer, pool._executor_manager_thread
+    stop_pool(pool)
+    assert writer.closed and not thread.is_alive()
