@@ -14,13 +14,6 @@ from tubempc.training.network import build_mlp, train_residual_model
 from tubempc.vehicle import NominalSettings, VehicleParams
 
 
-def pytest_collection_modifyitems(items):
-    """The tests marked slow first (in their order, the rest after in theirs): on two
-    processes the long ones then start early and the short ones fill in around them, instead
-    of one long test running alone at the end."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
-
-
 @pytest.fixture(autouse=True, scope="session")
 def private_cache(tmp_path_factory):
     """Generated solvers (acados-nmpc) go to a folder of the session, never ~/.cache."""
